@@ -1,0 +1,3 @@
+//! Benchmarks: commands that print figures, with ratios against peers measured in the same run.
+
+pub mod cn;

@@ -1,0 +1,162 @@
+//! The rules of cooperative navigation as pure functions: physics, occupancy, reward and the
+//! observation layout. `method.md` (shared notes) is the specification; the multi-agent
+//! particle world is the source of the physics.
+
+/// Integration time step.
+pub const DT: f32 = 0.1;
+/// Fraction of velocity lost every step.
+pub const DAMPING: f32 = 0.25;
+pub const MASS: f32 = 1.0;
+/// Force per unit of action ("accel" in the particle world).
+pub const SENSITIVITY: f32 = 5.0;
+/// An agent occupies its nearest landmark when at most this far from it.
+pub const OCCUPY_RADIUS: f32 = 0.1;
+/// Half the side of the square `[-1, 1]^2` in which agents and landmarks start.
+pub const SPAWN_HALF_WIDTH: f32 = 1.0;
+
+pub const STEP_PENALTY: f32 = 0.1;
+pub const SINGLE_REWARD: f32 = 3.0;
+pub const DOUBLE_REWARD: f32 = 10.0;
+
+/// Discrete actions as unit forces, in the order up, down, left, right, stop.
+pub const DISCRETE_MOVES: [[f32; 2]; 5] = [[0.0, 1.0], [0.0, -1.0], [-1.0, 0.0], [1.0, 0.0], [0.0, 0.0]];
+/// Each component of a continuous action is clipped to `[-MAX_FORCE, MAX_FORCE]`.
+pub const MAX_FORCE: f32 = 1.0;
+
+/// One particle-world integration step of one agent under unit force `u`.
+#[inline]
+pub fn integrate(pos: &mut [f32], vel: &mut [f32], u: [f32; 2]) {
+    for k in 0..2 {
+        vel[k] = vel[k] * (1.0 - DAMPING) + u[k] * SENSITIVITY / MASS * DT;
+        pos[k] += vel[k] * DT;
+    }
+}
+
+/// Counts, for every landmark, the agents occupying it. `agents` is `[N, 2]`, `landmarks`
+/// `[L, 2]`, `counts` `[L]`. Each agent occupies at most one landmark: its nearest (the first of
+/// equally near ones), and only when within [`OCCUPY_RADIUS`].
+#[inline]
+pub fn count_occupants(agents: &[f32], landmarks: &[f32], counts: &mut [u8]) {
+    counts.fill(0);
+    for a in agents.chunks_exact(2) {
+        let mut best = usize::MAX;
+        let mut best_d2 = f32::INFINITY;
+        for (j, l) in landmarks.chunks_exact(2).enumerate() {
+            let (dx, dy) = (l[0] - a[0], l[1] - a[1]);
+            let d2 = dx * dx + dy * dy;
+            if d2 < best_d2 {
+                best_d2 = d2;
+                best = j;
+            }
+        }
+        if best_d2 <= OCCUPY_RADIUS * OCCUPY_RADIUS {
+            counts[best] = counts[best].saturating_add(1);
+        }
+    }
+}
+
+/// `(single, double)`: landmarks occupied by exactly one and exactly two agents.
+#[inline]
+pub fn single_double(counts: &[u8]) -> (usize, usize) {
+    counts.iter().fold((0, 0), |(s, d), &c| (s + (c == 1) as usize, d + (c == 2) as usize))
+}
+
+/// The shared team reward of one step.
+#[inline]
+pub fn team_reward(single: usize, double: usize) -> f32 {
+    -STEP_PENALTY + SINGLE_REWARD * single as f32 + DOUBLE_REWARD * double as f32
+}
+
+/// Length of one agent's observation with `l` landmarks and `n` agents.
+pub fn obs_dim(l: usize, n: usize) -> usize {
+    4 + 2 * l + 2 * (n - 1)
+}
+
+/// Writes agent `i`'s observation into `out` (`obs_dim` long): own velocity, own position,
+/// displacement to every landmark, displacement to every other agent in index order.
+#[inline]
+pub fn write_observation(i: usize, pos: &[f32], vel: &[f32], landmarks: &[f32], out: &mut [f32]) {
+    let (px, py) = (pos[2 * i], pos[2 * i + 1]);
+    out[0] = vel[2 * i];
+    out[1] = vel[2 * i + 1];
+    out[2] = px;
+    out[3] = py;
+    let mut k = 4;
+    for l in landmarks.chunks_exact(2) {
+        out[k] = l[0] - px;
+        out[k + 1] = l[1] - py;
+        k += 2;
+    }
+    for (j, p) in pos.chunks_exact(2).enumerate() {
+        if j != i {
+            out[k] = p[0] - px;
+            out[k + 1] = p[1] - py;
+            k += 2;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: f32, b: f32) -> bool {
+        (a - b).abs() < 1e-6
+    }
+
+    #[test]
+    fn physics_step_matches_hand_computation() {
+        // v' = 0.75 v + 5 * u * 0.1, p' = p + 0.1 v'
+        let mut pos = [0.2, -0.3];
+        let mut vel = [0.4, 1.0];
+        integrate(&mut pos, &mut vel, [1.0, -0.5]);
+        assert!(close(vel[0], 0.3 + 0.5) && close(vel[1], 0.75 - 0.25), "{vel:?}");
+        assert!(close(pos[0], 0.2 + 0.08) && close(pos[1], -0.3 + 0.05), "{pos:?}");
+    }
+
+    #[test]
+    fn occupancy_counts_nearest_landmark_within_radius() {
+        let landmarks = [0.0, 0.0, 0.15, 0.0];
+        // Agent 0 is within 0.1 of both landmarks but nearer to landmark 1; agent 1 only of
+        // landmark 0; agent 2 is 0.1 away from landmark 0 exactly (inside); agent 3 is outside.
+        let agents = [0.09, 0.0, -0.05, 0.0, 0.0, -0.1, 0.5, 0.5];
+        let mut counts = [0u8; 2];
+        count_occupants(&agents, &landmarks, &mut counts);
+        assert_eq!(counts, [2, 1]);
+        assert_eq!(single_double(&counts), (1, 1));
+    }
+
+    #[test]
+    fn three_agents_make_a_landmark_neither_single_nor_double() {
+        let landmarks = [0.0, 0.0, 0.5, 0.5, -0.5, -0.5];
+        let agents = [0.0, 0.0, 0.01, 0.0, 0.0, 0.01, 0.5, 0.5, -0.5, -0.5, -0.52, -0.5];
+        let mut counts = [0u8; 3];
+        count_occupants(&agents, &landmarks, &mut counts);
+        assert_eq!(counts, [3, 1, 2]);
+        assert_eq!(single_double(&counts), (1, 1));
+        assert!(close(team_reward(1, 1), -0.1 + 3.0 + 10.0));
+    }
+
+    #[test]
+    fn reward_formula() {
+        assert!(close(team_reward(0, 0), -0.1));
+        assert!(close(team_reward(2, 0), 5.9));
+        assert!(close(team_reward(0, 5), 49.9));
+        assert!(close(team_reward(1, 2), 22.9));
+    }
+
+    #[test]
+    fn observation_layout() {
+        // 3 agents, 1 landmark (not a valid CN shape, which makes the indices distinct).
+        let pos = [0.1, 0.2, -0.3, 0.4, 0.5, -0.6];
+        let vel = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let landmarks = [0.7, 0.8];
+        let mut out = vec![f32::NAN; obs_dim(1, 3)];
+        write_observation(1, &pos, &vel, &landmarks, &mut out);
+        let want = [3.0, 4.0, -0.3, 0.4, 1.0, 0.4, 0.4, -0.2, 0.8, -1.0];
+        assert_eq!(out.len(), want.len());
+        for (k, (&got, &w)) in out.iter().zip(&want).enumerate() {
+            assert!(close(got, w), "entry {k}: {got} != {w}");
+        }
+    }
+}

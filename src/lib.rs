@@ -1,0 +1,14 @@
+//! cos-grf: CoS (the consensus-oriented strategy of "Learning to Collaborate by Grouping") and its
+//! baselines, trained in Rust on libtorch, on Google Research Football and cooperative navigation.
+//!
+//! Layout: `env` (the batched environment interface and its implementations), `scenario`
+//! (scenario files), `python` (the one crossing into the embedded gfootball engine), `bench`
+//! (benchmarks against peers), `seeding` (every random stream), `io` (atomic files), `cli`.
+
+pub mod bench;
+pub mod cli;
+pub mod env;
+pub mod io;
+pub mod python;
+pub mod scenario;
+pub mod seeding;

@@ -1,0 +1,166 @@
+//! Scenarios: one TOML file each in `scenarios/`, embedded in the binary at build time, or any
+//! `.toml` file given by path. Unknown names, unknown fields and bad values are errors that say
+//! what is valid.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::env::cn::CnConfig;
+
+mod embedded {
+    include!(concat!(env!("OUT_DIR"), "/scenarios.rs"));
+}
+
+/// A GRF academy scenario, as its `[env]` table states it.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GrfConfig {
+    /// The gfootball scenario name, e.g. `academy_3_vs_1_with_keeper`.
+    pub engine_scenario: String,
+    /// Left-team players under our control (the keeper excluded).
+    pub controlled_players: usize,
+    pub representation: String,
+    pub rewards: String,
+}
+
+impl GrfConfig {
+    pub fn validate(&self) -> Result<()> {
+        if !(1..=11).contains(&self.controlled_players) {
+            bail!("env.controlled_players = {}: must be between 1 and 11", self.controlled_players);
+        }
+        if self.representation != "simple115v2" {
+            bail!("env.representation = {:?}: only \"simple115v2\" is supported", self.representation);
+        }
+        Ok(())
+    }
+}
+
+/// Which environment a scenario runs, with its settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum EnvConfig {
+    Cn(CnConfig),
+    Grf(GrfConfig),
+}
+
+/// A scenario file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// The name it was loaded by (file stem); not part of the file.
+    #[serde(skip_deserializing, default)]
+    pub name: String,
+    pub description: String,
+    pub env: EnvConfig,
+}
+
+impl Scenario {
+    /// The names of the scenarios built into the binary.
+    pub fn builtin_names() -> Vec<&'static str> {
+        embedded::EMBEDDED.iter().map(|(name, _)| *name).collect()
+    }
+
+    /// Loads a built-in scenario by name (`dcn-4`, `3vs1`, ...) or a scenario file by path.
+    pub fn load(name_or_path: &str) -> Result<Scenario> {
+        if name_or_path.ends_with(".toml") || name_or_path.contains('/') {
+            let path = Path::new(name_or_path);
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read scenario file {}", path.display()))?;
+            let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            return Self::parse(&name, &text).with_context(|| format!("in scenario file {}", path.display()));
+        }
+        match embedded::EMBEDDED.iter().find(|(name, _)| *name == name_or_path) {
+            Some((name, text)) => Self::parse(name, text).with_context(|| format!("in built-in scenario {name}")),
+            None => bail!(
+                "unknown scenario {name_or_path:?}; valid scenarios: {} (or a path to a .toml scenario file)",
+                Self::builtin_names().join(", ")
+            ),
+        }
+    }
+
+    /// Parses and validates the text of a scenario file.
+    pub fn parse(name: &str, text: &str) -> Result<Scenario> {
+        let mut scenario: Scenario = toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
+        scenario.name = name.to_string();
+        match &scenario.env {
+            EnvConfig::Cn(cn) => cn.validate()?,
+            EnvConfig::Grf(grf) => grf.validate()?,
+        }
+        Ok(scenario)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_builtin_scenario_parses() {
+        let names = Scenario::builtin_names();
+        for expected in ["dcn-4", "dcn-6", "dcn-10", "ccn-4", "ccn-6", "ccn-10", "3vs1", "counterattack_easy", "counterattack_hard"] {
+            assert!(names.contains(&expected), "{expected} missing from {names:?}");
+        }
+        for name in names {
+            let scenario = Scenario::load(name).unwrap();
+            assert_eq!(scenario.name, name);
+        }
+    }
+
+    #[test]
+    fn cn_scenarios_have_their_agent_counts() {
+        for (name, agents) in [("dcn-4", 4), ("ccn-6", 6), ("dcn-10", 10)] {
+            match Scenario::load(name).unwrap().env {
+                EnvConfig::Cn(cn) => assert_eq!(cn.n_agents(), agents),
+                other => panic!("{name} is not CN: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn unknown_scenario_lists_the_valid_ones() {
+        let err = format!("{:#}", Scenario::load("dcn-5").unwrap_err());
+        assert!(err.contains("unknown scenario \"dcn-5\""), "{err}");
+        assert!(err.contains("dcn-4") && err.contains("3vs1") && err.contains("ccn-10"), "{err}");
+    }
+
+    #[test]
+    fn unknown_field_is_named() {
+        let text = "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"discrete\"\nlandmark = 3\n";
+        let err = format!("{:#}", Scenario::parse("x", text).unwrap_err());
+        assert!(err.contains("unknown field `landmark`"), "{err}");
+    }
+
+    #[test]
+    fn bad_values_name_their_field() {
+        let text = "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 0\nactions = \"discrete\"\n";
+        let err = format!("{:#}", Scenario::parse("x", text).unwrap_err());
+        assert!(err.contains("env.landmarks = 0"), "{err}");
+        let text = "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"diagonal\"\n";
+        let err = format!("{:#}", Scenario::parse("x", text).unwrap_err());
+        assert!(err.contains("diagonal") && err.contains("discrete") && err.contains("continuous"), "{err}");
+        let text = "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"discrete\"\non_solved = \"stop\"\n";
+        let err = format!("{:#}", Scenario::parse("x", text).unwrap_err());
+        assert!(err.contains("bonus") && err.contains("continue"), "{err}");
+        let text = "description = \"x\"\n[env]\nkind = \"mpe\"\n";
+        let err = format!("{:#}", Scenario::parse("x", text).unwrap_err());
+        assert!(err.contains("mpe") && err.contains("cn") && err.contains("grf"), "{err}");
+    }
+
+    #[test]
+    fn scenario_files_load_by_path() {
+        let dir = std::env::temp_dir().join(format!("cos-grf-scenario-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("tiny.toml");
+        std::fs::write(&path, "description = \"one landmark\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"continuous\"\n").unwrap();
+        let scenario = Scenario::load(path.to_str().unwrap()).unwrap();
+        assert_eq!(scenario.name, "tiny");
+        match scenario.env {
+            EnvConfig::Cn(cn) => assert_eq!((cn.n_agents(), cn.max_steps), (2, 25)),
+            other => panic!("not CN: {other:?}"),
+        }
+        let missing = format!("{:#}", Scenario::load("/nonexistent/x.toml").unwrap_err());
+        assert!(missing.contains("cannot read scenario file /nonexistent/x.toml"), "{missing}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}

@@ -1,0 +1,69 @@
+//! All seeding in one place: every random stream of a run is derived from the run seed, the
+//! purpose of the stream and an index, so that environment `i` sees the same numbers whether it
+//! runs alone, in a batch, or in another worker process.
+
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+
+/// The generator used for every stream: small, fast, and with a stream that does not change
+/// between releases of the crate.
+pub type Rng = Pcg64Mcg;
+
+/// What a stream is for; each purpose gets streams independent of the others.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stream {
+    /// Environment dynamics and resets, one stream per environment index.
+    Env,
+    /// Evaluation environments, kept apart from training ones.
+    EvalEnv,
+    /// Anything a benchmark draws (random actions).
+    Bench,
+}
+
+impl Stream {
+    fn tag(self) -> u64 {
+        match self {
+            Stream::Env => 0x656e_7600,
+            Stream::EvalEnv => 0x6576_616c,
+            Stream::Bench => 0x6265_6e63,
+        }
+    }
+}
+
+/// SplitMix64's finaliser: a bijection on u64 that spreads nearby inputs far apart.
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The 64-bit seed of stream `(purpose, index)` of the run seeded with `run_seed`.
+pub fn derive_seed(run_seed: u64, purpose: Stream, index: u64) -> u64 {
+    mix(mix(mix(run_seed) ^ purpose.tag()) ^ index)
+}
+
+/// A generator for stream `(purpose, index)` of the run seeded with `run_seed`.
+pub fn rng(run_seed: u64, purpose: Stream, index: u64) -> Rng {
+    Rng::seed_from_u64(derive_seed(run_seed, purpose, index))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::RngExt;
+
+    #[test]
+    fn streams_are_deterministic_and_distinct() {
+        let draw = |seed, purpose, index| rng(seed, purpose, index).random::<u64>();
+        assert_eq!(draw(7, Stream::Env, 3), draw(7, Stream::Env, 3));
+        let mut seen = std::collections::HashSet::new();
+        for seed in 0..4 {
+            for purpose in [Stream::Env, Stream::EvalEnv, Stream::Bench] {
+                for index in 0..64 {
+                    assert!(seen.insert(draw(seed, purpose, index)), "stream collision");
+                }
+            }
+        }
+    }
+}
