@@ -11,7 +11,11 @@ use crate::env::VecEnv;
 use crate::scenario::{EnvConfig, Scenario};
 
 #[derive(Parser, Debug)]
-#[command(name = "cos-grf", version, about = "CoS and its MARL baselines on Google Research Football and cooperative navigation")]
+#[command(
+    name = "cos-grf",
+    version,
+    about = "CoS and its MARL baselines on Google Research Football and cooperative navigation"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -114,7 +118,10 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Eval { scenario, .. } => {
             let scenario = Scenario::load(&scenario)?;
-            bail!("evaluation is not built yet: there is no learner to make checkpoints (scenario {} is valid)", scenario.name)
+            bail!(
+                "evaluation is not built yet: there is no learner to make checkpoints (scenario {} is valid)",
+                scenario.name
+            )
         }
         Command::Bench(Bench::Cn { agents, batches, actions, seconds, peers, csv }) => {
             let spec = BenchSpec { agents, batches, actions: actions.into(), seconds };
@@ -137,7 +144,10 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Scenarios => {
-            println!("{:<20} {:>6} {:>8} {:>9} {:>12} {:>6}  description", "name", "agents", "obs dim", "state dim", "actions", "limit");
+            println!(
+                "{:<20} {:>6} {:>8} {:>9} {:>12} {:>6}  description",
+                "name", "agents", "obs dim", "state dim", "actions", "limit"
+            );
             for name in Scenario::builtin_names() {
                 let scenario = Scenario::load(name)?;
                 match &scenario.env {
@@ -154,7 +164,10 @@ pub fn run(cli: Cli) -> Result<()> {
                         );
                     }
                     EnvConfig::Grf(grf) => {
-                        println!("{name:<20} {:>6} {:>8} {:>9} {:>12} {:>6}  {}", grf.controlled_players, 115, "-", "19 discrete", "-", scenario.description)
+                        println!(
+                            "{name:<20} {:>6} {:>8} {:>9} {:>12} {:>6}  {}",
+                            grf.controlled_players, 115, "-", "19 discrete", "-", scenario.description
+                        )
                     }
                 }
             }
@@ -170,7 +183,11 @@ fn doctor() -> Result<()> {
     if sum != 64.0 * 64.0 * 64.0 {
         bail!("libtorch computed a wrong matmul ({sum})");
     }
-    println!("libtorch: ok (cuda available: {}, intra-op threads: {})", tch::Cuda::is_available(), tch::get_num_threads());
+    println!(
+        "libtorch: ok (cuda available: {}, intra-op threads: {})",
+        tch::Cuda::is_available(),
+        tch::get_num_threads()
+    );
     let facts = crate::python::describe()?;
     for (key, value) in &facts {
         println!("python.{key}: {value}");

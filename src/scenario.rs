@@ -66,7 +66,8 @@ impl Scenario {
     pub fn load(name_or_path: &str) -> Result<Scenario> {
         if name_or_path.ends_with(".toml") || name_or_path.contains('/') {
             let path = Path::new(name_or_path);
-            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read scenario file {}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read scenario file {}", path.display()))?;
             let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
             return Self::parse(&name, &text).with_context(|| format!("in scenario file {}", path.display()));
         }
@@ -81,7 +82,8 @@ impl Scenario {
 
     /// Parses and validates the text of a scenario file.
     pub fn parse(name: &str, text: &str) -> Result<Scenario> {
-        let mut scenario: Scenario = toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
+        let mut scenario: Scenario =
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
         scenario.name = name.to_string();
         match &scenario.env {
             EnvConfig::Cn(cn) => cn.validate()?,
@@ -98,7 +100,9 @@ mod tests {
     #[test]
     fn every_builtin_scenario_parses() {
         let names = Scenario::builtin_names();
-        for expected in ["dcn-4", "dcn-6", "dcn-10", "ccn-4", "ccn-6", "ccn-10", "3vs1", "counterattack_easy", "counterattack_hard"] {
+        for expected in
+            ["dcn-4", "dcn-6", "dcn-10", "ccn-4", "ccn-6", "ccn-10", "3vs1", "counterattack_easy", "counterattack_hard"]
+        {
             assert!(names.contains(&expected), "{expected} missing from {names:?}");
         }
         for name in names {
@@ -139,7 +143,8 @@ mod tests {
         let text = "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"diagonal\"\n";
         let err = format!("{:#}", Scenario::parse("x", text).unwrap_err());
         assert!(err.contains("diagonal") && err.contains("discrete") && err.contains("continuous"), "{err}");
-        let text = "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"discrete\"\non_solved = \"stop\"\n";
+        let text =
+            "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"discrete\"\non_solved = \"stop\"\n";
         let err = format!("{:#}", Scenario::parse("x", text).unwrap_err());
         assert!(err.contains("bonus") && err.contains("continue"), "{err}");
         let text = "description = \"x\"\n[env]\nkind = \"mpe\"\n";
@@ -152,7 +157,11 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("cos-grf-scenario-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("tiny.toml");
-        std::fs::write(&path, "description = \"one landmark\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"continuous\"\n").unwrap();
+        std::fs::write(
+            &path,
+            "description = \"one landmark\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"continuous\"\n",
+        )
+        .unwrap();
         let scenario = Scenario::load(path.to_str().unwrap()).unwrap();
         assert_eq!(scenario.name, "tiny");
         match scenario.env {

@@ -67,8 +67,10 @@ pub fn measure_native(agents: usize, batch: usize, actions: CnActions, seconds: 
     env.reset(&mut out)?;
     let mut rng = seeding::rng(0, Stream::Bench, 0);
     let len = batch * agents;
-    let discrete: Vec<Vec<i64>> = (0..ACTION_POOL).map(|_| (0..len).map(|_| rng.random_range(0..5)).collect()).collect();
-    let continuous: Vec<Vec<f32>> = (0..ACTION_POOL).map(|_| (0..2 * len).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+    let discrete: Vec<Vec<i64>> =
+        (0..ACTION_POOL).map(|_| (0..len).map(|_| rng.random_range(0..5)).collect()).collect();
+    let continuous: Vec<Vec<f32>> =
+        (0..ACTION_POOL).map(|_| (0..2 * len).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
     let mut run_for = |duration: Duration| -> Result<(u64, Duration)> {
         let start = Instant::now();
         let mut steps = 0u64;
@@ -127,7 +129,9 @@ pub fn measure_peers(python: &Path, spec: &BenchSpec) -> Result<Vec<Throughput>>
 /// The side-by-side table: ours, each peer, and ours divided by each peer.
 pub fn render_table(spec: &BenchSpec, rows: &[Throughput]) -> String {
     let find = |name: &str, agents, batch| {
-        rows.iter().find(|r| r.implementation == name && r.agents == agents && r.batch == batch).map(|r| r.env_steps_per_s)
+        rows.iter()
+            .find(|r| r.implementation == name && r.agents == agents && r.batch == batch)
+            .map(|r| r.env_steps_per_s)
     };
     let mut peers: Vec<&str> = rows.iter().map(|r| r.implementation.as_str()).filter(|&n| n != "cos-grf").collect();
     peers.dedup();

@@ -14,9 +14,15 @@ use serde::Serialize;
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum ActionSpace {
-    Discrete { n: usize },
+    Discrete {
+        n: usize,
+    },
     /// Components outside `[low, high]` are clipped by the environment.
-    Continuous { dim: usize, low: f32, high: f32 },
+    Continuous {
+        dim: usize,
+        low: f32,
+        high: f32,
+    },
 }
 
 impl ActionSpace {

@@ -19,16 +19,15 @@ use pyo3::{ffi, prelude::*, types::PyModule};
 pub const SETUP_HINT: &str = "run `make setup` (scripts/setup.sh) in the cos-grf checkout";
 
 /// The bridge module, embedded so that the binary runs from anywhere.
-const BRIDGE_SOURCE: &CStr = match CStr::from_bytes_with_nul(concat!(include_str!("../../python_bridge/cos_grf_bridge.py"), "\0").as_bytes()) {
-    Ok(source) => source,
-    Err(_) => panic!("python_bridge/cos_grf_bridge.py must not contain NUL bytes"),
-};
+const BRIDGE_SOURCE: &CStr =
+    match CStr::from_bytes_with_nul(concat!(include_str!("../../python_bridge/cos_grf_bridge.py"), "\0").as_bytes()) {
+        Ok(source) => source,
+        Err(_) => panic!("python_bridge/cos_grf_bridge.py must not contain NUL bytes"),
+    };
 
 /// The venv interpreter the binary was built against; `COS_GRF_PYTHON` overrides it.
 pub fn venv_python() -> PathBuf {
-    std::env::var_os("COS_GRF_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("COS_GRF_BUILD_PYTHON")))
+    std::env::var_os("COS_GRF_PYTHON").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("COS_GRF_BUILD_PYTHON")))
 }
 
 /// Initialises the embedded interpreter once, bound to [`venv_python`].

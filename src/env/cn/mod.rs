@@ -57,11 +57,7 @@ impl CnConfig {
 
     /// Checks every value; errors name the field.
     pub fn validate(&self) -> Result<()> {
-        ensure!(
-            (1..=64).contains(&self.landmarks),
-            "env.landmarks = {}: must be between 1 and 64",
-            self.landmarks
-        );
+        ensure!((1..=64).contains(&self.landmarks), "env.landmarks = {}: must be between 1 and 64", self.landmarks);
         ensure!(
             (1..=100_000).contains(&self.max_steps),
             "env.max_steps = {}: must be between 1 and 100000",
@@ -79,7 +75,9 @@ impl CnConfig {
             state_dim: n * obs_dim,
             action_space: match self.actions {
                 CnActions::Discrete => ActionSpace::Discrete { n: rules::DISCRETE_MOVES.len() },
-                CnActions::Continuous => ActionSpace::Continuous { dim: 2, low: -rules::MAX_FORCE, high: rules::MAX_FORCE },
+                CnActions::Continuous => {
+                    ActionSpace::Continuous { dim: 2, low: -rules::MAX_FORCE, high: rules::MAX_FORCE }
+                }
             },
             episode_limit: self.max_steps,
         }
@@ -114,7 +112,13 @@ impl CnVecEnv {
     }
 
     /// A batch whose environment `e` has the stream index `first_index + e` of `purpose`.
-    pub fn with_first_index(config: CnConfig, num_envs: usize, seed: u64, first_index: u64, purpose: Stream) -> Result<Self> {
+    pub fn with_first_index(
+        config: CnConfig,
+        num_envs: usize,
+        seed: u64,
+        first_index: u64,
+        purpose: Stream,
+    ) -> Result<Self> {
         config.validate()?;
         ensure!(num_envs > 0, "a batch needs at least one environment");
         let info = config.info();
@@ -219,7 +223,12 @@ impl CnVecEnv {
             }
             Actions::Continuous(a) => {
                 if let Some(k) = a.iter().position(|x| !x.is_finite()) {
-                    bail!("continuous action of agent {} in env {} is {}: forces must be finite", (k / 2) % n, k / (2 * n), a[k]);
+                    bail!(
+                        "continuous action of agent {} in env {} is {}: forces must be finite",
+                        (k / 2) % n,
+                        k / (2 * n),
+                        a[k]
+                    );
                 }
             }
         }

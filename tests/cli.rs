@@ -1,0 +1,126 @@
+//! The binary as a user runs it: subcommands, errors that name the fix, and a set-up that needs no
+//! environment variable at run time.
+
+use std::process::{Command, Output};
+
+fn cos_grf(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cos-grf")).args(args).output().expect("the binary runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+#[test]
+fn help_lists_the_subcommands() {
+    let out = cos_grf(&["--help"]);
+    assert!(out.status.success());
+    let help = text(&out.stdout);
+    for sub in ["train", "eval", "bench", "scenarios", "doctor"] {
+        assert!(help.contains(sub), "{sub} missing from:\n{help}");
+    }
+}
+
+#[test]
+fn training_says_plainly_that_it_is_not_built_yet() {
+    for scenario in ["3vs1", "dcn-4"] {
+        let out = cos_grf(&["train", scenario]);
+        assert!(!out.status.success(), "train {scenario} must fail until the learner exists");
+        let err = text(&out.stderr);
+        assert!(err.contains("not built yet"), "{err}");
+    }
+}
+
+#[test]
+fn an_unknown_scenario_lists_the_valid_ones() {
+    let out = cos_grf(&["train", "4vs1"]);
+    assert!(!out.status.success());
+    let err = text(&out.stderr);
+    assert!(err.contains("unknown scenario \"4vs1\"") && err.contains("3vs1") && err.contains("dcn-10"), "{err}");
+}
+
+#[test]
+fn scenarios_lists_shapes() {
+    let out = cos_grf(&["scenarios"]);
+    assert!(out.status.success());
+    let listing = text(&out.stdout);
+    let dcn10 = listing.lines().find(|l| l.starts_with("dcn-10")).expect("dcn-10 listed");
+    let fields: Vec<_> = dcn10.split_whitespace().collect();
+    assert_eq!(&fields[1..4], ["10", "32", "320"], "{dcn10}");
+}
+
+/// The binary finds libtorch, libpython and the venv's packages with an empty environment:
+/// no PATH, no LD_LIBRARY_PATH, no PYTHONHOME, no VIRTUAL_ENV.
+#[test]
+fn doctor_passes_with_an_empty_environment() {
+    let out = Command::new(env!("CARGO_BIN_EXE_cos-grf")).arg("doctor").env_clear().output().unwrap();
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "doctor failed:\n{stdout}\n{}", text(&out.stderr));
+    assert!(stdout.contains("libtorch: ok"), "{stdout}");
+    let exe = stdout.lines().find_map(|l| l.strip_prefix("python.executable: ")).expect("executable reported");
+    assert!(exe.ends_with(".venv/bin/python"), "embedded Python is not the venv's: {exe}");
+    assert!(stdout.contains("python.engine: ok") && stdout.contains("python.gfootball: 2.10.2"), "{stdout}");
+}
+
+#[test]
+fn a_missing_venv_names_the_set_up_command() {
+    let out = Command::new(env!("CARGO_BIN_EXE_cos-grf"))
+        .arg("doctor")
+        .env("COS_GRF_PYTHON", "/nonexistent/.venv/bin/python")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = text(&out.stderr);
+    assert!(err.contains("venv is missing") && err.contains("make setup"), "{err}");
+}
+
+#[test]
+fn the_cn_benchmark_prints_and_writes_its_figures() {
+    let csv = std::env::temp_dir().join(format!("cos-grf-bench-{}.csv", std::process::id()));
+    let out = cos_grf(&[
+        "bench",
+        "cn",
+        "--agents",
+        "4",
+        "--batches",
+        "1,8",
+        "--seconds",
+        "0.05",
+        "--csv",
+        csv.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let table = text(&out.stdout);
+    assert!(table.contains("env steps/s") && table.contains("agent steps/s"), "{table}");
+    let rows = std::fs::read_to_string(&csv).unwrap();
+    let lines: Vec<_> = rows.lines().collect();
+    assert_eq!(lines[0], "implementation,agents,batch,env_steps_per_s,agent_steps_per_s,note");
+    assert_eq!(lines.len(), 3, "{rows}");
+    for line in &lines[1..] {
+        let fields: Vec<_> = line.split(',').collect();
+        let (env_rate, agent_rate): (f64, f64) = (fields[3].parse().unwrap(), fields[4].parse().unwrap());
+        assert!(env_rate > 0.0 && (agent_rate - 4.0 * env_rate).abs() < 1e-6 * agent_rate, "{line}");
+    }
+    std::fs::remove_file(csv).unwrap();
+}
+
+#[test]
+fn the_benchmark_rejects_bad_input_with_the_fix() {
+    let out = cos_grf(&["bench", "cn", "--agents", "5"]);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("--agents 5"), "{}", text(&out.stderr));
+    let out = cos_grf(&[
+        "bench",
+        "cn",
+        "--agents",
+        "4",
+        "--batches",
+        "1",
+        "--seconds",
+        "0.01",
+        "--peers",
+        "/nonexistent/python",
+    ]);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("make bench-venv"), "{}", text(&out.stderr));
+}
