@@ -1,11 +1,7 @@
 # cos-grf: `make train` trains 3vs1 on the defaults, `make test` runs every check.
 # Both install what is missing first (scripts/setup.sh) and are quick when nothing is.
 SHELL := /bin/bash
-VENV := $(CURDIR)/.venv
-# The build links the venv's libtorch (tch) and Python (pyo3); the binary then needs neither
-# variable at run time (rpaths and the venv path are baked in by build.rs).
-export LIBTORCH := $(VENV)/lib/python3.11/site-packages/torch
-export PYO3_PYTHON := $(VENV)/bin/python
+# .cargo/config.toml points every cargo command at the venv's libtorch and Python.
 unexport LIBTORCH_USE_PYTORCH
 CARGO ?= cargo
 BIN := target/release/cos-grf

@@ -123,7 +123,7 @@ def main():
     for agents in map(int, args.agents.split(",")):
         for batch in map(int, args.batches.split(",")):
             rate = mpe2_rate(agents, batch, continuous, args.seconds)
-            note = f"mpe2 {md.version('mpe2')}, {batch} instance(s) stepped in turn, 1 thread"
+            note = f"mpe2 {md.version('mpe2')}, one Python env per batch entry stepped in turn, 1 thread"
             out.writerow(["mpe2", agents, batch, f"{rate:.1f}", f"{rate * agents:.1f}", note])
             print(f"mpe2     agents {agents:>2} batch {batch:>4}: {rate:>12.0f} env steps/s", file=sys.stderr)
             rate, torch_version = vmas_rate(agents, batch, continuous, args.seconds)

@@ -133,8 +133,12 @@ pub fn render_table(spec: &BenchSpec, rows: &[Throughput]) -> String {
             .find(|r| r.implementation == name && r.agents == agents && r.batch == batch)
             .map(|r| r.env_steps_per_s)
     };
-    let mut peers: Vec<&str> = rows.iter().map(|r| r.implementation.as_str()).filter(|&n| n != "cos-grf").collect();
-    peers.dedup();
+    let mut peers: Vec<&str> = Vec::new();
+    for row in rows.iter().filter(|r| r.implementation != "cos-grf") {
+        if !peers.contains(&row.implementation.as_str()) {
+            peers.push(&row.implementation);
+        }
+    }
     let mut header = format!("{:>6} {:>6} {:>14} {:>14}", "agents", "batch", "env steps/s", "agent steps/s");
     for p in &peers {
         header += &format!(" {:>14} {:>10}", format!("{p} env/s"), format!("x {p}"));
@@ -174,4 +178,42 @@ pub fn write_csv(path: &Path, rows: &[Throughput]) -> Result<()> {
         writer.serialize(row)?;
     }
     crate::io::write_atomic(path, &writer.into_inner()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(implementation: &str, agents: usize, batch: usize, rate: f64) -> Throughput {
+        Throughput {
+            implementation: implementation.into(),
+            agents,
+            batch,
+            env_steps_per_s: rate,
+            agent_steps_per_s: rate * agents as f64,
+            note: format!("{implementation} note"),
+        }
+    }
+
+    #[test]
+    fn the_table_has_one_column_pair_per_peer_and_the_right_ratios() {
+        let spec = BenchSpec { agents: vec![4], batches: vec![1, 64], actions: CnActions::Discrete, seconds: 1.0 };
+        let rows = [
+            row("cos-grf", 4, 1, 1000.0),
+            row("cos-grf", 4, 64, 8000.0),
+            row("mpe2", 4, 1, 10.0),
+            row("vmas", 4, 1, 400.0),
+            row("mpe2", 4, 64, 20.0),
+            row("vmas", 4, 64, 1600.0),
+        ];
+        let table = render_table(&spec, &rows);
+        let lines: Vec<_> = table.lines().collect();
+        assert_eq!(lines[1].matches("x mpe2").count(), 1, "{table}");
+        assert_eq!(lines[1].matches("x vmas").count(), 1, "{table}");
+        let first: Vec<_> = lines[2].split_whitespace().collect();
+        assert_eq!(first, ["4", "1", "1000", "4000", "10", "100.0", "400", "2.5"], "{table}");
+        let second: Vec<_> = lines[3].split_whitespace().collect();
+        assert_eq!(second, ["4", "64", "8000", "32000", "20", "400.0", "1600", "5.0"], "{table}");
+        assert!(table.contains("mpe2: mpe2 note") && table.contains("vmas: vmas note"), "{table}");
+    }
 }
