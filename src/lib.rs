@@ -7,8 +7,10 @@
 
 pub mod bench;
 pub mod cli;
+pub mod config;
 pub mod env;
 pub mod io;
+pub mod model;
 pub mod python;
 pub mod scenario;
 pub mod seeding;

@@ -1,0 +1,267 @@
+//! The one training configuration: every knob of a run, its default and why. A scenario's
+//! `[train]` table overrides the defaults; a few command-line flags override both. The resolved
+//! configuration is written next to a run's results.
+
+use anyhow::{ensure, Result};
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
+
+/// The learners, all from one code path (`method.md`, "Variants").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    /// The full method: group consensus (VQGC), GCP and GGP.
+    Cos,
+    /// The baseline: the GGP network without `e^j`, no VQGC, no GCP.
+    Mappo,
+    /// Ablation: VQGC and GGP, no GCP.
+    CosNoGcp,
+    /// Ablation: VQGC and GCP, no GGP.
+    CosNoGgp,
+}
+
+impl Variant {
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Cos => "cos",
+            Variant::Mappo => "mappo",
+            Variant::CosNoGcp => "cos-no-gcp",
+            Variant::CosNoGgp => "cos-no-ggp",
+        }
+    }
+    pub fn uses_vq(self) -> bool {
+        self != Variant::Mappo
+    }
+    pub fn uses_gcp(self) -> bool {
+        matches!(self, Variant::Cos | Variant::CosNoGgp)
+    }
+    pub fn uses_ggp(self) -> bool {
+        self != Variant::CosNoGgp
+    }
+}
+
+/// How the two policies' discrete action distributions are combined.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Combine {
+    /// `p = (p_gc + p_gg) / 2`: a valid distribution ("the sum of action distributions").
+    Mixture,
+    /// `p ∝ p_gc * p_gg` (the logits are summed).
+    Product,
+}
+
+/// Which form of the Poincaré regulariser (see `model::poincare::regulariser`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PoincareForm {
+    /// The paper's `log sigma(D_pos) + log sigma(-D_neg)`.
+    Literal,
+    /// `softplus(D_pos) + softplus(-D_neg)`: the same directions, a bounded push.
+    Softplus,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub variant: Variant,
+    pub seed: u64,
+    /// Environment steps (one step of one environment) to train for.
+    pub total_steps: u64,
+    /// Environments stepped together.
+    pub num_envs: usize,
+    /// Steps per environment per rollout; a multiple of `chunk_length`.
+    pub rollout_length: usize,
+    /// libtorch intra-op threads. One is the safe default on a shared 2-core machine.
+    pub threads: usize,
+
+    // PPO (common MAPPO practice).
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    pub clip: f64,
+    pub epochs: usize,
+    pub minibatches: usize,
+    /// Sequence length the recurrent GGP is trained on.
+    pub chunk_length: usize,
+    pub entropy_coef: f64,
+    pub value_coef: f64,
+    /// Huber loss threshold of the value loss (on the normalised scale).
+    pub huber_delta: f64,
+    pub max_grad_norm: f64,
+    pub value_norm: bool,
+    /// Bootstrap from the final state when an episode is cut by its limit (instead of treating
+    /// the cut as terminal).
+    pub bootstrap_truncated: bool,
+
+    // Optimisers. Policy: Adam, lr 1e-4, betas (0.9, 0.999), eps 1e-5 (the paper's appendix).
+    pub actor_lr: f64,
+    /// The paper gives no critic learning rate; MAPPO's practice is a higher one than the actor's.
+    pub critic_lr: f64,
+    pub adam_eps: f64,
+
+    // VQGC (the paper's appendix).
+    pub vq_lr: f64,
+    pub vq_weight_decay: f64,
+    /// Codebook entries K; 0 means the number of agents.
+    pub codebook_size: usize,
+    pub embedding_dim: usize,
+    /// History window c (tokens of observation, previous action, previous reward).
+    pub context_length: usize,
+    pub attention_heads: usize,
+    pub vq_beta: f64,
+    /// Weight of the Poincaré-ball regulariser.
+    pub poincare_coef: f64,
+    /// `softplus` by default: the paper's literal form fails to pull positives together (see the
+    /// tests of `model::poincare`).
+    pub poincare_form: PoincareForm,
+    /// Codebook snapshots kept for the regulariser (L).
+    pub snapshot_buffer: usize,
+    /// Let the policy loss reach the VQ module through `e^j` (default: `e^j` is detached).
+    pub rl_grad_to_codebook: bool,
+
+    // Policies (`method.md`, "Which network is which").
+    pub combine: Combine,
+    /// Fraction of `total_steps` during which only the GGP acts (jump-start).
+    pub jump: f64,
+    pub gcp_hidden: usize,
+    pub ggp_hidden: usize,
+    pub ggp_head_hidden: usize,
+    pub critic_hidden: usize,
+
+    // Evaluation and bookkeeping.
+    /// Evaluate every so many environment steps (and at the end).
+    pub eval_interval: u64,
+    pub eval_episodes: usize,
+    /// Greedy (most likely action, or the mean) instead of sampled actions in evaluation.
+    pub eval_greedy: bool,
+    /// Write a checkpoint every so many updates (and at the end).
+    pub checkpoint_interval: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            variant: Variant::Cos,
+            seed: 0,
+            total_steps: 2_000_000,
+            num_envs: 32,
+            rollout_length: 100,
+            threads: 1,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.2,
+            epochs: 5,
+            minibatches: 2,
+            chunk_length: 10,
+            entropy_coef: 0.01,
+            value_coef: 1.0,
+            huber_delta: 10.0,
+            max_grad_norm: 10.0,
+            value_norm: true,
+            bootstrap_truncated: true,
+            actor_lr: 1e-4,
+            critic_lr: 5e-4,
+            adam_eps: 1e-5,
+            vq_lr: 5e-4,
+            vq_weight_decay: 0.01,
+            codebook_size: 0,
+            embedding_dim: 32,
+            context_length: 1,
+            attention_heads: 4,
+            vq_beta: 1.0,
+            poincare_coef: 1.0,
+            poincare_form: PoincareForm::Softplus,
+            snapshot_buffer: 10,
+            rl_grad_to_codebook: false,
+            combine: Combine::Mixture,
+            jump: 0.3,
+            gcp_hidden: 32,
+            ggp_hidden: 64,
+            ggp_head_hidden: 32,
+            critic_hidden: 64,
+            eval_interval: 200_000,
+            eval_episodes: 100,
+            eval_greedy: false,
+            checkpoint_interval: 20,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// K for `n_agents` agents.
+    pub fn codebook_entries(&self, n_agents: usize) -> usize {
+        if self.codebook_size == 0 {
+            n_agents
+        } else {
+            self.codebook_size
+        }
+    }
+
+    /// Environment steps per update.
+    pub fn steps_per_update(&self) -> u64 {
+        (self.num_envs * self.rollout_length) as u64
+    }
+
+    /// The number of updates `total_steps` amounts to (rounded up).
+    pub fn total_updates(&self) -> u64 {
+        self.total_steps.div_ceil(self.steps_per_update())
+    }
+
+    /// Checks every value; errors name the field.
+    pub fn validate(&self) -> Result<()> {
+        ensure!(self.total_steps > 0, "train.total_steps must be positive");
+        ensure!(self.num_envs > 0, "train.num_envs must be positive");
+        ensure!(self.chunk_length > 0, "train.chunk_length must be positive");
+        ensure!(
+            self.rollout_length > 0 && self.rollout_length % self.chunk_length == 0,
+            "train.rollout_length = {}: must be a positive multiple of train.chunk_length = {}",
+            self.rollout_length,
+            self.chunk_length
+        );
+        let chunks = self.num_envs * self.rollout_length / self.chunk_length;
+        ensure!(
+            self.minibatches > 0 && self.minibatches <= chunks,
+            "train.minibatches = {}: must be between 1 and the {chunks} chunks of a rollout (per agent)",
+            self.minibatches
+        );
+        ensure!((1..=64).contains(&self.threads), "train.threads = {}: must be between 1 and 64", self.threads);
+        ensure!(self.epochs > 0, "train.epochs must be positive");
+        for (name, v) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda), ("jump", self.jump)] {
+            ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
+        }
+        for (name, v) in [
+            ("clip", self.clip),
+            ("actor_lr", self.actor_lr),
+            ("critic_lr", self.critic_lr),
+            ("vq_lr", self.vq_lr),
+            ("adam_eps", self.adam_eps),
+            ("max_grad_norm", self.max_grad_norm),
+            ("huber_delta", self.huber_delta),
+        ] {
+            ensure!(v > 0.0 && v.is_finite(), "train.{name} = {v}: must be a positive number");
+        }
+        for (name, v) in [
+            ("entropy_coef", self.entropy_coef),
+            ("value_coef", self.value_coef),
+            ("vq_beta", self.vq_beta),
+            ("poincare_coef", self.poincare_coef),
+            ("vq_weight_decay", self.vq_weight_decay),
+        ] {
+            ensure!(v >= 0.0 && v.is_finite(), "train.{name} = {v}: must be a non-negative number");
+        }
+        ensure!(self.context_length >= 1, "train.context_length must be at least 1");
+        ensure!(
+            self.embedding_dim > 0 && self.attention_heads > 0 && self.embedding_dim % self.attention_heads == 0,
+            "train.embedding_dim = {} must be a positive multiple of train.attention_heads = {}",
+            self.embedding_dim,
+            self.attention_heads
+        );
+        ensure!(self.snapshot_buffer >= 1, "train.snapshot_buffer must be at least 1");
+        ensure!(self.eval_interval > 0, "train.eval_interval must be positive");
+        ensure!(self.checkpoint_interval > 0, "train.checkpoint_interval must be positive");
+        ensure!(
+            self.gcp_hidden > 0 && self.ggp_hidden > 0 && self.ggp_head_hidden > 0 && self.critic_hidden > 0,
+            "train.*_hidden sizes must be positive"
+        );
+        Ok(())
+    }
+}

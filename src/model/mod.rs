@@ -1,0 +1,9 @@
+//! The networks, their distributions and their optimiser, all on libtorch.
+
+pub mod dist;
+pub mod gru;
+pub mod hyper;
+pub mod optim;
+pub mod poincare;
+pub mod policy;
+pub mod vq;

@@ -1,0 +1,152 @@
+//! The Poincaré-ball regulariser of the group codebook (the paper's `L_P`).
+//!
+//! Entries live in R^D; for the distance they are mapped into the open unit ball by
+//! `x -> (1 - eps) * tanh(|x|) * x / |x|`, which is smooth, keeps directions, and never reaches
+//! the boundary where the distance blows up.
+
+use tch::{Kind, Tensor};
+
+pub use crate::config::PoincareForm;
+
+/// Margin from the ball's boundary.
+pub const BALL_EPS: f64 = 1e-3;
+
+/// Maps points (rows, last dimension the coordinates) into the open unit ball.
+pub fn to_ball(x: &Tensor) -> Tensor {
+    let norm = x.norm_scalaropt_dim(2.0, [-1], true).clamp_min(1e-9);
+    x * (norm.tanh() * (1.0 - BALL_EPS)) / norm
+}
+
+/// Poincaré distance between points of the unit ball, broadcasting over leading dimensions:
+/// `arcosh(1 + 2 |x - y|^2 / ((1 - |x|^2)(1 - |y|^2)))`.
+pub fn distance(x: &Tensor, y: &Tensor) -> Tensor {
+    let sq = |t: &Tensor| t.square().sum_dim_intlist(-1i64, false, Kind::Float);
+    let num = sq(&(x - y));
+    let den = (1.0f64 - sq(x)) * (1.0f64 - sq(y));
+    // arcosh(z) = ln(z + sqrt(z^2 - 1)); the clamp keeps the gradient finite at z = 1.
+    let z = (num * 2.0 / den.clamp_min(1e-9) + 1.0).clamp_min(1.0 + 1e-7);
+    (&z + (z.square() - 1.0).sqrt()).log()
+}
+
+/// `L_P` for the current codebook `[K, D]` against snapshots `[L, K, D]` of past codebooks.
+///
+/// For anchor `e^j`: `D_pos` is the smallest distance to the snapshots of entry j, `D_neg` the
+/// smallest distance to the snapshots of the other entries. Minimised, both forms pull positives
+/// in and push negatives out (each term's gradient has the same sign in both):
+/// - `Literal`, the paper's `sum_j log sigma(D_pos) + log sigma(-D_neg)`. Its pull fades as `D_pos`
+///   grows while its push never does, so on its own it can drive every entry to the ball's edge.
+/// - `Softplus`, `sum_j softplus(D_pos) + softplus(-D_neg)` (= `-log sigma(-D_pos) - log sigma(D_neg)`,
+///   the usual contrastive form): the pull never fades and the push stops once negatives are far.
+///
+/// With K = 1 there are no negatives and only the positive term remains.
+pub fn regulariser(codebook: &Tensor, snapshots: &Tensor, form: PoincareForm) -> Tensor {
+    let (d_pos, d_neg) = nearest_distances(codebook, snapshots);
+    let (pull, push) = match form {
+        PoincareForm::Literal => (d_pos.log_sigmoid(), d_neg.map(|d| (-d).log_sigmoid())),
+        PoincareForm::Softplus => (d_pos.softplus(), d_neg.map(|d| (-d).softplus())),
+    };
+    let mut loss = pull.sum(Kind::Float);
+    if let Some(push) = push {
+        loss += push.sum(Kind::Float);
+    }
+    loss
+}
+
+/// `(D_pos [K], D_neg [K])` of every anchor; `D_neg` is `None` when K = 1.
+pub fn nearest_distances(codebook: &Tensor, snapshots: &Tensor) -> (Tensor, Option<Tensor>) {
+    let (k, _d) = codebook.size2().expect("codebook is [K, D]");
+    let anchors = to_ball(codebook).view([1, k, 1, -1]);
+    let past = to_ball(snapshots).unsqueeze(1); // [L, 1, K, D]
+    let dist = distance(&anchors, &past); // [L, K (anchor), K (entry)]
+    let same = Tensor::eye(k, (Kind::Bool, codebook.device()));
+    let inf = Tensor::from(f32::INFINITY);
+    let d_pos = dist.where_self(&same, &inf).amin([0, 2], false);
+    let d_neg = (k > 1).then(|| dist.where_self(&same.logical_not(), &inf).amin([0, 2], false));
+    (d_pos, d_neg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(v: &[f32]) -> Tensor {
+        Tensor::from_slice(v)
+    }
+
+    #[test]
+    fn distance_matches_its_closed_form() {
+        // From the origin: d(0, x) = 2 artanh(|x|).
+        let d = distance(&t(&[0.0, 0.0]), &t(&[0.6, 0.0])).double_value(&[]);
+        assert!((d - 2.0 * 0.6f64.atanh()).abs() < 1e-5, "{d}");
+        // Two general points, against the formula evaluated by hand in f64.
+        let (x, y) = ([0.1f64, 0.2], [-0.3f64, 0.4]);
+        let num = (x[0] - y[0]).powi(2) + (x[1] - y[1]).powi(2);
+        let den = (1.0 - x[0] * x[0] - x[1] * x[1]) * (1.0 - y[0] * y[0] - y[1] * y[1]);
+        let want = (1.0 + 2.0 * num / den).acosh();
+        let got = distance(&t(&[0.1, 0.2]), &t(&[-0.3, 0.4])).double_value(&[]);
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        // Symmetric, zero on the diagonal (up to the clamp), growing toward the boundary.
+        let back = distance(&t(&[-0.3, 0.4]), &t(&[0.1, 0.2])).double_value(&[]);
+        assert!((got - back).abs() < 1e-6);
+        assert!(distance(&t(&[0.5, 0.5]), &t(&[0.5, 0.5])).double_value(&[]) < 1e-3);
+        let near = distance(&t(&[0.0, 0.0]), &t(&[0.9, 0.0])).double_value(&[]);
+        let far = distance(&t(&[0.0, 0.0]), &t(&[0.99, 0.0])).double_value(&[]);
+        assert!(far > near + 1.0);
+    }
+
+    #[test]
+    fn the_ball_map_stays_inside_and_keeps_directions() {
+        let x = t(&[3.0, 4.0, 0.0, 0.0, 100.0, 0.0]).view([3, 2]);
+        let b = to_ball(&x);
+        let norms = Vec::<f32>::try_from(b.norm_scalaropt_dim(2.0, [-1], false)).unwrap();
+        assert!((norms[0] as f64 - 0.999 * 5f64.tanh()).abs() < 1e-5);
+        assert!(norms[1].abs() < 1e-6, "the origin stays put");
+        assert!(norms[2] < 1.0);
+        let v = Vec::<f32>::try_from(b.get(0)).unwrap();
+        assert!((v[0] / v[1] - 0.75).abs() < 1e-5);
+    }
+
+    /// Runs `steps` of gradient descent on `L_P` alone; returns (D_pos, D_neg, loss) before and after.
+    fn descend(form: PoincareForm, steps: usize, lr: f64) -> ((f64, f64, f64), (f64, f64, f64)) {
+        tch::manual_seed(0);
+        let snapshots = (Tensor::randn([4, 3, 2], (Kind::Float, tch::Device::Cpu)) * 0.3).set_requires_grad(false);
+        let mut codebook = (snapshots.get(0) + 0.5).set_requires_grad(true);
+        let measure = |cb: &Tensor| {
+            tch::no_grad(|| {
+                let (pos, neg) = nearest_distances(cb, &snapshots);
+                (pos.mean(Kind::Float).double_value(&[]), neg.unwrap().mean(Kind::Float).double_value(&[]))
+            })
+        };
+        let (pos0, neg0) = measure(&codebook);
+        let loss0 = regulariser(&codebook, &snapshots, form).double_value(&[]);
+        for _ in 0..steps {
+            let loss = regulariser(&codebook, &snapshots, form);
+            let grad = Tensor::run_backward(&[loss], &[&codebook], false, false).pop().unwrap();
+            tch::no_grad(|| {
+                let _ = codebook.f_sub_(&(grad * lr)).unwrap();
+            });
+        }
+        let (pos1, neg1) = measure(&codebook);
+        let loss1 = regulariser(&codebook, &snapshots, form).double_value(&[]);
+        ((pos0, neg0, loss0), (pos1, neg1, loss1))
+    }
+
+    #[test]
+    fn the_regulariser_pulls_positives_together_and_pushes_negatives_apart() {
+        for steps in [5, 300] {
+            let ((pos0, neg0, loss0), (pos1, neg1, loss1)) = descend(PoincareForm::Softplus, steps, 0.02);
+            assert!(loss1 < loss0, "x{steps}: loss {loss0} -> {loss1}");
+            assert!(pos1 < pos0, "x{steps}: positives {pos0} -> {pos1}");
+            assert!(neg1 > neg0, "x{steps}: negatives {neg0} -> {neg1}");
+        }
+    }
+
+    /// Why the literal form is not the default: on the same points it pushes negatives apart but,
+    /// its pull having faded, drags the positives apart too.
+    #[test]
+    fn the_literal_form_pushes_negatives_but_fails_to_pull_positives() {
+        let ((pos0, neg0, loss0), (pos1, neg1, loss1)) = descend(PoincareForm::Literal, 5, 0.02);
+        assert!(loss1 < loss0 && neg1 > neg0, "loss {loss0} -> {loss1}, negatives {neg0} -> {neg1}");
+        assert!(pos1 > pos0, "positives {pos0} -> {pos1}");
+    }
+}
