@@ -109,8 +109,12 @@ mod tests {
     /// Runs `steps` of gradient descent on `L_P` alone; returns (D_pos, D_neg, loss) before and after.
     fn descend(form: PoincareForm, steps: usize, lr: f64) -> ((f64, f64, f64), (f64, f64, f64)) {
         tch::manual_seed(0);
-        let snapshots = (Tensor::randn([4, 3, 2], (Kind::Float, tch::Device::Cpu)) * 0.3).set_requires_grad(false);
-        let mut codebook = (snapshots.get(0) + 0.5).set_requires_grad(true);
+        // Three entries whose past snapshots jitter around distinct places; the current codebook
+        // has drifted: each entry sits between its own past and the others'.
+        let places = Tensor::from_slice(&[0.6f32, 0.0, -0.3, 0.5, -0.3, -0.5]).view([3, 2]);
+        let snapshots = (&places + Tensor::randn([4, 3, 2], (Kind::Float, tch::Device::Cpu)) * 0.05).detach();
+        let drift = Tensor::from_slice(&[-0.5f32, 0.3, 0.4, -0.2, 0.2, 0.5]).view([3, 2]);
+        let mut codebook = (&places + drift).set_requires_grad(true);
         let measure = |cb: &Tensor| {
             tch::no_grad(|| {
                 let (pos, neg) = nearest_distances(cb, &snapshots);
@@ -133,20 +137,21 @@ mod tests {
 
     #[test]
     fn the_regulariser_pulls_positives_together_and_pushes_negatives_apart() {
-        for steps in [5, 300] {
-            let ((pos0, neg0, loss0), (pos1, neg1, loss1)) = descend(PoincareForm::Softplus, steps, 0.02);
-            assert!(loss1 < loss0, "x{steps}: loss {loss0} -> {loss1}");
-            assert!(pos1 < pos0, "x{steps}: positives {pos0} -> {pos1}");
-            assert!(neg1 > neg0, "x{steps}: negatives {neg0} -> {neg1}");
+        for (form, steps) in [(PoincareForm::Softplus, 5), (PoincareForm::Softplus, 300), (PoincareForm::Literal, 5)] {
+            let ((pos0, neg0, loss0), (pos1, neg1, loss1)) = descend(form, steps, 0.02);
+            assert!(loss1 < loss0, "{form:?} x{steps}: loss {loss0} -> {loss1}");
+            assert!(pos1 < pos0, "{form:?} x{steps}: positives {pos0} -> {pos1}");
+            assert!(neg1 > neg0, "{form:?} x{steps}: negatives {neg0} -> {neg1}");
         }
     }
 
-    /// Why the literal form is not the default: on the same points it pushes negatives apart but,
-    /// its pull having faded, drags the positives apart too.
+    /// Why the literal form is not the default: run longer, its unfading push drives every entry
+    /// toward the ball's edge and the positives end up far apart.
     #[test]
-    fn the_literal_form_pushes_negatives_but_fails_to_pull_positives() {
-        let ((pos0, neg0, loss0), (pos1, neg1, loss1)) = descend(PoincareForm::Literal, 5, 0.02);
-        assert!(loss1 < loss0 && neg1 > neg0, "loss {loss0} -> {loss1}, negatives {neg0} -> {neg1}");
-        assert!(pos1 > pos0, "positives {pos0} -> {pos1}");
+    fn the_literal_form_loses_the_positives_in_the_long_run() {
+        let ((pos0, _, loss0), (pos1, neg1, loss1)) = descend(PoincareForm::Literal, 300, 0.02);
+        assert!(loss1 < loss0 && neg1 > 2.0, "loss {loss0} -> {loss1}, negatives -> {neg1}");
+        assert!(pos1 > 2.0 * pos0, "positives {pos0} -> {pos1}");
     }
+
 }
