@@ -6,6 +6,8 @@ use anyhow::{bail, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 
 use crate::bench::cn::{self as cn_bench, BenchSpec};
+use crate::config::Variant;
+use crate::train::{self, checkpoint, RunConfig, Start};
 use crate::env::cn::{CnActions, CnVecEnv};
 use crate::env::VecEnv;
 use crate::scenario::{EnvConfig, Scenario};
@@ -21,40 +23,24 @@ pub struct Cli {
     pub command: Command,
 }
 
-/// The learners, all from one code path (see `method.md`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum Variant {
-    /// The full method: group consensus (VQ), GCP and GGP.
-    Cos,
-    /// The baseline: GGP without the consensus, no VQ module, no GCP.
-    Mappo,
-    /// Ablation without the group consensus policy.
-    CosNoGcp,
-    /// Ablation without the group-guided policy.
-    CosNoGgp,
-}
-
 #[derive(Subcommand, Debug)]
 pub enum Command {
     /// Train a variant on a scenario (`cos-grf scenarios` lists them).
-    Train {
-        /// A built-in scenario name (3vs1, dcn-4, ...) or a path to a scenario .toml file.
-        scenario: String,
-        #[arg(long, value_enum, default_value_t = Variant::Cos)]
-        variant: Variant,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Environment steps to train for (default: the scenario's).
-        #[arg(long)]
-        steps: Option<u64>,
-    },
+    Train(TrainArgs),
     /// Evaluate a checkpoint on a scenario.
     Eval {
         scenario: String,
+        /// A run folder, or its checkpoints/latest.safetensors.
         #[arg(long)]
         checkpoint: PathBuf,
         #[arg(long, default_value_t = 100)]
         episodes: usize,
+        /// Most likely actions instead of sampled ones.
+        #[arg(long)]
+        greedy: bool,
+        /// Also write one row per episode to this CSV file.
+        #[arg(long)]
+        csv: Option<PathBuf>,
     },
     /// Benchmarks that print figures and ratios against peers measured in the same run.
     #[command(subcommand)]
@@ -63,6 +49,41 @@ pub enum Command {
     Scenarios,
     /// Check the set-up: libtorch, the embedded Python bound to .venv, the gfootball engine.
     Doctor,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// A built-in scenario name (3vs1, dcn-4, ...) or a path to a scenario .toml file.
+    #[arg(required_unless_present = "resume")]
+    pub scenario: Option<String>,
+    #[arg(long, value_enum)]
+    pub variant: Option<Variant>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Environment steps to train for (default: the scenario's); with --resume, the new total.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Environments stepped together.
+    #[arg(long)]
+    pub num_envs: Option<usize>,
+    /// libtorch intra-op threads (default 1, the safe choice on a shared 2-core machine).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Evaluate every so many steps.
+    #[arg(long)]
+    pub eval_interval: Option<u64>,
+    /// Episodes per evaluation.
+    #[arg(long)]
+    pub eval_episodes: Option<usize>,
+    /// Where the run writes (default results/runs/SCENARIO/VARIANT/seedSEED).
+    #[arg(long, conflicts_with = "resume")]
+    pub run_dir: Option<PathBuf>,
+    /// Continue the run in this folder from its last checkpoint.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -106,22 +127,9 @@ impl From<ActionKind> for CnActions {
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Train { scenario, .. } => {
-            let scenario = Scenario::load(&scenario)?;
-            match scenario.env {
-                EnvConfig::Cn(_) => bail!("training is not built yet: the CoS/MAPPO learner is the next piece of work (scenario {} is valid)", scenario.name),
-                EnvConfig::Grf(_) => bail!(
-                    "GRF training is not built yet: it needs the learner and the gfootball bridge, neither of which exists yet (scenario {} is valid)",
-                    scenario.name
-                ),
-            }
-        }
-        Command::Eval { scenario, .. } => {
-            let scenario = Scenario::load(&scenario)?;
-            bail!(
-                "evaluation is not built yet: there is no learner to make checkpoints (scenario {} is valid)",
-                scenario.name
-            )
+        Command::Train(args) => run_train(args),
+        Command::Eval { scenario, checkpoint, episodes, greedy, csv } => {
+            run_eval(&scenario, &checkpoint, episodes, greedy, csv)
         }
         Command::Bench(Bench::Cn { agents, batches, actions, seconds, peers, csv }) => {
             let spec = BenchSpec { agents, batches, actions: actions.into(), seconds };
@@ -175,6 +183,103 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Doctor => doctor(),
     }
+}
+
+fn run_train(args: TrainArgs) -> Result<()> {
+    let start = match &args.resume {
+        Some(dir) => {
+            if args.variant.is_some() || args.seed.is_some() || args.num_envs.is_some() {
+                bail!("--resume continues a run with its own configuration; only --steps (a new total) may change");
+            }
+            Start::Resume { dir: dir.clone(), total_steps: args.steps }
+        }
+        None => {
+            let scenario = Scenario::load(args.scenario.as_deref().expect("clap requires it"))?;
+            if let EnvConfig::Grf(_) = scenario.env {
+                bail!("GRF training is not built yet: it needs the gfootball bridge, the next piece of work (scenario {} is valid)", scenario.name);
+            }
+            let mut config = scenario.train.clone().unwrap_or_default();
+            macro_rules! set {
+                ($($flag:ident => $field:ident),*) => { $(if let Some(v) = args.$flag { config.$field = v; })* };
+            }
+            set!(variant => variant, seed => seed, steps => total_steps, num_envs => num_envs, threads => threads,
+                 eval_interval => eval_interval, eval_episodes => eval_episodes);
+            config.validate()?;
+            let dir = args.run_dir.clone().unwrap_or_else(|| train::default_run_dir(&scenario.name, &config));
+            Start::Fresh { dir, run: RunConfig::new(scenario, config) }
+        }
+    };
+    let summary = train::train(start, args.quiet)?;
+    println!("run folder: {}", summary.dir.display());
+    println!("steps: {}  updates: {}  training episodes: {}  wall: {:.1} s", summary.meta.step, summary.meta.update, summary.meta.episodes, summary.meta.wall_s);
+    if let Some(eval) = summary.last_eval {
+        println!(
+            "final evaluation ({} episodes, {}): return {:.3} +/- {:.3}, end step {:.2} +/- {:.2}, solved {:.0}%",
+            eval.episodes,
+            if eval.greedy { "greedy" } else { "sampled" },
+            eval.return_mean,
+            eval.return_std,
+            eval.end_step_mean,
+            eval.end_step_std,
+            100.0 * eval.success_rate
+        );
+    }
+    Ok(())
+}
+
+fn run_eval(scenario: &str, checkpoint_path: &std::path::Path, episodes: usize, greedy: bool, csv: Option<PathBuf>) -> Result<()> {
+    let scenario = Scenario::load(scenario)?;
+    let dir = checkpoint::run_dir_of(checkpoint_path);
+    let run = RunConfig::read(&dir)?;
+    let meta = checkpoint::load_meta(&dir)?;
+    if let EnvConfig::Grf(_) = scenario.env {
+        bail!("GRF evaluation is not built yet: it needs the gfootball bridge (scenario {} is valid)", scenario.name);
+    }
+    let env = train::make_env(&scenario, 1, 0, crate::seeding::Stream::EvalEnv)?;
+    if *env.info() != meta.env_info {
+        bail!(
+            "the checkpoint in {} was trained on {} ({} agents, obs {}, state {}, {:?}); scenario {} has {} agents, obs {}, state {}, {:?}",
+            dir.display(),
+            meta.scenario,
+            meta.env_info.n_agents,
+            meta.env_info.obs_dim,
+            meta.env_info.state_dim,
+            meta.env_info.action_space,
+            scenario.name,
+            env.info().n_agents,
+            env.info().obs_dim,
+            env.info().state_dim,
+            env.info().action_space
+        );
+    }
+    tch::set_num_threads(run.train.threads as i32);
+    let mut learner = train::Learner::new(&meta.env_info, &run.train);
+    learner.load(&dir, false)?;
+    let results = train::run_episodes(&scenario, &learner.policy, &run.train, episodes, greedy, meta.step)?;
+    let row = train::summarise(meta.step, &results, greedy);
+    println!(
+        "{} on {} after {} steps, {} episodes ({}): return {:.3} +/- {:.3}, end step {:.2} +/- {:.2}, solved {:.0}%",
+        meta.variant.name(),
+        scenario.name,
+        meta.step,
+        row.episodes,
+        if greedy { "greedy" } else { "sampled" },
+        row.return_mean,
+        row.return_std,
+        row.end_step_mean,
+        row.end_step_std,
+        100.0 * row.success_rate
+    );
+    if let Some(path) = csv {
+        let mut writer = ::csv::Writer::from_writer(Vec::new());
+        for (k, ep) in results.iter().enumerate() {
+            writer.serialize((k, ep.episode_return, ep.length, ep.end_step, ep.success))?;
+        }
+        let mut bytes = b"episode,return,length,end_step,success\n".to_vec();
+        bytes.extend(writer.into_inner()?);
+        crate::io::write_atomic(&path, &bytes)?;
+    }
+    Ok(())
 }
 
 fn doctor() -> Result<()> {

@@ -14,3 +14,4 @@ pub mod model;
 pub mod python;
 pub mod scenario;
 pub mod seeding;
+pub mod train;

@@ -7,6 +7,7 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+use crate::config::TrainConfig;
 use crate::env::cn::CnConfig;
 
 mod embedded {
@@ -50,10 +51,13 @@ pub enum EnvConfig {
 #[serde(deny_unknown_fields)]
 pub struct Scenario {
     /// The name it was loaded by (file stem); not part of the file.
-    #[serde(skip_deserializing, default)]
+    #[serde(skip)]
     pub name: String,
     pub description: String,
     pub env: EnvConfig,
+    /// Training defaults of this scenario (any `TrainConfig` field; the rest keep their defaults).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train: Option<TrainConfig>,
 }
 
 impl Scenario {
@@ -88,6 +92,9 @@ impl Scenario {
         match &scenario.env {
             EnvConfig::Cn(cn) => cn.validate()?,
             EnvConfig::Grf(grf) => grf.validate()?,
+        }
+        if let Some(train) = &scenario.train {
+            train.validate()?;
         }
         Ok(scenario)
     }

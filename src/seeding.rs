@@ -18,6 +18,10 @@ pub enum Stream {
     EvalEnv,
     /// Anything a benchmark draws (random actions).
     Bench,
+    /// libtorch's generator (action sampling, minibatch order), one stream per run segment.
+    Torch,
+    /// Training environments of a resumed run segment.
+    Resume,
 }
 
 impl Stream {
@@ -26,6 +30,8 @@ impl Stream {
             Stream::Env => 0x656e_7600,
             Stream::EvalEnv => 0x6576_616c,
             Stream::Bench => 0x6265_6e63,
+            Stream::Torch => 0x746f_7263,
+            Stream::Resume => 0x7265_7375,
         }
     }
 }
@@ -59,7 +65,7 @@ mod tests {
         assert_eq!(draw(7, Stream::Env, 3), draw(7, Stream::Env, 3));
         let mut seen = std::collections::HashSet::new();
         for seed in 0..4 {
-            for purpose in [Stream::Env, Stream::EvalEnv, Stream::Bench] {
+            for purpose in [Stream::Env, Stream::EvalEnv, Stream::Bench, Stream::Torch, Stream::Resume] {
                 for index in 0..64 {
                     assert!(seen.insert(draw(seed, purpose, index)), "stream collision");
                 }

@@ -8,10 +8,10 @@
 pub mod cn;
 
 use anyhow::{bail, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// What an agent's action is: one index out of `n`, or a real vector of `dim` components.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum ActionSpace {
     Discrete {
@@ -36,7 +36,7 @@ impl ActionSpace {
 }
 
 /// The single source of shapes: everything a learner needs to size its networks and buffers.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EnvInfo {
     pub n_agents: usize,
     /// Length of one agent's observation.
@@ -176,4 +176,19 @@ fn same_shapes(info: &EnvInfo, num_envs: usize, out: &StepBuffers) -> bool {
         && out.terminated.len() == num_envs
         && out.truncated.len() == num_envs
         && out.final_state.len() == num_envs * info.state_dim
+}
+
+impl<T: VecEnv + ?Sized> VecEnv for Box<T> {
+    fn info(&self) -> &EnvInfo {
+        (**self).info()
+    }
+    fn num_envs(&self) -> usize {
+        (**self).num_envs()
+    }
+    fn reset(&mut self, out: &mut StepBuffers) -> Result<()> {
+        (**self).reset(out)
+    }
+    fn step(&mut self, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
+        (**self).step(actions, out)
+    }
 }

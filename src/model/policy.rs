@@ -189,15 +189,6 @@ impl Policy {
     }
 }
 
-/// Detaches `e^j` unless the policy loss is meant to reach the VQ module.
-pub fn policy_group_input(quantised_entry: &Tensor, straight_through: &Tensor, rl_grad: bool) -> Tensor {
-    if rl_grad {
-        straight_through.shallow_clone()
-    } else {
-        quantised_entry.detach()
-    }
-}
-
 /// Zeros `[B, H]`: the recurrent state at an episode's start.
 pub fn initial_hidden(batch: i64, hidden_dim: i64) -> Tensor {
     Tensor::zeros([batch, hidden_dim], (Kind::Float, tch::Device::Cpu))

@@ -120,6 +120,18 @@ impl Vqgc {
         self.quantise(&self.encode(tokens))
     }
 
+    /// What the policies are given of `e^j`: the entry mapped into the Poincaré ball (the space the
+    /// regulariser shapes). Its norm stays below 1, so it never drowns the observation in the
+    /// GGP's input whatever scale the encoder settles on. Detached unless the policy loss is
+    /// meant to reach the VQ module (then through the straight-through estimator).
+    pub fn policy_embedding(&self, q: &Quantised, rl_grad: bool) -> Tensor {
+        if rl_grad {
+            poincare::to_ball(&q.straight_through)
+        } else {
+            poincare::to_ball(&q.entry.detach())
+        }
+    }
+
     /// The first time it sees data, sets the codebook to K distinct encoder outputs, so that no
     /// entry starts out of reach of every history (the usual cause of dead entries).
     pub fn initialise_from(&mut self, tokens: &Tensor) {

@@ -1,0 +1,407 @@
+//! A training run, in a fixed order each update: collect a rollout, compute advantages, run the
+//! epochs of minibatches (PPO, then VQGC), log; evaluate and checkpoint on their schedules.
+//!
+//! A run folder holds `config.toml` (the scenario and the resolved training configuration),
+//! `train.csv`, `eval.csv` and `checkpoints/`. `--resume` continues from the last checkpoint.
+
+pub mod checkpoint;
+pub mod gae;
+pub mod ppo;
+pub mod rollout;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+
+use crate::config::TrainConfig;
+use crate::env::{cn::CnVecEnv, EpisodeStats, VecEnv};
+use crate::model::{optim::Adam, policy::Policy};
+use crate::scenario::{EnvConfig, Scenario};
+use crate::seeding::{self, Stream};
+use checkpoint::CheckpointMeta;
+use ppo::{Optimisers, UpdateStats};
+use rollout::Runner;
+
+/// What a run folder's `config.toml` holds: everything needed to repeat or resume the run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub scenario_name: String,
+    /// The training configuration in force (scenario defaults and command-line flags applied).
+    pub train: TrainConfig,
+    pub scenario: Scenario,
+}
+
+impl RunConfig {
+    pub fn new(scenario: Scenario, train: TrainConfig) -> RunConfig {
+        RunConfig { scenario_name: scenario.name.clone(), train, scenario }
+    }
+
+    pub fn read(dir: &Path) -> Result<RunConfig> {
+        let path = dir.join("config.toml");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("{} is not a run folder (no config.toml)", dir.display()))?;
+        let mut run: RunConfig = toml::from_str(&text).with_context(|| format!("unreadable {}", path.display()))?;
+        run.scenario.name = run.scenario_name.clone();
+        Ok(run)
+    }
+}
+
+/// One row of `train.csv`; the field names are the column names.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainRow {
+    pub step: u64,
+    pub update: u64,
+    pub episodes: u64,
+    /// Mean return of the training episodes that ended in this rollout (empty if none did).
+    pub return_mean: Option<f64>,
+    pub end_step_mean: Option<f64>,
+    pub success_rate: Option<f64>,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub explained_variance: f64,
+    pub grad_norm_actor: f64,
+    pub grad_norm_critic: f64,
+    pub vq_loss: f64,
+    pub recon_loss: f64,
+    pub commit_loss: f64,
+    pub poincare_loss: f64,
+    pub codebook_usage: f64,
+    pub codebook_perplexity: f64,
+    pub gcp_active: bool,
+    pub steps_per_s: f64,
+    pub wall_s: f64,
+}
+
+/// One row of `eval.csv`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalRow {
+    pub step: u64,
+    pub episodes: u64,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub end_step_mean: f64,
+    pub end_step_std: f64,
+    pub success_rate: f64,
+    pub greedy: bool,
+}
+
+/// Mean and (population) standard deviation.
+pub fn mean_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    (mean, (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt())
+}
+
+pub fn summarise(step: u64, episodes: &[EpisodeStats], greedy: bool) -> EvalRow {
+    let returns: Vec<f64> = episodes.iter().map(|e| e.episode_return).collect();
+    let ends: Vec<f64> = episodes.iter().map(|e| e.end_step as f64).collect();
+    let (return_mean, return_std) = mean_std(&returns);
+    let (end_step_mean, end_step_std) = mean_std(&ends);
+    EvalRow {
+        step,
+        episodes: episodes.len() as u64,
+        return_mean,
+        return_std,
+        end_step_mean,
+        end_step_std,
+        success_rate: episodes.iter().filter(|e| e.success).count() as f64 / episodes.len().max(1) as f64,
+        greedy,
+    }
+}
+
+/// Environments for a scenario: `num_envs` of them, the stream `(seed, purpose)`.
+pub fn make_env(scenario: &Scenario, num_envs: usize, seed: u64, purpose: Stream) -> Result<Box<dyn VecEnv>> {
+    match &scenario.env {
+        EnvConfig::Cn(cn) => Ok(Box::new(CnVecEnv::with_first_index(cn.clone(), num_envs, seed, 0, purpose)?)),
+        EnvConfig::Grf(_) => bail!(
+            "GRF environments are not built yet: the gfootball bridge is the next piece of work (scenario {} is valid)",
+            scenario.name
+        ),
+    }
+}
+
+/// A policy with its parameters, optimisers and value normaliser.
+pub struct Learner {
+    pub vs: VarStore,
+    pub policy: Policy,
+    pub opt: Optimisers,
+    pub value_norm: Option<gae::ValueNorm>,
+}
+
+impl Learner {
+    pub fn new(info: &crate::env::EnvInfo, config: &TrainConfig) -> Learner {
+        let vs = VarStore::new(tch::Device::Cpu);
+        let policy = Policy::new(&vs.root(), info, config);
+        let opt = Optimisers {
+            actor: Adam::new(&vs, "actor", config.actor_lr, config.adam_eps, 0.0),
+            critic: Adam::new(&vs, "critic", config.critic_lr, config.adam_eps, 0.0),
+            vq: policy.vq.is_some().then(|| Adam::new(&vs, "vq", config.vq_lr, 1e-8, config.vq_weight_decay)),
+        };
+        Learner { vs, policy, opt, value_norm: config.value_norm.then(gae::ValueNorm::default) }
+    }
+
+    fn extra_state(&self) -> Vec<(String, tch::Tensor)> {
+        let mut extra = self.opt.actor.state();
+        extra.extend(self.opt.critic.state());
+        if let Some(vq) = &self.opt.vq {
+            extra.extend(vq.state());
+        }
+        if let Some(norm) = &self.value_norm {
+            extra.extend(norm.state());
+        }
+        if let Some(snapshots) = self.policy.vq.as_ref().and_then(|vq| vq.snapshot_tensor()) {
+            extra.push(("vq_snapshots".into(), snapshots));
+        }
+        extra
+    }
+
+    /// Loads parameters and, with `with_training_state`, the optimisers, normaliser and snapshots.
+    pub fn load(&mut self, dir: &Path, with_training_state: bool) -> Result<()> {
+        let saved = checkpoint::load(dir, &mut self.vs)?;
+        if let Some(norm) = self.value_norm.as_mut() {
+            norm.load_state(&saved)?;
+        }
+        if with_training_state {
+            self.opt.actor.load_state(&saved)?;
+            self.opt.critic.load_state(&saved)?;
+            if let Some(vq) = self.opt.vq.as_mut() {
+                vq.load_state(&saved)?;
+            }
+            if let (Some(vq), Some(snapshots)) = (self.policy.vq.as_mut(), saved.get("vq_snapshots")) {
+                vq.set_snapshots(snapshots);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The folder a new run writes to when none is given.
+pub fn default_run_dir(scenario: &str, config: &TrainConfig) -> PathBuf {
+    PathBuf::from("results").join("runs").join(scenario).join(config.variant.name()).join(format!("seed{}", config.seed))
+}
+
+fn write_csv<T: Serialize>(path: &Path, rows: &[T]) -> Result<()> {
+    let mut writer = csv::Writer::from_writer(Vec::new());
+    for row in rows {
+        writer.serialize(row)?;
+    }
+    crate::io::write_atomic(path, &writer.into_inner()?)
+}
+
+fn read_csv<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<T>> {
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let mut reader = csv::Reader::from_path(path)?;
+    reader.deserialize().collect::<std::result::Result<_, _>>().with_context(|| format!("unreadable {}", path.display()))
+}
+
+/// Where a run starts: fresh, or from a run folder's last checkpoint.
+pub enum Start {
+    Fresh { dir: PathBuf, run: RunConfig },
+    Resume { dir: PathBuf, total_steps: Option<u64> },
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Debug)]
+pub struct RunSummary {
+    pub dir: PathBuf,
+    pub meta: CheckpointMeta,
+    pub last_eval: Option<EvalRow>,
+}
+
+/// Trains until the run's total, writing the run folder as it goes. `quiet` hides the progress.
+pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
+    let (dir, run, resumed) = match start {
+        Start::Fresh { dir, run } => {
+            if dir.join("config.toml").exists() {
+                bail!(
+                    "run folder {} already exists: continue it with --resume {}, or name another with --run-dir",
+                    dir.display(),
+                    dir.display()
+                );
+            }
+            run.train.validate()?;
+            crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
+            (dir, run, None)
+        }
+        Start::Resume { dir, total_steps } => {
+            let mut run = RunConfig::read(&dir)?;
+            let meta = checkpoint::load_meta(&dir)?;
+            if let Some(total) = total_steps {
+                run.train.total_steps = total;
+                crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
+            }
+            run.train.validate()?;
+            (dir, run, Some(meta))
+        }
+    };
+    let config = &run.train;
+    tch::set_num_threads(config.threads as i32);
+    let segment = resumed.as_ref().map_or(0, |m| m.segments);
+    tch::manual_seed(seeding::derive_seed(config.seed, Stream::Torch, segment) as i64);
+    let env_seed = if segment == 0 { config.seed } else { seeding::derive_seed(config.seed, Stream::Resume, segment) };
+    let env = make_env(&run.scenario, config.num_envs, env_seed, Stream::Env)?;
+    let info = env.info().clone();
+    let mut learner = Learner::new(&info, config);
+    let mut meta = CheckpointMeta {
+        scenario: run.scenario.name.clone(),
+        variant: config.variant,
+        env_info: info.clone(),
+        step: 0,
+        update: 0,
+        episodes: 0,
+        wall_s: 0.0,
+        segments: 1,
+        finished: false,
+    };
+    let (train_csv, eval_csv) = (dir.join("train.csv"), dir.join("eval.csv"));
+    let (mut train_rows, mut eval_rows): (Vec<TrainRow>, Vec<EvalRow>) = (Vec::new(), Vec::new());
+    if let Some(saved) = resumed {
+        if saved.env_info != info || saved.variant != config.variant {
+            bail!("the checkpoint in {} does not match its config.toml", dir.display());
+        }
+        learner.load(&dir, true)?;
+        // Rows written after the checkpoint are redone.
+        train_rows = read_csv::<TrainRow>(&train_csv)?.into_iter().filter(|r| r.step <= saved.step).collect();
+        eval_rows = read_csv::<EvalRow>(&eval_csv)?.into_iter().filter(|r| r.step <= saved.step).collect();
+        meta = CheckpointMeta { segments: saved.segments + 1, finished: false, ..saved };
+    }
+    let mut runner = Runner::new(env, &learner.policy, config.context_length as i64)?;
+    let total_updates = config.total_updates();
+    let progress = progress_bar(config.total_steps, meta.step, quiet);
+    let started = Instant::now();
+    let wall_before = meta.wall_s;
+    let mut next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
+    while meta.update < total_updates {
+        let update_started = Instant::now();
+        let gcp_active = learner.policy.gcp_acts(meta.step, config);
+        let (rollout, episodes) = runner.collect(
+            &learner.policy,
+            config.rollout_length,
+            gcp_active,
+            learner.value_norm.as_ref(),
+            config.bootstrap_truncated,
+        )?;
+        let stats = ppo::update(&mut learner.policy, &mut learner.opt, &rollout, learner.value_norm.as_mut(), config);
+        if !stats.all_finite() {
+            bail!(
+                "non-finite loss at update {} (policy {}, value {}, vq {}): training stopped; the last good checkpoint is in {}",
+                meta.update + 1,
+                stats.policy_loss,
+                stats.value_loss,
+                stats.vq_loss,
+                checkpoint::meta_path(&dir).parent().unwrap().display()
+            );
+        }
+        meta.update += 1;
+        meta.step += config.steps_per_update();
+        meta.episodes += episodes.len() as u64;
+        meta.wall_s = wall_before + started.elapsed().as_secs_f64();
+        let row = train_row(&meta, &episodes, &stats, gcp_active, config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64());
+        progress.set_position(meta.step.min(config.total_steps));
+        progress.set_message(format!(
+            "return {} end step {} | {:.0} steps/s",
+            row.return_mean.map_or("-".into(), |v| format!("{v:.2}")),
+            row.end_step_mean.map_or("-".into(), |v| format!("{v:.1}")),
+            row.steps_per_s
+        ));
+        train_rows.push(row);
+        write_csv(&train_csv, &train_rows)?;
+        let last = meta.update == total_updates;
+        if meta.step >= next_eval || last {
+            let eval = evaluate(&run.scenario, &learner.policy, config, meta.step)?;
+            progress.println(format!(
+                "step {:>9}  eval: return {:.2} +/- {:.2}, end step {:.2} +/- {:.2}, solved/won {:.0}%",
+                eval.step,
+                eval.return_mean,
+                eval.return_std,
+                eval.end_step_mean,
+                eval.end_step_std,
+                100.0 * eval.success_rate
+            ));
+            eval_rows.push(eval);
+            write_csv(&eval_csv, &eval_rows)?;
+            next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
+        }
+        if last || meta.update % config.checkpoint_interval as u64 == 0 {
+            meta.finished = last;
+            checkpoint::save(&dir, &learner.vs, learner.extra_state(), &meta)?;
+        }
+    }
+    progress.finish_and_clear();
+    Ok(RunSummary { dir, meta, last_eval: eval_rows.last().cloned() })
+}
+
+fn train_row(meta: &CheckpointMeta, episodes: &[EpisodeStats], stats: &UpdateStats, gcp_active: bool, steps_per_s: f64) -> TrainRow {
+    let mean = |f: &dyn Fn(&EpisodeStats) -> f64| {
+        (!episodes.is_empty()).then(|| episodes.iter().map(f).sum::<f64>() / episodes.len() as f64)
+    };
+    TrainRow {
+        step: meta.step,
+        update: meta.update,
+        episodes: meta.episodes,
+        return_mean: mean(&|e| e.episode_return),
+        end_step_mean: mean(&|e| e.end_step as f64),
+        success_rate: mean(&|e| f64::from(u8::from(e.success))),
+        policy_loss: stats.policy_loss,
+        value_loss: stats.value_loss,
+        entropy: stats.entropy,
+        approx_kl: stats.approx_kl,
+        clip_fraction: stats.clip_fraction,
+        explained_variance: stats.explained_variance,
+        grad_norm_actor: stats.grad_norm_actor,
+        grad_norm_critic: stats.grad_norm_critic,
+        vq_loss: stats.vq_loss,
+        recon_loss: stats.recon_loss,
+        commit_loss: stats.commit_loss,
+        poincare_loss: stats.poincare_loss,
+        codebook_usage: stats.codebook_usage,
+        codebook_perplexity: stats.codebook_perplexity,
+        gcp_active,
+        steps_per_s,
+        wall_s: meta.wall_s,
+    }
+}
+
+/// Evaluates `policy` on fresh environments with the fixed evaluation seed stream, so every
+/// evaluation of a run (and of runs with the same seed) meets the same starting states.
+pub fn evaluate(scenario: &Scenario, policy: &Policy, config: &TrainConfig, step: u64) -> Result<EvalRow> {
+    let episodes = run_episodes(scenario, policy, config, config.eval_episodes, config.eval_greedy, step)?;
+    Ok(summarise(step, &episodes, config.eval_greedy))
+}
+
+/// `episodes` evaluation episodes of `policy` (GCP acting as it would at `step`).
+pub fn run_episodes(
+    scenario: &Scenario,
+    policy: &Policy,
+    config: &TrainConfig,
+    episodes: usize,
+    greedy: bool,
+    step: u64,
+) -> Result<Vec<EpisodeStats>> {
+    let envs = episodes.clamp(1, 32);
+    let env = make_env(scenario, envs, config.seed, Stream::EvalEnv)?;
+    let mut runner = Runner::new(env, policy, config.context_length as i64)?;
+    runner.evaluate(policy, episodes, policy.gcp_acts(step, config), greedy)
+}
+
+fn progress_bar(total: u64, position: u64, quiet: bool) -> indicatif::ProgressBar {
+    if quiet {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {human_pos}/{human_len} steps, ETA {eta} | {msg}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_position(position);
+    bar
+}

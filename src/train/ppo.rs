@@ -1,0 +1,324 @@
+//! The update: PPO with a clipped ratio on the combined policy, a clipped Huber value loss on
+//! normalised targets, an entropy bonus and per-network gradient-norm clipping, over epochs of
+//! shuffled minibatches of sequence chunks; then (or, with `rl_grad_to_codebook`, together) the
+//! VQGC losses with their own optimiser.
+
+use tch::{Kind, Tensor};
+
+use crate::config::TrainConfig;
+use crate::model::{optim::Adam, policy::Policy, vq::codebook_usage};
+use crate::train::{gae, rollout::Rollout};
+
+pub struct Optimisers {
+    pub actor: Adam,
+    pub critic: Adam,
+    pub vq: Option<Adam>,
+}
+
+/// Averages over an update, under the training CSV's column names.
+#[derive(Clone, Debug, Default)]
+pub struct UpdateStats {
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub explained_variance: f64,
+    pub grad_norm_actor: f64,
+    pub grad_norm_critic: f64,
+    pub vq_loss: f64,
+    pub recon_loss: f64,
+    pub commit_loss: f64,
+    pub poincare_loss: f64,
+    pub codebook_usage: f64,
+    pub codebook_perplexity: f64,
+}
+
+impl UpdateStats {
+    pub fn all_finite(&self) -> bool {
+        [self.policy_loss, self.value_loss, self.entropy, self.vq_loss, self.grad_norm_actor, self.grad_norm_critic]
+            .iter()
+            .all(|v| v.is_finite())
+    }
+}
+
+/// The clipped surrogate, `-mean(min(r A, clip(r, 1 - eps, 1 + eps) A))`, with the approximate
+/// KL `mean((r - 1) - log r)` and the fraction of clipped ratios.
+pub fn clipped_surrogate(log_probs: &Tensor, old_log_probs: &Tensor, advantages: &Tensor, clip: f64) -> (Tensor, f64, f64) {
+    let log_ratio = log_probs - old_log_probs;
+    let ratio = log_ratio.exp();
+    let surrogate = (&ratio * advantages).min_other(&(ratio.clamp(1.0 - clip, 1.0 + clip) * advantages));
+    let approx_kl = tch::no_grad(|| ((&ratio - 1.0) - &log_ratio).mean(Kind::Float).double_value(&[]));
+    let clipped = tch::no_grad(|| (&ratio - 1.0).abs().gt(clip).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]));
+    (-surrogate.mean(Kind::Float), approx_kl, clipped)
+}
+
+/// Huber loss, elementwise.
+fn huber(error: &Tensor, delta: f64) -> Tensor {
+    let abs = error.abs();
+    let quadratic = abs.clamp_max(delta);
+    &quadratic * &quadratic * 0.5 + (abs - &quadratic) * delta
+}
+
+/// `max(huber(R - v), huber(R - v_clipped))`, the clipped value loss (everything normalised).
+pub fn clipped_value_loss(values: &Tensor, old_values: &Tensor, targets: &Tensor, clip: f64, delta: f64) -> Tensor {
+    let clipped = old_values + (values - old_values).clamp(-clip, clip);
+    huber(&(targets - values), delta).max_other(&huber(&(targets - clipped), delta)).mean(Kind::Float)
+}
+
+/// `[T, X, ...] -> [T / L * X, L, ...]`: every length-L chunk of every series, chunk-major.
+fn chunks(t: &Tensor, length: i64) -> Tensor {
+    let size = t.size();
+    let (steps, rows) = (size[0], size[1]);
+    let mut shape = vec![steps / length, length, rows];
+    shape.extend_from_slice(&size[2..]);
+    let mut order: Vec<i64> = (0..shape.len() as i64).collect();
+    order.swap(1, 2);
+    let mut out_shape = vec![steps / length * rows, length];
+    out_shape.extend_from_slice(&size[2..]);
+    t.view(shape.as_slice()).permute(order.as_slice()).contiguous().view(out_shape.as_slice())
+}
+
+/// Picks minibatch chunks `ids` from chunked data and puts time first: `[L, M, ...]`.
+fn take(chunked: &Tensor, ids: &Tensor) -> Tensor {
+    chunked.index_select(0, ids).transpose(0, 1)
+}
+
+/// One PPO update (and the VQGC update) on a rollout. `value_norm` is updated with the returns.
+pub fn update(
+    policy: &mut Policy,
+    opt: &mut Optimisers,
+    rollout: &Rollout,
+    value_norm: Option<&mut gae::ValueNorm>,
+    config: &TrainConfig,
+) -> UpdateStats {
+    let (t, e, n) = (rollout.steps as i64, rollout.envs as i64, rollout.agents as i64);
+    let (advantages, returns) = gae::gae(
+        &rollout.rewards,
+        &rollout.values,
+        &rollout.next_values,
+        &rollout.dones,
+        rollout.envs,
+        config.gamma as f32,
+        config.gae_lambda as f32,
+    );
+    let explained_variance = explained_variance(&rollout.values, &returns);
+    let targets: Vec<f32> = match value_norm {
+        Some(norm) => {
+            norm.update(&returns);
+            returns.iter().map(|&r| norm.normalize(r)).collect()
+        }
+        None => returns.clone(),
+    };
+    // Per-env series broadcast to the env's agents: [T, E] -> [T, E * N].
+    let per_agent = |v: &[f32]| Tensor::from_slice(v).view([t, e]).repeat_interleave_self_int(n, 1, None);
+    let adv = per_agent(&advantages);
+    let adv = (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8);
+    let targets = per_agent(&targets);
+    let old_values = per_agent(&rollout.values_raw);
+    let state = rollout.state.repeat_interleave_self_int(n, 1, None);
+
+    let l = config.chunk_length as i64;
+    let c_obs = chunks(&rollout.obs, l);
+    let c_state = chunks(&state, l);
+    let c_group = rollout.group.as_ref().map(|g| chunks(g, l));
+    let c_tokens = rollout.tokens.as_ref().map(|g| chunks(g, l));
+    let c_hidden = chunks(&rollout.hidden, l).select(1, 0);
+    let c_masks = chunks(&rollout.masks, l);
+    let c_actions = chunks(&rollout.actions, l);
+    let c_logp = chunks(&rollout.log_probs, l);
+    let c_adv = chunks(&adv, l);
+    let c_targets = chunks(&targets, l);
+    let c_old_values = chunks(&old_values, l);
+    let total_chunks = c_obs.size()[0];
+    let per_minibatch = total_chunks / config.minibatches as i64;
+
+    if let Some(vq) = policy.vq.as_mut() {
+        vq.initialise_from(&rollout.tokens.as_ref().expect("VQ variants record tokens").flatten(0, 1));
+    }
+    let joint_vq = config.rl_grad_to_codebook && policy.vq.is_some();
+    let mut stats = UpdateStats { explained_variance, ..Default::default() };
+    let mut count = 0.0;
+    for _ in 0..config.epochs {
+        let order = Tensor::randperm(total_chunks, (Kind::Int64, tch::Device::Cpu));
+        for m in 0..config.minibatches as i64 {
+            let ids = order.narrow(0, m * per_minibatch, per_minibatch);
+            let mut vq_total = None;
+            let group = match (&policy.vq, joint_vq) {
+                (Some(vq), true) => {
+                    let tokens = take(c_tokens.as_ref().unwrap(), &ids);
+                    let (steps, rows) = (tokens.size()[0], tokens.size()[1]);
+                    let flat = tokens.flatten(0, 1);
+                    let losses = vq.losses(&flat, config.vq_beta, config.poincare_coef, config.poincare_form);
+                    record_vq(&mut stats, &losses);
+                    vq_total = Some(losses.total);
+                    Some(vq.policy_embedding(&vq.forward(&flat), true).view([steps, rows, -1]))
+                }
+                _ => c_group.as_ref().map(|g| take(g, &ids)),
+            };
+            let (log_probs, entropy) = policy.evaluate_chunk(
+                &take(&c_obs, &ids),
+                group.as_ref(),
+                &c_hidden.index_select(0, &ids),
+                &take(&c_masks, &ids),
+                &take(&c_actions, &ids),
+                rollout.gcp_active,
+            );
+            let (policy_loss, approx_kl, clip_fraction) =
+                clipped_surrogate(&log_probs, &take(&c_logp, &ids), &take(&c_adv, &ids), config.clip);
+            let values = policy.value(&take(&c_state, &ids));
+            let value_loss = clipped_value_loss(
+                &values,
+                &take(&c_old_values, &ids),
+                &take(&c_targets, &ids),
+                config.clip,
+                config.huber_delta,
+            );
+            let entropy = entropy.mean(Kind::Float);
+            let mut loss = &policy_loss - &entropy * config.entropy_coef + &value_loss * config.value_coef;
+            if let Some(vq_total) = vq_total {
+                loss += vq_total;
+            }
+            opt.actor.zero_grad();
+            opt.critic.zero_grad();
+            if let Some(vq_opt) = opt.vq.as_mut() {
+                vq_opt.zero_grad();
+            }
+            loss.backward();
+            stats.grad_norm_actor += opt.actor.clip_and_step(config.max_grad_norm);
+            stats.grad_norm_critic += opt.critic.clip_and_step(config.max_grad_norm);
+            if joint_vq {
+                opt.vq.as_mut().unwrap().clip_and_step(config.max_grad_norm);
+            }
+            stats.policy_loss += policy_loss.double_value(&[]);
+            stats.value_loss += value_loss.double_value(&[]);
+            stats.entropy += entropy.double_value(&[]);
+            stats.approx_kl += approx_kl;
+            stats.clip_fraction += clip_fraction;
+            count += 1.0;
+        }
+    }
+    for v in [
+        &mut stats.policy_loss,
+        &mut stats.value_loss,
+        &mut stats.entropy,
+        &mut stats.approx_kl,
+        &mut stats.clip_fraction,
+        &mut stats.grad_norm_actor,
+        &mut stats.grad_norm_critic,
+    ] {
+        *v /= count;
+    }
+    if let (Some(vq), Some(tokens)) = (policy.vq.as_mut(), rollout.tokens.as_ref()) {
+        if !joint_vq {
+            train_vq(vq, opt.vq.as_mut().expect("a VQ optimiser"), &tokens.flatten(0, 1), config, &mut stats);
+        } else {
+            for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
+                *v /= count;
+            }
+        }
+        vq.push_snapshot();
+        let index = rollout.group_index.as_ref().expect("VQ variants record indices");
+        (stats.codebook_usage, stats.codebook_perplexity) = codebook_usage(index, vq.shape.entries);
+    }
+    stats
+}
+
+fn record_vq(stats: &mut UpdateStats, losses: &crate::model::vq::VqLosses) {
+    stats.vq_loss += losses.total.double_value(&[]);
+    stats.recon_loss += losses.recon;
+    stats.commit_loss += losses.commit;
+    stats.poincare_loss += losses.poincare;
+}
+
+/// The VQGC's own update: `epochs` passes of `minibatches` shuffled minibatches of token windows.
+fn train_vq(vq: &mut crate::model::vq::Vqgc, opt: &mut Adam, tokens: &Tensor, config: &TrainConfig, stats: &mut UpdateStats) {
+    let rows = tokens.size()[0];
+    let per = rows / config.minibatches as i64;
+    let mut count = 0.0;
+    for _ in 0..config.epochs {
+        let order = Tensor::randperm(rows, (Kind::Int64, tch::Device::Cpu));
+        for m in 0..config.minibatches as i64 {
+            let batch = tokens.index_select(0, &order.narrow(0, m * per, per));
+            let losses = vq.losses(&batch, config.vq_beta, config.poincare_coef, config.poincare_form);
+            opt.zero_grad();
+            losses.total.backward();
+            opt.clip_and_step(config.max_grad_norm);
+            record_vq(stats, &losses);
+            count += 1.0;
+        }
+    }
+    for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
+        *v /= count;
+    }
+}
+
+/// `1 - Var(returns - values) / Var(returns)`.
+pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
+    let n = returns.len() as f64;
+    let var = |xs: &[f64]| {
+        let m = xs.iter().sum::<f64>() / n;
+        xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n
+    };
+    let r: Vec<f64> = returns.iter().map(|&x| x as f64).collect();
+    let residual: Vec<f64> = returns.iter().zip(values).map(|(&r, &v)| (r - v) as f64).collect();
+    let var_r = var(&r);
+    if var_r < 1e-12 {
+        return f64::NAN;
+    }
+    1.0 - var(&residual) / var_r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_clipped_surrogate_on_a_hand_made_case() {
+        // Ratios 1.5, 0.5, 1.1 with advantages +1, +1, -2 and clip 0.2:
+        // min(1.5, 1.2) = 1.2; min(0.5, 0.8) = 0.5; min(-2.2, -2.2) = -2.2. Loss = -(1.2 + 0.5 - 2.2) / 3.
+        let old = Tensor::from_slice(&[0.0f32, 0.0, 0.0]);
+        let new = Tensor::from_slice(&[1.5f32.ln(), 0.5f32.ln(), 1.1f32.ln()]);
+        let adv = Tensor::from_slice(&[1.0f32, 1.0, -2.0]);
+        let (loss, kl, clipped) = clipped_surrogate(&new, &old, &adv, 0.2);
+        assert!((loss.double_value(&[]) - (0.5 / 3.0)).abs() < 1e-6, "{}", loss.double_value(&[]));
+        assert!((clipped - 2.0 / 3.0).abs() < 1e-6);
+        let want_kl = [1.5f64, 0.5, 1.1].iter().map(|r| (r - 1.0) - r.ln()).sum::<f64>() / 3.0;
+        assert!((kl - want_kl).abs() < 1e-6);
+        // The gradient flows only where the ratio is not clipped away: d/d logp = -r A / 3 for
+        // the unclipped terms (the 0.5 one and the -2 one), 0 for the clipped first.
+        let new = new.set_requires_grad(true);
+        let (loss, ..) = clipped_surrogate(&new, &old, &adv, 0.2);
+        let g = Tensor::run_backward(&[loss], &[&new], false, false).pop().unwrap();
+        let g = Vec::<f32>::try_from(g).unwrap();
+        assert!(g[0].abs() < 1e-7 && (g[1] + 0.5 / 3.0).abs() < 1e-6 && (g[2] - 2.2 / 3.0).abs() < 1e-6, "{g:?}");
+    }
+
+    #[test]
+    fn the_clipped_value_loss_takes_the_worse_of_the_two() {
+        let old = Tensor::from_slice(&[0.0f32, 0.0]);
+        let new = Tensor::from_slice(&[1.0f32, 0.1]);
+        let target = Tensor::from_slice(&[1.0f32, 0.0]);
+        // Row 0: unclipped error 0, clipped value 0.2 -> error 0.8 -> 0.32. Row 1: both 0.1 -> 0.005.
+        let loss = clipped_value_loss(&new, &old, &target, 0.2, 10.0).double_value(&[]);
+        assert!((loss - (0.32 + 0.005) / 2.0).abs() < 1e-6, "{loss}");
+        // Beyond delta the Huber loss is linear.
+        let big = clipped_value_loss(&Tensor::from_slice(&[0.0f32]), &Tensor::from_slice(&[0.0f32]), &Tensor::from_slice(&[12.0f32]), 0.2, 10.0);
+        assert!((big.double_value(&[]) - (50.0 + 20.0)).abs() < 1e-4);
+    }
+
+    #[test]
+    fn chunks_keep_each_series_in_time_order() {
+        // [T = 4, X = 2]: series x has values 10 x + t.
+        let t = Tensor::from_slice(&[0.0f32, 10.0, 1.0, 11.0, 2.0, 12.0, 3.0, 13.0]).view([4, 2]);
+        let c = chunks(&t, 2);
+        let rows: Vec<Vec<f32>> = (0..4).map(|k| Vec::<f32>::try_from(c.get(k)).unwrap()).collect();
+        assert_eq!(rows, vec![vec![0.0, 1.0], vec![10.0, 11.0], vec![2.0, 3.0], vec![12.0, 13.0]]);
+    }
+
+    #[test]
+    fn explained_variance_is_one_for_perfect_values() {
+        assert!((explained_variance(&[1.0, 2.0, 3.0], &[1.0, 2.0, 3.0]) - 1.0).abs() < 1e-9);
+        assert!(explained_variance(&[0.0, 0.0, 0.0], &[1.0, 2.0, 3.0]).abs() < 1e-9);
+    }
+}

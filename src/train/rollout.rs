@@ -1,0 +1,300 @@
+//! The runner: steps a batch of environments with the policy and records what the trainer
+//! needs, `[T, E, N, ...]`. It owns the per-agent recurrent state and history window across
+//! rollouts, and evaluates a policy on environments of its own.
+
+use anyhow::Result;
+use tch::{Kind, Tensor};
+
+use crate::env::{Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv};
+use crate::model::policy::{initial_hidden, token_dim, Policy};
+use crate::train::gae::ValueNorm;
+
+/// One rollout of T steps of E environments of N agents (B = E * N agent rows).
+pub struct Rollout {
+    pub steps: usize,
+    pub envs: usize,
+    pub agents: usize,
+    /// `[T, B, obs]`
+    pub obs: Tensor,
+    /// `[T, E, state]`
+    pub state: Tensor,
+    /// `[T, B, c, token]` (VQ variants only)
+    pub tokens: Option<Tensor>,
+    /// `[T, B, D]` the `e^j` the policy saw, detached (VQ variants only)
+    pub group: Option<Tensor>,
+    /// `[T, B]` the index j
+    pub group_index: Option<Tensor>,
+    /// `[T, B, H]` the recurrent state entering each step, before `masks` is applied
+    pub hidden: Tensor,
+    /// `[T, B]` 0 where an episode starts at this step, else 1
+    pub masks: Tensor,
+    /// `[T, B]` (Int64) or `[T, B, A]`
+    pub actions: Tensor,
+    /// `[T, B]`
+    pub log_probs: Tensor,
+    /// `[T, E]` critic outputs (normalised scale when value normalisation is on)
+    pub values_raw: Vec<f32>,
+    /// `[T, E]` in reward units
+    pub values: Vec<f32>,
+    /// `[T, E]` team reward
+    pub rewards: Vec<f32>,
+    /// `[T, E]` the value to bootstrap from after each step (see `gae::gae`)
+    pub next_values: Vec<f32>,
+    /// `[T, E]`
+    pub dones: Vec<bool>,
+    /// Whether the GCP acted during this rollout.
+    pub gcp_active: bool,
+}
+
+/// Environments plus the per-agent state that persists between steps.
+pub struct Runner<E: VecEnv> {
+    pub env: E,
+    out: StepBuffers,
+    /// `[B, H]`
+    hidden: Tensor,
+    /// `[B]` 1 inside an episode, 0 at its first step
+    masks: Tensor,
+    /// `[B, c, token]` the last c history tokens of each agent
+    window: Tensor,
+    /// `[B, token - obs]` previous action (one-hot if discrete) and previous reward
+    previous: Tensor,
+    info: EnvInfo,
+}
+
+impl<E: VecEnv> Runner<E> {
+    pub fn new(mut env: E, policy: &Policy, context: i64) -> Result<Self> {
+        let info = env.info().clone();
+        let mut out = StepBuffers::new(&info, env.num_envs());
+        env.reset(&mut out)?;
+        let b = (env.num_envs() * info.n_agents) as i64;
+        let token = token_dim(&info);
+        Ok(Runner {
+            out,
+            hidden: initial_hidden(b, policy.hidden_dim),
+            masks: Tensor::zeros([b], (Kind::Float, tch::Device::Cpu)),
+            window: Tensor::zeros([b, context, token], (Kind::Float, tch::Device::Cpu)),
+            previous: Tensor::zeros([b, token - info.obs_dim as i64], (Kind::Float, tch::Device::Cpu)),
+            info,
+            env,
+        })
+    }
+
+    fn rows(&self) -> i64 {
+        (self.env.num_envs() * self.info.n_agents) as i64
+    }
+
+    /// The current observations `[B, obs]` and states `[E, state]`.
+    fn observe(&self) -> (Tensor, Tensor) {
+        let obs = Tensor::from_slice(&self.out.obs).view([self.rows(), self.info.obs_dim as i64]);
+        let state = Tensor::from_slice(&self.out.state).view([self.env.num_envs() as i64, self.info.state_dim as i64]);
+        (obs, state)
+    }
+
+    /// Shifts this step's token into every agent's window (cleared where an episode starts).
+    fn advance_window(&mut self, obs: &Tensor) {
+        let c = self.window.size()[1];
+        let keep = self.masks.view([-1, 1, 1]);
+        let previous = &self.previous * self.masks.unsqueeze(-1);
+        let token = Tensor::cat(&[obs, &previous], -1).unsqueeze(1);
+        let old = &self.window * keep;
+        self.window = if c == 1 { token } else { Tensor::cat(&[old.narrow(1, 1, c - 1), token], 1) };
+    }
+
+    /// One policy step: returns the actions tensor, its log-probs, `e^j` and j, and the
+    /// recurrent state that entered the step.
+    fn policy_step(&mut self, policy: &Policy, obs: &Tensor, gcp_active: bool, greedy: bool) -> StepOut {
+        self.advance_window(obs);
+        let (group, group_index) = match &policy.vq {
+            Some(vq) => {
+                let q = vq.forward(&self.window);
+                (Some(vq.policy_embedding(&q, false)), Some(q.index))
+            }
+            None => (None, None),
+        };
+        let hidden_in = self.hidden.shallow_clone();
+        let masked = &self.hidden * self.masks.unsqueeze(-1);
+        let (dist, hidden) = policy.act(obs, group.as_ref(), &masked, gcp_active);
+        let actions = if greedy { dist.mode() } else { dist.sample() };
+        let log_probs = dist.log_prob(&actions);
+        self.hidden = hidden;
+        StepOut { actions, log_probs, group, group_index, hidden_in }
+    }
+
+    /// Sends `actions` to the environments and updates the per-agent state from the outcome.
+    fn env_step(&mut self, actions: &Tensor) -> Result<()> {
+        if actions.kind() == Kind::Int64 {
+            let a = Vec::<i64>::try_from(actions)?;
+            self.env.step(Actions::Discrete(&a), &mut self.out)?;
+        } else {
+            let a = Vec::<f32>::try_from(actions.flatten(0, -1))?;
+            self.env.step(Actions::Continuous(&a), &mut self.out)?;
+        }
+        let n = self.info.n_agents;
+        let team = team_rewards(&self.out.reward, n);
+        // Rewards enter the history token as symlog(r): the finishing bonus can be hundreds.
+        let symlog: Vec<f32> = team.iter().map(|r| r.signum() * r.abs().ln_1p()).collect();
+        let rewards = Tensor::from_slice(&symlog).repeat_interleave_self_int(n as i64, 0, None).unsqueeze(-1);
+        let action_repr = match self.info.action_space {
+            crate::env::ActionSpace::Discrete { n } => actions.one_hot(n as i64).to_kind(Kind::Float),
+            crate::env::ActionSpace::Continuous { low, high, .. } => actions.clamp(low as f64, high as f64),
+        };
+        self.previous = Tensor::cat(&[action_repr, rewards], -1);
+        let done: Vec<f32> = (0..self.env.num_envs()).map(|e| if self.out.done(e) { 0.0 } else { 1.0 }).collect();
+        self.masks = Tensor::from_slice(&done).repeat_interleave_self_int(n as i64, 0, None);
+        Ok(())
+    }
+
+    /// Collects `steps` steps with sampled actions.
+    pub fn collect(
+        &mut self,
+        policy: &Policy,
+        steps: usize,
+        gcp_active: bool,
+        value_norm: Option<&ValueNorm>,
+        bootstrap_truncated: bool,
+    ) -> Result<(Rollout, Vec<EpisodeStats>)> {
+        tch::no_grad(|| self.collect_inner(policy, steps, gcp_active, value_norm, bootstrap_truncated))
+    }
+
+    fn collect_inner(
+        &mut self,
+        policy: &Policy,
+        steps: usize,
+        gcp_active: bool,
+        value_norm: Option<&ValueNorm>,
+        bootstrap_truncated: bool,
+    ) -> Result<(Rollout, Vec<EpisodeStats>)> {
+        let envs = self.env.num_envs();
+        let denorm = |v: &[f32]| -> Vec<f32> {
+            v.iter().map(|&x| value_norm.map_or(x, |n| n.denormalize(x))).collect()
+        };
+        let (mut obs_s, mut state_s, mut tokens_s, mut group_s, mut index_s) = (vec![], vec![], vec![], vec![], vec![]);
+        let (mut hidden_s, mut masks_s, mut actions_s, mut logp_s) = (vec![], vec![], vec![], vec![]);
+        let (mut values_raw, mut rewards, mut dones) = (vec![], vec![], vec![]);
+        // Where an episode ended: the value to bootstrap from (0 if terminal); else None, filled
+        // with the next step's value below.
+        let mut at_end: Vec<Option<f32>> = Vec::with_capacity(steps * envs);
+        let mut episodes = Vec::new();
+        for _ in 0..steps {
+            let (obs, state) = self.observe();
+            let step = self.policy_step(policy, &obs, gcp_active, false);
+            values_raw.extend(Vec::<f32>::try_from(policy.value(&state))?);
+            masks_s.push(self.masks.shallow_clone());
+            tokens_s.push(self.window.shallow_clone());
+            self.env_step(&step.actions)?;
+            rewards.extend(team_rewards(&self.out.reward, self.info.n_agents));
+            let final_values = if bootstrap_truncated && self.out.truncated.iter().any(|&t| t) {
+                let finals = Tensor::from_slice(&self.out.final_state).view([envs as i64, -1]);
+                Some(denorm(&Vec::<f32>::try_from(policy.value(&finals))?))
+            } else {
+                None
+            };
+            for e in 0..envs {
+                dones.push(self.out.done(e));
+                at_end.push(match (self.out.terminated[e], self.out.truncated[e], &final_values) {
+                    (true, _, _) => Some(0.0),
+                    (false, true, Some(v)) => Some(v[e]),
+                    (false, true, None) => Some(0.0),
+                    (false, false, _) => None,
+                });
+            }
+            episodes.extend(self.out.episodes.iter().copied());
+            obs_s.push(obs);
+            state_s.push(state);
+            hidden_s.push(step.hidden_in);
+            actions_s.push(step.actions);
+            logp_s.push(step.log_probs);
+            if let (Some(g), Some(i)) = (step.group, step.group_index) {
+                group_s.push(g);
+                index_s.push(i);
+            }
+        }
+        let (_, last_state) = self.observe();
+        let last_values = denorm(&Vec::<f32>::try_from(policy.value(&last_state))?);
+        let values = denorm(&values_raw);
+        let next_values = (0..steps * envs)
+            .map(|k| match at_end[k] {
+                Some(v) => v,
+                None if k + envs < steps * envs => values[k + envs],
+                None => last_values[k % envs],
+            })
+            .collect();
+        let stack = |v: &[Tensor]| Tensor::stack(v, 0);
+        let vq = policy.vq.is_some();
+        Ok((
+            Rollout {
+                steps,
+                envs,
+                agents: self.info.n_agents,
+                obs: stack(&obs_s),
+                state: stack(&state_s),
+                tokens: vq.then(|| stack(&tokens_s)),
+                group: vq.then(|| stack(&group_s)),
+                group_index: vq.then(|| stack(&index_s)),
+                hidden: stack(&hidden_s),
+                masks: stack(&masks_s),
+                actions: stack(&actions_s),
+                log_probs: stack(&logp_s),
+                values_raw,
+                values,
+                rewards,
+                next_values,
+                dones,
+                gcp_active,
+            },
+            episodes,
+        ))
+    }
+
+    /// Runs until `episodes` episodes have finished, each environment contributing its fixed
+    /// share (so short episodes are not over-represented), and returns them. Greedy: the most
+    /// likely action (the mean for continuous actions) instead of a sample.
+    pub fn evaluate(&mut self, policy: &Policy, episodes: usize, gcp_active: bool, greedy: bool) -> Result<Vec<EpisodeStats>> {
+        tch::no_grad(|| {
+            let envs = self.env.num_envs();
+            let quota: Vec<usize> = (0..envs).map(|e| episodes / envs + usize::from(e < episodes % envs)).collect();
+            let mut taken = vec![0usize; envs];
+            let mut done = Vec::with_capacity(episodes);
+            let limit = episodes.div_ceil(envs) * (self.info.episode_limit + 1) + self.info.episode_limit;
+            for _ in 0..limit {
+                if done.len() == episodes {
+                    break;
+                }
+                let (obs, _) = self.observe();
+                let step = self.policy_step(policy, &obs, gcp_active, greedy);
+                self.env_step(&step.actions)?;
+                for ep in &self.out.episodes {
+                    if taken[ep.env_index] < quota[ep.env_index] {
+                        taken[ep.env_index] += 1;
+                        done.push(*ep);
+                    }
+                }
+            }
+            Ok(done)
+        })
+    }
+
+    /// Starts every environment afresh (evaluation begins from new episodes).
+    pub fn reset(&mut self) -> Result<()> {
+        self.env.reset(&mut self.out)?;
+        let _ = self.masks.zero_();
+        let _ = self.hidden.zero_();
+        let _ = self.window.zero_();
+        let _ = self.previous.zero_();
+        Ok(())
+    }
+}
+
+struct StepOut {
+    actions: Tensor,
+    log_probs: Tensor,
+    group: Option<Tensor>,
+    group_index: Option<Tensor>,
+    hidden_in: Tensor,
+}
+
+/// The team reward of each environment: environments write the shared team reward into every
+/// agent's slot, so the mean over agents is that reward.
+pub fn team_rewards(per_agent: &[f32], agents: usize) -> Vec<f32> {
+    per_agent.chunks_exact(agents).map(|r| r.iter().sum::<f32>() / agents as f32).collect()
+}
