@@ -7,10 +7,10 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 use crate::bench::cn::{self as cn_bench, BenchSpec};
 use crate::config::Variant;
-use crate::train::{self, checkpoint, RunConfig, Start};
 use crate::env::cn::{CnActions, CnVecEnv};
 use crate::env::VecEnv;
 use crate::scenario::{EnvConfig, Scenario};
+use crate::train::{self, checkpoint, RunConfig, Start};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -206,12 +206,15 @@ fn run_train(args: TrainArgs) -> Result<()> {
                  eval_interval => eval_interval, eval_episodes => eval_episodes);
             config.validate()?;
             let dir = args.run_dir.clone().unwrap_or_else(|| train::default_run_dir(&scenario.name, &config));
-            Start::Fresh { dir, run: RunConfig::new(scenario, config) }
+            Start::Fresh { dir, run: Box::new(RunConfig::new(scenario, config)) }
         }
     };
     let summary = train::train(start, args.quiet)?;
     println!("run folder: {}", summary.dir.display());
-    println!("steps: {}  updates: {}  training episodes: {}  wall: {:.1} s", summary.meta.step, summary.meta.update, summary.meta.episodes, summary.meta.wall_s);
+    println!(
+        "steps: {}  updates: {}  training episodes: {}  wall: {:.1} s",
+        summary.meta.step, summary.meta.update, summary.meta.episodes, summary.meta.wall_s
+    );
     if let Some(eval) = summary.last_eval {
         println!(
             "final evaluation ({} episodes, {}): return {:.3} +/- {:.3}, end step {:.2} +/- {:.2}, solved {:.0}%",
@@ -227,7 +230,13 @@ fn run_train(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-fn run_eval(scenario: &str, checkpoint_path: &std::path::Path, episodes: usize, greedy: bool, csv: Option<PathBuf>) -> Result<()> {
+fn run_eval(
+    scenario: &str,
+    checkpoint_path: &std::path::Path,
+    episodes: usize,
+    greedy: bool,
+    csv: Option<PathBuf>,
+) -> Result<()> {
     let scenario = Scenario::load(scenario)?;
     let dir = checkpoint::run_dir_of(checkpoint_path);
     let run = RunConfig::read(&dir)?;

@@ -212,7 +212,7 @@ impl TrainConfig {
         ensure!(self.num_envs > 0, "train.num_envs must be positive");
         ensure!(self.chunk_length > 0, "train.chunk_length must be positive");
         ensure!(
-            self.rollout_length > 0 && self.rollout_length % self.chunk_length == 0,
+            self.rollout_length > 0 && self.rollout_length.is_multiple_of(self.chunk_length),
             "train.rollout_length = {}: must be a positive multiple of train.chunk_length = {}",
             self.rollout_length,
             self.chunk_length
@@ -250,7 +250,9 @@ impl TrainConfig {
         }
         ensure!(self.context_length >= 1, "train.context_length must be at least 1");
         ensure!(
-            self.embedding_dim > 0 && self.attention_heads > 0 && self.embedding_dim % self.attention_heads == 0,
+            self.embedding_dim > 0
+                && self.attention_heads > 0
+                && self.embedding_dim.is_multiple_of(self.attention_heads),
             "train.embedding_dim = {} must be a positive multiple of train.attention_heads = {}",
             self.embedding_dim,
             self.attention_heads

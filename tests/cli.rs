@@ -22,12 +22,12 @@ fn help_lists_the_subcommands() {
 }
 
 #[test]
-fn training_says_plainly_that_it_is_not_built_yet() {
-    for scenario in ["3vs1", "dcn-4"] {
-        let out = cos_grf(&["train", scenario]);
-        assert!(!out.status.success(), "train {scenario} must fail until the learner exists");
+fn grf_training_says_plainly_that_it_is_not_built_yet() {
+    for args in [&["train", "3vs1"][..], &["eval", "counterattack_hard", "--checkpoint", "/nonexistent"][..]] {
+        let out = cos_grf(args);
+        assert!(!out.status.success(), "{args:?} must fail until the gfootball bridge exists");
         let err = text(&out.stderr);
-        assert!(err.contains("not built yet"), "{err}");
+        assert!(err.contains("not built yet") || err.contains("not a run folder"), "{err}");
     }
 }
 

@@ -21,7 +21,12 @@ impl ActionDist {
     /// Combines the heads that act. `gc` and `gg` are the GCP's and the GGP's outputs; at least one
     /// is present. Discrete: the mixture `(p_gc + p_gg) / 2` or the product (summed logits).
     /// Continuous: the means add up (`u = mu_gc + mu_gg`), one learned state-independent log-std.
-    pub fn combine(gc: Option<&HeadOut>, gg: Option<&HeadOut>, log_std: Option<&Tensor>, combine: Combine) -> ActionDist {
+    pub fn combine(
+        gc: Option<&HeadOut>,
+        gg: Option<&HeadOut>,
+        log_std: Option<&Tensor>,
+        combine: Combine,
+    ) -> ActionDist {
         match log_std {
             Some(log_std) => {
                 let mean = match (gc, gg) {
@@ -65,10 +70,16 @@ impl ActionDist {
     /// `[B]` log-probability of `actions`.
     pub fn log_prob(&self, actions: &Tensor) -> Tensor {
         match self {
-            ActionDist::Categorical { log_probs } => log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1),
+            ActionDist::Categorical { log_probs } => {
+                log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1)
+            }
             ActionDist::Gaussian { mean, log_std } => {
                 let z = (actions - mean) / log_std.exp();
-                (z.square() * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(-1i64, false, Kind::Float)
+                (z.square() * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(
+                    -1i64,
+                    false,
+                    Kind::Float,
+                )
             }
         }
     }
@@ -76,7 +87,9 @@ impl ActionDist {
     /// `[B]` entropy (exact for both kinds, the mixture included).
     pub fn entropy(&self) -> Tensor {
         match self {
-            ActionDist::Categorical { log_probs } => -(log_probs.exp() * log_probs).sum_dim_intlist(-1i64, false, Kind::Float),
+            ActionDist::Categorical { log_probs } => {
+                -(log_probs.exp() * log_probs).sum_dim_intlist(-1i64, false, Kind::Float)
+            }
             ActionDist::Gaussian { mean, log_std } => {
                 let per_dim = log_std + 0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln());
                 per_dim.sum(Kind::Float).expand([mean.size()[0]], false)
@@ -115,7 +128,8 @@ mod tests {
     #[test]
     fn the_product_sums_logits_and_one_head_is_itself() {
         let (a, b) = (logits(&[1.0, 0.0, -1.0]), logits(&[0.0, 3.0, 0.5]));
-        let ActionDist::Categorical { log_probs } = ActionDist::combine(Some(&a), Some(&b), None, Combine::Product) else {
+        let ActionDist::Categorical { log_probs } = ActionDist::combine(Some(&a), Some(&b), None, Combine::Product)
+        else {
             panic!()
         };
         assert!(log_probs.allclose(&(&a + &b).log_softmax(-1, Kind::Float), 1e-6, 1e-6, false));
@@ -142,7 +156,8 @@ mod tests {
     #[test]
     fn samples_follow_the_distribution() {
         tch::manual_seed(3);
-        let dist = ActionDist::Categorical { log_probs: logits(&[0.7f32.ln(), 0.2f32.ln(), 0.1f32.ln()]).repeat([20000, 1]) };
+        let dist =
+            ActionDist::Categorical { log_probs: logits(&[0.7f32.ln(), 0.2f32.ln(), 0.1f32.ln()]).repeat([20000, 1]) };
         let counts = dist.sample().bincount::<Tensor>(None, 3).to_kind(Kind::Float) / 20000.0;
         assert!(counts.allclose(&Tensor::from_slice(&[0.7f32, 0.2, 0.1]), 0.0, 0.02, false), "{counts}");
         let _ = Device::Cpu;

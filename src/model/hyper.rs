@@ -56,7 +56,10 @@ mod tests {
         let gcp = HyperPolicy::new(vs.root(), 8, 4, 19);
         let e = Tensor::randn([3, 8], (Kind::Float, Device::Cpu));
         let (w2, b2, w1, b1) = gcp.base_weights(&e);
-        assert_eq!((w2.size(), b2.size(), w1.size(), b1.size()), (vec![3, 8, 4], vec![3, 4], vec![3, 4, 19], vec![3, 19]));
+        assert_eq!(
+            (w2.size(), b2.size(), w1.size(), b1.size()),
+            (vec![3, 8, 4], vec![3, 4], vec![3, 4, 19], vec![3, 19])
+        );
         assert!(!w2.get(0).allclose(&w2.get(1), 1e-6, 1e-6, false), "weights do not depend on e^j");
         assert_eq!(gcp.forward(&e).size(), vec![3, 19]);
         // The same embedding gives the same weights.

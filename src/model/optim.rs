@@ -79,7 +79,8 @@ impl Adam {
                 self.m[k].copy_(&m);
                 self.v[k].copy_(&v);
                 let update = (&self.m[k] / bias1) / ((&self.v[k] / bias2).sqrt() + self.eps);
-                let decayed = if self.weight_decay > 0.0 { &*p * (1.0 - self.lr * self.weight_decay) } else { p.shallow_clone() };
+                let decayed =
+                    if self.weight_decay > 0.0 { &*p * (1.0 - self.lr * self.weight_decay) } else { p.shallow_clone() };
                 p.copy_(&(decayed - update * self.lr));
             }
         });

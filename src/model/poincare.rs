@@ -153,5 +153,4 @@ mod tests {
         assert!(loss1 < loss0 && neg1 > 2.0, "loss {loss0} -> {loss1}, negatives -> {neg1}");
         assert!(pos1 > 2.0 * pos0, "positives {pos0} -> {pos1}");
     }
-
 }

@@ -177,10 +177,15 @@ impl Policy {
     }
 
     fn gcp_head(&self, group: Option<&Tensor>, gcp_active: bool) -> Option<Tensor> {
-        match (&self.gcp, gcp_active) {
-            (Some(gcp), true) => Some(gcp.forward(group.expect("the GCP needs e^j"))),
-            _ => None,
+        let (Some(gcp), true) = (&self.gcp, gcp_active) else { return None };
+        let group = group.expect("the GCP needs e^j");
+        if group.requires_grad() {
+            return Some(gcp.forward(group));
         }
+        // A detached e^j takes at most K distinct values: generate the base networks once per
+        // distinct entry, not once per agent and step (the hypernetwork dominates the cost).
+        let (distinct, inverse, _) = group.unique_dim(0, false, true, false);
+        Some(gcp.forward(&distinct).index_select(0, &inverse))
     }
 
     /// The current codebook `[K, D]`, when there is one.
@@ -224,7 +229,8 @@ mod tests {
                 let obs = Tensor::randn([l, b, 6], (Kind::Float, Device::Cpu));
                 let tokens = Tensor::randn([l * b, 1, token_dim(&info(discrete))], (Kind::Float, Device::Cpu));
                 let group = policy.vq.as_ref().map(|vq| vq.forward(&tokens).entry.detach().view([l, b, -1]));
-                let masks = Tensor::from_slice(&[1.0f32, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0]).view([l, b]);
+                let masks =
+                    Tensor::from_slice(&[1.0f32, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0]).view([l, b]);
                 let mut h = initial_hidden(b, policy.hidden_dim);
                 let (mut logps, mut actions) = (vec![], vec![]);
                 for t in 0..l {
@@ -260,7 +266,10 @@ mod tests {
         assert!(!policy.gcp_acts(299, &config) && policy.gcp_acts(300, &config));
         let no_ggp = TrainConfig { variant: Variant::CosNoGgp, ..config.clone() };
         let vs = nn::VarStore::new(Device::Cpu);
-        assert!(Policy::new(&vs.root(), &info(true), &no_ggp).gcp_acts(0, &no_ggp), "without a GGP the GCP always acts");
+        assert!(
+            Policy::new(&vs.root(), &info(true), &no_ggp).gcp_acts(0, &no_ggp),
+            "without a GGP the GCP always acts"
+        );
         let mappo = TrainConfig { variant: Variant::Mappo, ..config };
         let vs = nn::VarStore::new(Device::Cpu);
         assert!(!Policy::new(&vs.root(), &info(true), &mappo).gcp_acts(999, &mappo));

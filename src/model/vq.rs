@@ -78,7 +78,11 @@ impl Vqgc {
             norm: nn::layer_norm(&p / "norm", vec![dim], Default::default()),
             qkv: nn::linear(&p / "qkv", dim, 3 * dim, Default::default()),
             out: nn::linear(&p / "attn_out", dim, dim, Default::default()),
-            codebook: p.var("codebook", &[entries, dim], nn::Init::Uniform { lo: -1.0 / entries as f64, up: 1.0 / entries as f64 }),
+            codebook: p.var(
+                "codebook",
+                &[entries, dim],
+                nn::Init::Uniform { lo: -1.0 / entries as f64, up: 1.0 / entries as f64 },
+            ),
             initialised: p.zeros_no_train("initialised", &[1]),
             decoder,
             snapshots: VecDeque::new(),
@@ -154,7 +158,8 @@ impl Vqgc {
     pub fn losses(&self, tokens: &Tensor, beta: f64, poincare_coef: f64, form: poincare::PoincareForm) -> VqLosses {
         let q = self.forward(tokens);
         let b = tokens.size()[0];
-        let recon = q.straight_through.apply(&self.decoder).mse_loss(&tokens.view([b, -1]).detach(), tch::Reduction::Mean);
+        let recon =
+            q.straight_through.apply(&self.decoder).mse_loss(&tokens.view([b, -1]).detach(), tch::Reduction::Mean);
         let codebook = q.entry.mse_loss(&q.z_e.detach(), tch::Reduction::Mean);
         let commit = q.z_e.mse_loss(&q.entry.detach(), tch::Reduction::Mean);
         let poincare = match self.snapshot_tensor() {
@@ -214,9 +219,17 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let mut vq = module(&vs, 1);
         tch::no_grad(|| {
-            vq.codebook.copy_(&Tensor::from_slice(&[0.0f32, 0.0, 1.0, 0.0, 0.0, 1.0]).view([3, 2]).pad([0, 6], "constant", None))
+            vq.codebook.copy_(&Tensor::from_slice(&[0.0f32, 0.0, 1.0, 0.0, 0.0, 1.0]).view([3, 2]).pad(
+                [0, 6],
+                "constant",
+                None,
+            ))
         });
-        let z = Tensor::from_slice(&[0.9f32, 0.1, 0.1, 0.1, 0.2, 0.7, -0.3, 0.0]).view([4, 2]).pad([0, 6], "constant", None);
+        let z = Tensor::from_slice(&[0.9f32, 0.1, 0.1, 0.1, 0.2, 0.7, -0.3, 0.0]).view([4, 2]).pad(
+            [0, 6],
+            "constant",
+            None,
+        );
         let q = vq.quantise(&z);
         assert_eq!(Vec::<i64>::try_from(&q.index).unwrap(), vec![1, 0, 2, 0]);
         assert!(q.straight_through.allclose(&q.entry, 1e-6, 1e-6, false), "forward value is e^j");

@@ -61,7 +61,8 @@ pub fn save(dir: &Path, vs: &VarStore, extra: Vec<(String, Tensor)>, meta: &Chec
 
 pub fn load_meta(dir: &Path) -> Result<CheckpointMeta> {
     let path = meta_path(dir);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("no checkpoint in {} (missing {})", dir.display(), path.display()))?;
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("no checkpoint in {} (missing {})", dir.display(), path.display()))?;
     toml::from_str(&text).with_context(|| format!("unreadable checkpoint description {}", path.display()))
 }
 

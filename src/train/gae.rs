@@ -22,12 +22,12 @@ pub fn gae(
     let mut advantages = vec![0.0; rewards.len()];
     let mut last = vec![0.0f32; envs];
     for t in (0..steps).rev() {
-        for e in 0..envs {
+        for (e, last) in last.iter_mut().enumerate() {
             let k = t * envs + e;
             let delta = rewards[k] + gamma * next_values[k] - values[k];
-            let carry = if dones[k] { 0.0 } else { gamma * lambda * last[e] };
-            last[e] = delta + carry;
-            advantages[k] = last[e];
+            let carry = if dones[k] { 0.0 } else { gamma * lambda * *last };
+            *last = delta + carry;
+            advantages[k] = *last;
         }
     }
     let returns = advantages.iter().zip(values).map(|(a, v)| a + v).collect();
@@ -96,7 +96,15 @@ mod tests {
     use super::*;
 
     /// The definition, term by term: A_t = sum_k (gamma lambda)^k delta_{t+k} up to the episode's end.
-    fn naive(rewards: &[f32], values: &[f32], next_values: &[f32], dones: &[bool], envs: usize, g: f32, l: f32) -> Vec<f32> {
+    fn naive(
+        rewards: &[f32],
+        values: &[f32],
+        next_values: &[f32],
+        dones: &[bool],
+        envs: usize,
+        g: f32,
+        l: f32,
+    ) -> Vec<f32> {
         let steps = rewards.len() / envs;
         let mut out = vec![0.0; rewards.len()];
         for e in 0..envs {

@@ -42,7 +42,8 @@ impl RunConfig {
 
     pub fn read(dir: &Path) -> Result<RunConfig> {
         let path = dir.join("config.toml");
-        let text = std::fs::read_to_string(&path).with_context(|| format!("{} is not a run folder (no config.toml)", dir.display()))?;
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("{} is not a run folder (no config.toml)", dir.display()))?;
         let mut run: RunConfig = toml::from_str(&text).with_context(|| format!("unreadable {}", path.display()))?;
         run.scenario.name = run.scenario_name.clone();
         Ok(run)
@@ -183,7 +184,11 @@ impl Learner {
 
 /// The folder a new run writes to when none is given.
 pub fn default_run_dir(scenario: &str, config: &TrainConfig) -> PathBuf {
-    PathBuf::from("results").join("runs").join(scenario).join(config.variant.name()).join(format!("seed{}", config.seed))
+    PathBuf::from("results")
+        .join("runs")
+        .join(scenario)
+        .join(config.variant.name())
+        .join(format!("seed{}", config.seed))
 }
 
 fn write_csv<T: Serialize>(path: &Path, rows: &[T]) -> Result<()> {
@@ -199,12 +204,15 @@ fn read_csv<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<T>> {
         return Ok(Vec::new());
     }
     let mut reader = csv::Reader::from_path(path)?;
-    reader.deserialize().collect::<std::result::Result<_, _>>().with_context(|| format!("unreadable {}", path.display()))
+    reader
+        .deserialize()
+        .collect::<std::result::Result<_, _>>()
+        .with_context(|| format!("unreadable {}", path.display()))
 }
 
 /// Where a run starts: fresh, or from a run folder's last checkpoint.
 pub enum Start {
-    Fresh { dir: PathBuf, run: RunConfig },
+    Fresh { dir: PathBuf, run: Box<RunConfig> },
     Resume { dir: PathBuf, total_steps: Option<u64> },
 }
 
@@ -220,6 +228,7 @@ pub struct RunSummary {
 pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     let (dir, run, resumed) = match start {
         Start::Fresh { dir, run } => {
+            let run = *run;
             if dir.join("config.toml").exists() {
                 bail!(
                     "run folder {} already exists: continue it with --resume {}, or name another with --run-dir",
@@ -304,7 +313,13 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         meta.step += config.steps_per_update();
         meta.episodes += episodes.len() as u64;
         meta.wall_s = wall_before + started.elapsed().as_secs_f64();
-        let row = train_row(&meta, &episodes, &stats, gcp_active, config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64());
+        let row = train_row(
+            &meta,
+            &episodes,
+            &stats,
+            gcp_active,
+            config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
+        );
         progress.set_position(meta.step.min(config.total_steps));
         progress.set_message(format!(
             "return {} end step {} | {:.0} steps/s",
@@ -330,7 +345,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             write_csv(&eval_csv, &eval_rows)?;
             next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
         }
-        if last || meta.update % config.checkpoint_interval as u64 == 0 {
+        if last || meta.update.is_multiple_of(config.checkpoint_interval as u64) {
             meta.finished = last;
             checkpoint::save(&dir, &learner.vs, learner.extra_state(), &meta)?;
         }
@@ -339,7 +354,13 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     Ok(RunSummary { dir, meta, last_eval: eval_rows.last().cloned() })
 }
 
-fn train_row(meta: &CheckpointMeta, episodes: &[EpisodeStats], stats: &UpdateStats, gcp_active: bool, steps_per_s: f64) -> TrainRow {
+fn train_row(
+    meta: &CheckpointMeta,
+    episodes: &[EpisodeStats],
+    stats: &UpdateStats,
+    gcp_active: bool,
+    steps_per_s: f64,
+) -> TrainRow {
     let mean = |f: &dyn Fn(&EpisodeStats) -> f64| {
         (!episodes.is_empty()).then(|| episodes.iter().map(f).sum::<f64>() / episodes.len() as f64)
     };
@@ -398,10 +419,41 @@ fn progress_bar(total: u64, position: u64, quiet: bool) -> indicatif::ProgressBa
     }
     let bar = indicatif::ProgressBar::new(total);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {human_pos}/{human_len} steps, ETA {eta} | {msg}")
-            .expect("a valid template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {human_pos}/{human_len} steps, ETA {eta} | {msg}",
+        )
+        .expect("a valid template")
+        .progress_chars("=> "),
     );
     bar.set_position(position);
     bar
+}
+
+/// `episodes` episodes of uniformly random actions on the evaluation environments of `seed`:
+/// the baseline every learning result is compared with.
+pub fn random_episodes(scenario: &Scenario, episodes: usize, seed: u64) -> Result<Vec<EpisodeStats>> {
+    use crate::env::{ActionSpace, Actions, StepBuffers};
+    use rand::RngExt;
+    let envs = episodes.clamp(1, 32);
+    let mut env = make_env(scenario, envs, seed, Stream::EvalEnv)?;
+    let info = env.info().clone();
+    let mut out = StepBuffers::new(&info, envs);
+    env.reset(&mut out)?;
+    let mut rng = seeding::rng(seed, Stream::Bench, 1);
+    let mut quota = rollout::EpisodeQuota::new(episodes, envs);
+    let rows = envs * info.n_agents;
+    while !quota.full() {
+        match info.action_space {
+            ActionSpace::Discrete { n } => {
+                let a: Vec<i64> = (0..rows).map(|_| rng.random_range(0..n as i64)).collect();
+                env.step(Actions::Discrete(&a), &mut out)?;
+            }
+            ActionSpace::Continuous { dim, low, high } => {
+                let a: Vec<f32> = (0..rows * dim).map(|_| rng.random_range(low..high)).collect();
+                env.step(Actions::Continuous(&a), &mut out)?;
+            }
+        }
+        quota.offer(&out.episodes);
+    }
+    Ok(quota.into_episodes())
 }

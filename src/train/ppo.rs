@@ -44,12 +44,18 @@ impl UpdateStats {
 
 /// The clipped surrogate, `-mean(min(r A, clip(r, 1 - eps, 1 + eps) A))`, with the approximate
 /// KL `mean((r - 1) - log r)` and the fraction of clipped ratios.
-pub fn clipped_surrogate(log_probs: &Tensor, old_log_probs: &Tensor, advantages: &Tensor, clip: f64) -> (Tensor, f64, f64) {
+pub fn clipped_surrogate(
+    log_probs: &Tensor,
+    old_log_probs: &Tensor,
+    advantages: &Tensor,
+    clip: f64,
+) -> (Tensor, f64, f64) {
     let log_ratio = log_probs - old_log_probs;
     let ratio = log_ratio.exp();
     let surrogate = (&ratio * advantages).min_other(&(ratio.clamp(1.0 - clip, 1.0 + clip) * advantages));
     let approx_kl = tch::no_grad(|| ((&ratio - 1.0) - &log_ratio).mean(Kind::Float).double_value(&[]));
-    let clipped = tch::no_grad(|| (&ratio - 1.0).abs().gt(clip).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]));
+    let clipped =
+        tch::no_grad(|| (&ratio - 1.0).abs().gt(clip).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]));
     (-surrogate.mean(Kind::Float), approx_kl, clipped)
 }
 
@@ -232,7 +238,13 @@ fn record_vq(stats: &mut UpdateStats, losses: &crate::model::vq::VqLosses) {
 }
 
 /// The VQGC's own update: `epochs` passes of `minibatches` shuffled minibatches of token windows.
-fn train_vq(vq: &mut crate::model::vq::Vqgc, opt: &mut Adam, tokens: &Tensor, config: &TrainConfig, stats: &mut UpdateStats) {
+fn train_vq(
+    vq: &mut crate::model::vq::Vqgc,
+    opt: &mut Adam,
+    tokens: &Tensor,
+    config: &TrainConfig,
+    stats: &mut UpdateStats,
+) {
     let rows = tokens.size()[0];
     let per = rows / config.minibatches as i64;
     let mut count = 0.0;
@@ -303,7 +315,13 @@ mod tests {
         let loss = clipped_value_loss(&new, &old, &target, 0.2, 10.0).double_value(&[]);
         assert!((loss - (0.32 + 0.005) / 2.0).abs() < 1e-6, "{loss}");
         // Beyond delta the Huber loss is linear.
-        let big = clipped_value_loss(&Tensor::from_slice(&[0.0f32]), &Tensor::from_slice(&[0.0f32]), &Tensor::from_slice(&[12.0f32]), 0.2, 10.0);
+        let big = clipped_value_loss(
+            &Tensor::from_slice(&[0.0f32]),
+            &Tensor::from_slice(&[0.0f32]),
+            &Tensor::from_slice(&[12.0f32]),
+            0.2,
+            10.0,
+        );
         assert!((big.double_value(&[]) - (50.0 + 20.0)).abs() < 1e-4);
     }
 

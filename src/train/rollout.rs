@@ -165,9 +165,8 @@ impl<E: VecEnv> Runner<E> {
         bootstrap_truncated: bool,
     ) -> Result<(Rollout, Vec<EpisodeStats>)> {
         let envs = self.env.num_envs();
-        let denorm = |v: &[f32]| -> Vec<f32> {
-            v.iter().map(|&x| value_norm.map_or(x, |n| n.denormalize(x))).collect()
-        };
+        let denorm =
+            |v: &[f32]| -> Vec<f32> { v.iter().map(|&x| value_norm.map_or(x, |n| n.denormalize(x))).collect() };
         let (mut obs_s, mut state_s, mut tokens_s, mut group_s, mut index_s) = (vec![], vec![], vec![], vec![], vec![]);
         let (mut hidden_s, mut masks_s, mut actions_s, mut logp_s) = (vec![], vec![], vec![], vec![]);
         let (mut values_raw, mut rewards, mut dones) = (vec![], vec![], vec![]);
@@ -249,28 +248,22 @@ impl<E: VecEnv> Runner<E> {
     /// Runs until `episodes` episodes have finished, each environment contributing its fixed
     /// share (so short episodes are not over-represented), and returns them. Greedy: the most
     /// likely action (the mean for continuous actions) instead of a sample.
-    pub fn evaluate(&mut self, policy: &Policy, episodes: usize, gcp_active: bool, greedy: bool) -> Result<Vec<EpisodeStats>> {
+    pub fn evaluate(
+        &mut self,
+        policy: &Policy,
+        episodes: usize,
+        gcp_active: bool,
+        greedy: bool,
+    ) -> Result<Vec<EpisodeStats>> {
         tch::no_grad(|| {
-            let envs = self.env.num_envs();
-            let quota: Vec<usize> = (0..envs).map(|e| episodes / envs + usize::from(e < episodes % envs)).collect();
-            let mut taken = vec![0usize; envs];
-            let mut done = Vec::with_capacity(episodes);
-            let limit = episodes.div_ceil(envs) * (self.info.episode_limit + 1) + self.info.episode_limit;
-            for _ in 0..limit {
-                if done.len() == episodes {
-                    break;
-                }
+            let mut quota = EpisodeQuota::new(episodes, self.env.num_envs());
+            while !quota.full() {
                 let (obs, _) = self.observe();
                 let step = self.policy_step(policy, &obs, gcp_active, greedy);
                 self.env_step(&step.actions)?;
-                for ep in &self.out.episodes {
-                    if taken[ep.env_index] < quota[ep.env_index] {
-                        taken[ep.env_index] += 1;
-                        done.push(*ep);
-                    }
-                }
+                quota.offer(&self.out.episodes);
             }
-            Ok(done)
+            Ok(quota.into_episodes())
         })
     }
 
@@ -297,4 +290,42 @@ struct StepOut {
 /// agent's slot, so the mean over agents is that reward.
 pub fn team_rewards(per_agent: &[f32], agents: usize) -> Vec<f32> {
     per_agent.chunks_exact(agents).map(|r| r.iter().sum::<f32>() / agents as f32).collect()
+}
+
+/// Collects a fixed number of episodes from a batch, each environment contributing a fixed share:
+/// taking whichever episodes end first would over-represent short ones.
+pub struct EpisodeQuota {
+    quota: Vec<usize>,
+    taken: Vec<usize>,
+    episodes: Vec<EpisodeStats>,
+    wanted: usize,
+}
+
+impl EpisodeQuota {
+    pub fn new(episodes: usize, envs: usize) -> Self {
+        EpisodeQuota {
+            quota: (0..envs).map(|e| episodes / envs + usize::from(e < episodes % envs)).collect(),
+            taken: vec![0; envs],
+            episodes: Vec::with_capacity(episodes),
+            wanted: episodes,
+        }
+    }
+
+    /// Keeps those of `finished` whose environment has not yet given its share.
+    pub fn offer(&mut self, finished: &[EpisodeStats]) {
+        for ep in finished {
+            if self.taken[ep.env_index] < self.quota[ep.env_index] {
+                self.taken[ep.env_index] += 1;
+                self.episodes.push(*ep);
+            }
+        }
+    }
+
+    pub fn full(&self) -> bool {
+        self.episodes.len() >= self.wanted
+    }
+
+    pub fn into_episodes(self) -> Vec<EpisodeStats> {
+        self.episodes
+    }
 }

@@ -1,0 +1,218 @@
+//! Training runs end to end: something is learned, checkpoints resume, seeds reproduce, a
+//! diverging run stops with its last good checkpoint, and evaluation refuses a mismatched scenario.
+
+use std::path::{Path, PathBuf};
+
+use cos_grf::config::{TrainConfig, Variant};
+use cos_grf::scenario::Scenario;
+use cos_grf::train::{self, checkpoint, RunConfig, Start};
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cos-grf-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// A run configuration on the smallest CN: one landmark, two agents.
+fn smoke(variant: Variant, steps: u64) -> RunConfig {
+    let scenario = Scenario::load("dcn-2").unwrap();
+    let mut config = scenario.train.clone().unwrap_or_default();
+    config.variant = variant;
+    config.total_steps = steps;
+    config.eval_interval = steps;
+    RunConfig::new(scenario, config)
+}
+
+/// A few updates of a small batch: for the bookkeeping tests, where nothing needs learning.
+fn tiny(variant: Variant, updates: u64) -> RunConfig {
+    let mut run = smoke(variant, 0);
+    run.train = TrainConfig {
+        num_envs: 4,
+        rollout_length: 20,
+        epochs: 2,
+        minibatches: 2,
+        eval_episodes: 8,
+        checkpoint_interval: 1,
+        ..run.train
+    };
+    run.train.total_steps = updates * run.train.steps_per_update();
+    run.train.eval_interval = run.train.total_steps;
+    run
+}
+
+fn learns(variant: Variant, steps: u64) {
+    let run = smoke(variant, steps);
+    let random = train::random_episodes(&run.scenario, 100, run.train.seed).unwrap();
+    let random = train::summarise(0, &random, false);
+    let dir = temp_dir(&format!("learns-{}", variant.name()));
+    let summary = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap();
+    let trained = summary.last_eval.expect("a final evaluation");
+    eprintln!(
+        "{}: random return {:.2}, end step {:.2}; trained return {:.2}, end step {:.2}, solved {:.0}%",
+        variant.name(),
+        random.return_mean,
+        random.end_step_mean,
+        trained.return_mean,
+        trained.end_step_mean,
+        100.0 * trained.success_rate
+    );
+    assert!(random.end_step_mean > 24.5, "random actions should almost never solve it: {random:?}");
+    assert!(
+        trained.return_mean > random.return_mean + 20.0,
+        "{}: trained return {:.2} does not beat random {:.2} by 20",
+        variant.name(),
+        trained.return_mean,
+        random.return_mean
+    );
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn mappo_learns_to_reach_the_landmark() {
+    learns(Variant::Mappo, 150_000);
+}
+
+#[test]
+fn cos_learns_to_reach_the_landmark() {
+    learns(Variant::Cos, 300_000);
+}
+
+fn read_rows(path: &Path) -> Vec<Vec<String>> {
+    let mut reader = csv::Reader::from_path(path).unwrap();
+    reader.records().map(|r| r.unwrap().iter().map(String::from).collect()).collect()
+}
+
+fn read_header(path: &Path) -> Vec<String> {
+    csv::Reader::from_path(path).unwrap().headers().unwrap().iter().map(String::from).collect()
+}
+
+#[test]
+fn a_run_folder_has_its_config_csvs_and_checkpoint_and_resumes_where_it_stopped() {
+    let dir = temp_dir("resume");
+    let run = tiny(Variant::Cos, 2);
+    let per_update = run.train.steps_per_update();
+    let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
+    assert_eq!((first.meta.step, first.meta.update, first.meta.finished), (2 * per_update, 2, true));
+    assert_eq!(RunConfig::read(&dir).unwrap(), run, "config.toml records the full configuration");
+    let header = read_header(&dir.join("train.csv"));
+    for column in ["step", "return_mean", "end_step_mean", "policy_loss", "value_loss", "entropy", "approx_kl"] {
+        assert!(header.contains(&column.to_string()), "train.csv lacks {column}: {header:?}");
+    }
+    for column in ["clip_fraction", "explained_variance", "vq_loss", "codebook_usage", "steps_per_s"] {
+        assert!(header.contains(&column.to_string()), "train.csv lacks {column}: {header:?}");
+    }
+
+    // A fresh learner loaded from the checkpoint has exactly the saved parameters.
+    let saved: std::collections::HashMap<_, _> =
+        tch::Tensor::read_safetensors(checkpoint::tensors_path(&dir)).unwrap().into_iter().collect();
+    let mut learner = train::Learner::new(&first.meta.env_info, &run.train);
+    learner.load(&dir, true).unwrap();
+    for (name, value) in learner.vs.variables() {
+        assert!(value.equal(&saved[&format!("param.{name}")]), "{name} differs after loading");
+    }
+
+    // Starting the same folder afresh is refused; resuming continues the step count.
+    let again = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap_err().to_string();
+    assert!(again.contains("already exists") && again.contains("--resume"), "{again}");
+    let resumed = train::train(Start::Resume { dir: dir.clone(), total_steps: Some(4 * per_update) }, true).unwrap();
+    assert_eq!((resumed.meta.step, resumed.meta.update, resumed.meta.segments), (4 * per_update, 4, 2));
+    let steps: Vec<u64> = read_rows(&dir.join("train.csv")).iter().map(|r| r[0].parse().unwrap()).collect();
+    assert_eq!(steps, (1..=4).map(|u| u * per_update).collect::<Vec<_>>());
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// Each run in its own process, as users run them (libtorch's generator is process-wide, so
+/// runs sharing a process would draw from one stream).
+#[test]
+fn the_same_seed_on_one_thread_reproduces_the_run() {
+    let dir = temp_dir("repro");
+    std::fs::create_dir_all(&dir).unwrap();
+    let scenario = dir.join("tiny.toml");
+    std::fs::write(
+        &scenario,
+        "description = \"tiny\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"discrete\"\n\
+         [train]\nnum_envs = 4\nrollout_length = 20\nepochs = 2\nminibatches = 2\neval_episodes = 8\ntotal_steps = 240\neval_interval = 240\nthreads = 1\n",
+    )
+    .unwrap();
+    let run = |name: &str, seed: &str| {
+        let out_dir = dir.join(name);
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf"))
+            .args([
+                "train",
+                scenario.to_str().unwrap(),
+                "--seed",
+                seed,
+                "--quiet",
+                "--run-dir",
+                out_dir.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        out_dir
+    };
+    let columns_without_timing = |dir: &Path| {
+        let header = read_header(&dir.join("train.csv"));
+        let keep: Vec<usize> =
+            (0..header.len()).filter(|&k| header[k] != "steps_per_s" && header[k] != "wall_s").collect();
+        read_rows(&dir.join("train.csv"))
+            .into_iter()
+            .map(|r| keep.iter().map(|&k| r[k].clone()).collect::<Vec<_>>())
+            .collect::<Vec<_>>()
+    };
+    let (a, b, other) = (run("a", "0"), run("b", "0"), run("c", "1"));
+    assert_eq!(columns_without_timing(&a).len(), 3);
+    assert_eq!(columns_without_timing(&a), columns_without_timing(&b));
+    assert_eq!(std::fs::read(a.join("eval.csv")).unwrap(), std::fs::read(b.join("eval.csv")).unwrap());
+    assert_eq!(
+        std::fs::read(checkpoint::tensors_path(&a)).unwrap(),
+        std::fs::read(checkpoint::tensors_path(&b)).unwrap()
+    );
+    assert_ne!(columns_without_timing(&a), columns_without_timing(&other), "another seed gives another run");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn a_diverging_run_stops_and_keeps_its_last_good_checkpoint() {
+    let dir = temp_dir("nan");
+    let mut run = tiny(Variant::Mappo, 6);
+    run.train.actor_lr = 1e30;
+    run.train.critic_lr = 1e30;
+    let err = format!("{:#}", train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap_err());
+    assert!(err.contains("non-finite") && err.contains("last good checkpoint"), "{err}");
+    let meta = checkpoint::load_meta(&dir).expect("the good checkpoint stays");
+    assert!(meta.update >= 1 && !meta.finished, "{meta:?}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn eval_loads_a_checkpoint_and_refuses_another_scenario() {
+    let dir = temp_dir("eval");
+    train::train(Start::Fresh { dir: dir.clone(), run: Box::new(tiny(Variant::CosNoGcp, 1)) }, true).unwrap();
+    let bin = env!("CARGO_BIN_EXE_cos-grf");
+    let csv = dir.join("episodes.csv");
+    let out = std::process::Command::new(bin)
+        .args([
+            "eval",
+            "dcn-2",
+            "--checkpoint",
+            dir.to_str().unwrap(),
+            "--episodes",
+            "10",
+            "--csv",
+            csv.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("cos-no-gcp on dcn-2") && stdout.contains("10 episodes"), "{stdout}");
+    assert_eq!(read_rows(&csv).len(), 10);
+    let out = std::process::Command::new(bin)
+        .args(["eval", "dcn-4", "--checkpoint", checkpoint::tensors_path(&dir).to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("was trained on dcn-2") && err.contains("dcn-4"), "{err}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
