@@ -75,6 +75,10 @@ pub struct TrainArgs {
     /// Episodes per evaluation.
     #[arg(long)]
     pub eval_episodes: Option<usize>,
+    /// Set any training option, e.g. `--set combine=product --set jump=0.5` (repeatable; the
+    /// fields of `TrainConfig`, as in a scenario's [train] table).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
     /// Where the run writes (default results/runs/SCENARIO/VARIANT/seedSEED).
     #[arg(long, conflicts_with = "resume")]
     pub run_dir: Option<PathBuf>,
@@ -107,6 +111,18 @@ pub enum Bench {
         /// Also write every row to this CSV file.
         #[arg(long)]
         csv: Option<PathBuf>,
+    },
+    /// Steps/s of the whole training loop per variant, with MAPPO's in the same run.
+    Train {
+        #[arg(long, value_delimiter = ',', default_value = "dcn-4,dcn-10,ccn-4")]
+        scenarios: Vec<String>,
+        #[arg(long, value_delimiter = ',', default_value = "cos,mappo")]
+        variants: Vec<Variant>,
+        /// Updates measured per configuration (after one warm-up update).
+        #[arg(long, default_value_t = 5)]
+        updates: u64,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
     },
 }
 
@@ -148,6 +164,22 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{}", cn_bench::render_table(&spec, &rows));
             if let Some(path) = csv {
                 cn_bench::write_csv(&path, &rows)?;
+            }
+            Ok(())
+        }
+        Command::Bench(Bench::Train { scenarios, variants, updates, threads }) => {
+            println!("training loop throughput, {updates} updates each (median), {threads} thread(s), GCP acting from the start");
+            println!("{:<12} {:<12} {:>14} {:>10}", "scenario", "variant", "env steps/s", "x mappo");
+            for scenario in &scenarios {
+                let rates: Vec<(Variant, f64)> = variants
+                    .iter()
+                    .map(|&v| crate::bench::train::measure(scenario, v, updates, threads).map(|r| (v, r)))
+                    .collect::<Result<_>>()?;
+                let mappo = rates.iter().find(|(v, _)| *v == Variant::Mappo).map(|(_, r)| *r);
+                for (variant, rate) in &rates {
+                    let ratio = mappo.map_or("-".to_string(), |m| format!("{:.2}", rate / m));
+                    println!("{scenario:<12} {:<12} {rate:>14.0} {ratio:>10}", variant.name());
+                }
             }
             Ok(())
         }
@@ -204,6 +236,9 @@ fn run_train(args: TrainArgs) -> Result<()> {
             }
             set!(variant => variant, seed => seed, steps => total_steps, num_envs => num_envs, threads => threads,
                  eval_interval => eval_interval, eval_episodes => eval_episodes);
+            for assignment in &args.set {
+                config = config.with_assignment(assignment)?;
+            }
             config.validate()?;
             let dir = args.run_dir.clone().unwrap_or_else(|| train::default_run_dir(&scenario.name, &config));
             Start::Fresh { dir, run: Box::new(RunConfig::new(scenario, config)) }

@@ -206,6 +206,29 @@ impl TrainConfig {
         self.total_steps.div_ceil(self.steps_per_update())
     }
 
+    /// This configuration with one `key=value` applied (the value in TOML syntax; bare words are
+    /// taken as strings). Unknown keys and ill-typed values are errors that name the key.
+    pub fn with_assignment(&self, assignment: &str) -> Result<TrainConfig> {
+        let Some((key, value)) = assignment.split_once('=') else {
+            anyhow::bail!("--set {assignment:?}: expected KEY=VALUE, e.g. --set combine=product");
+        };
+        let key = key.trim();
+        let mut table = toml::Table::try_from(self)?;
+        if !table.contains_key(key) {
+            let mut keys: Vec<_> = table.keys().cloned().collect();
+            keys.sort();
+            anyhow::bail!("--set {key}: unknown training option; valid: {}", keys.join(", "));
+        }
+        let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {}", value.trim()))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.trim().to_string()));
+        table.insert(key.to_string(), value);
+        toml::Value::Table(table)
+            .try_into()
+            .map_err(|e| anyhow::anyhow!("--set {assignment}: {}", e.to_string().trim_end()))
+    }
+
     /// Checks every value; errors name the field.
     pub fn validate(&self) -> Result<()> {
         ensure!(self.total_steps > 0, "train.total_steps must be positive");
@@ -265,5 +288,33 @@ impl TrainConfig {
             "train.*_hidden sizes must be positive"
         );
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn assignments_set_fields_and_bad_ones_name_the_problem() {
+        let config = TrainConfig::default().with_assignment("combine=product").unwrap();
+        assert_eq!(config.combine, Combine::Product);
+        let config = config.with_assignment("jump = 0.5").unwrap().with_assignment("num_envs=8").unwrap();
+        assert_eq!((config.jump, config.num_envs), (0.5, 8));
+        let err = config.with_assignment("jmp=0.5").unwrap_err().to_string();
+        assert!(err.contains("unknown training option") && err.contains("jump"), "{err}");
+        let err = config.with_assignment("num_envs=many").unwrap_err().to_string();
+        assert!(err.contains("num_envs"), "{err}");
+        let err = config.with_assignment("combine").unwrap_err().to_string();
+        assert!(err.contains("KEY=VALUE"), "{err}");
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let bad = TrainConfig { rollout_length: 25, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("train.rollout_length = 25"));
+        let bad = TrainConfig { jump: 1.5, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("train.jump = 1.5"));
+        assert_eq!(TrainConfig::default().codebook_entries(6), 6);
     }
 }

@@ -216,3 +216,35 @@ fn eval_loads_a_checkpoint_and_refuses_another_scenario() {
     assert!(!out.status.success() && err.contains("was trained on dcn-2") && err.contains("dcn-4"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn every_variant_and_option_trains_on_both_action_kinds() {
+    let continuous = Scenario::parse(
+        "ccn-2",
+        "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"continuous\"\n",
+    )
+    .unwrap();
+    let variants = [Variant::Cos, Variant::Mappo, Variant::CosNoGcp, Variant::CosNoGgp];
+    let mut cases: Vec<(String, RunConfig)> = Vec::new();
+    for variant in variants {
+        for scenario in [Scenario::load("dcn-2").unwrap(), continuous.clone()] {
+            let mut run = tiny(variant, 2);
+            run.train.jump = 0.0;
+            cases.push((format!("{} on {}", variant.name(), scenario.name), RunConfig::new(scenario, run.train)));
+        }
+    }
+    for (name, assignment) in [("joint codebook", "rl_grad_to_codebook=true"), ("product", "combine=product")] {
+        let mut run = tiny(Variant::Cos, 2);
+        run.train = run.train.with_assignment(assignment).unwrap().with_assignment("context_length=3").unwrap();
+        cases.push((format!("cos, {name}, context 3"), run));
+    }
+    for (k, (name, run)) in cases.into_iter().enumerate() {
+        let dir = temp_dir(&format!("variant-{k}"));
+        let summary = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true)
+            .unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        let eval = summary.last_eval.unwrap();
+        assert_eq!(eval.episodes, 8, "{name}");
+        assert!(eval.return_mean.is_finite() && (1.0..=25.0).contains(&eval.end_step_mean), "{name}: {eval:?}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
