@@ -332,7 +332,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         let last = meta.update == total_updates;
         if meta.step >= next_eval || last {
             let eval = evaluate(&run.scenario, &learner.policy, config, meta.step)?;
-            progress.println(format!(
+            let line = format!(
                 "step {:>9}  eval: return {:.2} +/- {:.2}, end step {:.2} +/- {:.2}, solved/won {:.0}%",
                 eval.step,
                 eval.return_mean,
@@ -340,7 +340,13 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
                 eval.end_step_mean,
                 eval.end_step_std,
                 100.0 * eval.success_rate
-            ));
+            );
+            // Off a terminal the bar hides itself; the evaluation lines still belong in the log.
+            match (progress.is_hidden(), quiet) {
+                (false, _) => progress.println(line),
+                (true, false) => eprintln!("{line}"),
+                (true, true) => {}
+            }
             eval_rows.push(eval);
             write_csv(&eval_csv, &eval_rows)?;
             next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
