@@ -31,8 +31,11 @@ pub enum Command {
     Eval {
         scenario: String,
         /// A run folder, or its checkpoints/latest.safetensors.
-        #[arg(long)]
-        checkpoint: PathBuf,
+        #[arg(long, required_unless_present = "random")]
+        checkpoint: Option<PathBuf>,
+        /// Evaluate uniformly random actions instead (the baseline), on the same episodes.
+        #[arg(long, conflicts_with_all = ["checkpoint", "greedy"])]
+        random: bool,
         #[arg(long, default_value_t = 100)]
         episodes: usize,
         /// Most likely actions instead of sampled ones.
@@ -144,9 +147,10 @@ impl From<ActionKind> for CnActions {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train(args) => run_train(args),
-        Command::Eval { scenario, checkpoint, episodes, greedy, csv } => {
-            run_eval(&scenario, &checkpoint, episodes, greedy, csv)
-        }
+        Command::Eval { scenario, checkpoint, random, episodes, greedy, csv } => match checkpoint {
+            Some(checkpoint) if !random => run_eval(&scenario, &checkpoint, episodes, greedy, csv),
+            _ => run_random_eval(&scenario, episodes, csv),
+        },
         Command::Bench(Bench::Cn { agents, batches, actions, seconds, peers, csv }) => {
             let spec = BenchSpec { agents, batches, actions: actions.into(), seconds };
             spec.validate()?;
@@ -265,6 +269,45 @@ fn run_train(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+fn run_random_eval(scenario: &str, episodes: usize, csv: Option<PathBuf>) -> Result<()> {
+    let scenario = Scenario::load(scenario)?;
+    if let EnvConfig::Grf(_) = scenario.env {
+        bail!("GRF evaluation is not built yet: it needs the gfootball bridge (scenario {} is valid)", scenario.name);
+    }
+    let seed = scenario.train.as_ref().map_or(0, |t| t.seed);
+    let results = train::random_episodes(&scenario, episodes, seed)?;
+    print_eval_summary(&format!("random actions on {}", scenario.name), 0, &results, "uniform random", csv)
+}
+
+/// Prints the summary of evaluation episodes and, with `csv`, writes one row per episode.
+fn print_eval_summary(
+    what: &str,
+    step: u64,
+    results: &[crate::env::EpisodeStats],
+    actions: &str,
+    csv: Option<PathBuf>,
+) -> Result<()> {
+    let row = train::summarise(step, results, actions == "greedy");
+    println!(
+        "{what}, {} episodes ({actions}): return {:.3} +/- {:.3}, end step {:.2} +/- {:.2}, solved {:.0}%",
+        row.episodes,
+        row.return_mean,
+        row.return_std,
+        row.end_step_mean,
+        row.end_step_std,
+        100.0 * row.success_rate
+    );
+    if let Some(path) = csv {
+        let mut writer = ::csv::Writer::from_writer(Vec::new());
+        writer.write_record(["episode", "return", "length", "end_step", "success"])?;
+        for (k, ep) in results.iter().enumerate() {
+            writer.serialize((k, ep.episode_return, ep.length, ep.end_step, ep.success))?;
+        }
+        crate::io::write_atomic(&path, &writer.into_inner()?)?;
+    }
+    Ok(())
+}
+
 fn run_eval(
     scenario: &str,
     checkpoint_path: &std::path::Path,
@@ -300,30 +343,8 @@ fn run_eval(
     let mut learner = train::Learner::new(&meta.env_info, &run.train);
     learner.load(&dir, false)?;
     let results = train::run_episodes(&scenario, &learner.policy, &run.train, episodes, greedy, meta.step)?;
-    let row = train::summarise(meta.step, &results, greedy);
-    println!(
-        "{} on {} after {} steps, {} episodes ({}): return {:.3} +/- {:.3}, end step {:.2} +/- {:.2}, solved {:.0}%",
-        meta.variant.name(),
-        scenario.name,
-        meta.step,
-        row.episodes,
-        if greedy { "greedy" } else { "sampled" },
-        row.return_mean,
-        row.return_std,
-        row.end_step_mean,
-        row.end_step_std,
-        100.0 * row.success_rate
-    );
-    if let Some(path) = csv {
-        let mut writer = ::csv::Writer::from_writer(Vec::new());
-        for (k, ep) in results.iter().enumerate() {
-            writer.serialize((k, ep.episode_return, ep.length, ep.end_step, ep.success))?;
-        }
-        let mut bytes = b"episode,return,length,end_step,success\n".to_vec();
-        bytes.extend(writer.into_inner()?);
-        crate::io::write_atomic(&path, &bytes)?;
-    }
-    Ok(())
+    let what = format!("{} on {} after {} steps", meta.variant.name(), scenario.name, meta.step);
+    print_eval_summary(&what, meta.step, &results, if greedy { "greedy" } else { "sampled" }, csv)
 }
 
 fn doctor() -> Result<()> {

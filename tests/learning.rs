@@ -214,6 +214,9 @@ fn eval_loads_a_checkpoint_and_refuses_another_scenario() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("was trained on dcn-2") && err.contains("dcn-4"), "{err}");
+    let out = std::process::Command::new(bin).args(["eval", "dcn-2", "--random", "--episodes", "20"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout.contains("random actions on dcn-2, 20 episodes"), "{stdout}");
     std::fs::remove_dir_all(dir).unwrap();
 }
 
