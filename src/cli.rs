@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 use crate::bench::cn::{self as cn_bench, BenchSpec};
 use crate::config::Variant;
-use crate::env::cn::{CnActions, CnVecEnv};
+use crate::env::cn::CnActions;
 use crate::env::VecEnv;
 use crate::scenario::{EnvConfig, Scenario};
 use crate::train::{self, checkpoint, RunConfig, Start};
@@ -196,8 +196,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 let scenario = Scenario::load(name)?;
                 match &scenario.env {
                     EnvConfig::Cn(cn) => {
-                        let env = CnVecEnv::new(cn.clone(), 1, 0)?;
-                        let info = env.info();
+                        let info = cn.info();
                         let actions = match info.action_space {
                             crate::env::ActionSpace::Discrete { n } => format!("{n} discrete"),
                             crate::env::ActionSpace::Continuous { dim, .. } => format!("{dim}-D real"),

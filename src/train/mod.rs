@@ -404,6 +404,11 @@ pub fn evaluate(scenario: &Scenario, policy: &Policy, config: &TrainConfig, step
     Ok(summarise(step, &episodes, config.eval_greedy))
 }
 
+/// The evaluation environments of `seed`: up to 32 stepped together, whatever policy acts.
+fn eval_env(scenario: &Scenario, episodes: usize, seed: u64) -> Result<Box<dyn VecEnv>> {
+    make_env(scenario, episodes.clamp(1, 32), seed, Stream::EvalEnv)
+}
+
 /// `episodes` evaluation episodes of `policy` (GCP acting as it would at `step`).
 pub fn run_episodes(
     scenario: &Scenario,
@@ -413,8 +418,7 @@ pub fn run_episodes(
     greedy: bool,
     step: u64,
 ) -> Result<Vec<EpisodeStats>> {
-    let envs = episodes.clamp(1, 32);
-    let env = make_env(scenario, envs, config.seed, Stream::EvalEnv)?;
+    let env = eval_env(scenario, episodes, config.seed)?;
     let mut runner = Runner::new(env, policy, config.context_length as i64)?;
     runner.evaluate(policy, episodes, policy.gcp_acts(step, config), greedy)
 }
@@ -440,9 +444,8 @@ fn progress_bar(total: u64, position: u64, quiet: bool) -> indicatif::ProgressBa
 pub fn random_episodes(scenario: &Scenario, episodes: usize, seed: u64) -> Result<Vec<EpisodeStats>> {
     use crate::env::{ActionSpace, Actions, StepBuffers};
     use rand::RngExt;
-    let envs = episodes.clamp(1, 32);
-    let mut env = make_env(scenario, envs, seed, Stream::EvalEnv)?;
-    let info = env.info().clone();
+    let mut env = eval_env(scenario, episodes, seed)?;
+    let (info, envs) = (env.info().clone(), env.num_envs());
     let mut out = StepBuffers::new(&info, envs);
     env.reset(&mut out)?;
     let mut rng = seeding::rng(seed, Stream::Bench, 1);
