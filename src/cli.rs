@@ -8,8 +8,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use crate::bench::cn::{self as cn_bench, BenchSpec};
 use crate::config::Variant;
 use crate::env::cn::CnActions;
-use crate::env::VecEnv;
-use crate::scenario::{EnvConfig, Scenario};
+use crate::scenario::Scenario;
 use crate::train::{self, checkpoint, RunConfig, Start};
 
 #[derive(Parser, Debug)]
@@ -52,6 +51,15 @@ pub enum Command {
     Scenarios,
     /// Check the set-up: libtorch, the embedded Python bound to .venv, the gfootball engine.
     Doctor,
+    /// (internal) Host gfootball engines for a trainer, over stdin/stdout.
+    #[command(name = "__grf-worker", hide = true)]
+    GrfWorker {
+        #[arg(long)]
+        envs: usize,
+        /// The scenario's [env] table, as TOML.
+        #[arg(long)]
+        config: String,
+    },
 }
 
 #[derive(clap::Args, Debug)]
@@ -115,6 +123,30 @@ pub enum Bench {
         #[arg(long)]
         csv: Option<PathBuf>,
     },
+    /// GRF bridge steps/s with random actions against a plain Python loop over the same
+    /// scenario, 1 process each and then W each; with --train, the training loop against it.
+    Grf {
+        #[arg(long, default_value = "3vs1")]
+        scenario: String,
+        /// Worker processes of the parallel measurements (default: one per core).
+        #[arg(long)]
+        workers: Option<usize>,
+        /// Environments each worker hosts.
+        #[arg(long, default_value_t = 1)]
+        envs_per_worker: usize,
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Stepping before each measured window (engines warm up, resets spread out).
+        #[arg(long, default_value_t = 3.0)]
+        warmup: f64,
+        /// Also measure `train SCENARIO` for these variants (a few updates each) against the
+        /// worker pool alone with the training batch.
+        #[arg(long, value_delimiter = ',')]
+        train: Vec<Variant>,
+        /// Updates measured per variant with --train.
+        #[arg(long, default_value_t = 3)]
+        updates: u64,
+    },
     /// Steps/s of the whole training loop per variant, with MAPPO's in the same run.
     Train {
         #[arg(long, value_delimiter = ',', default_value = "dcn-4,dcn-10,ccn-4")]
@@ -171,6 +203,9 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Bench(Bench::Grf { scenario, workers, envs_per_worker, seconds, warmup, train, updates }) => {
+            crate::bench::grf::report(&scenario, workers, envs_per_worker, seconds, warmup, &train, updates)
+        }
         Command::Bench(Bench::Train { scenarios, variants, updates, threads }) => {
             println!("training loop throughput, {updates} updates each (median), {threads} thread(s), GCP acting from the start");
             println!("{:<12} {:<12} {:>14} {:>10}", "scenario", "variant", "env steps/s", "x mappo");
@@ -194,29 +229,23 @@ pub fn run(cli: Cli) -> Result<()> {
             );
             for name in Scenario::builtin_names() {
                 let scenario = Scenario::load(name)?;
-                match &scenario.env {
-                    EnvConfig::Cn(cn) => {
-                        let info = cn.info();
-                        let actions = match info.action_space {
-                            crate::env::ActionSpace::Discrete { n } => format!("{n} discrete"),
-                            crate::env::ActionSpace::Continuous { dim, .. } => format!("{dim}-D real"),
-                        };
-                        println!(
-                            "{name:<20} {:>6} {:>8} {:>9} {actions:>12} {:>6}  {}",
-                            info.n_agents, info.obs_dim, info.state_dim, info.episode_limit, scenario.description
-                        );
-                    }
-                    EnvConfig::Grf(grf) => {
-                        println!(
-                            "{name:<20} {:>6} {:>8} {:>9} {:>12} {:>6}  {}",
-                            grf.controlled_players, 115, "-", "19 discrete", "-", scenario.description
-                        )
-                    }
-                }
+                let info = scenario.env.info();
+                let actions = match info.action_space {
+                    crate::env::ActionSpace::Discrete { n } => format!("{n} discrete"),
+                    crate::env::ActionSpace::Continuous { dim, .. } => format!("{dim}-D real"),
+                };
+                println!(
+                    "{name:<20} {:>6} {:>8} {:>9} {actions:>12} {:>6}  {}",
+                    info.n_agents, info.obs_dim, info.state_dim, info.episode_limit, scenario.description
+                );
             }
             Ok(())
         }
         Command::Doctor => doctor(),
+        Command::GrfWorker { envs, config } => {
+            let config: crate::scenario::GrfConfig = toml::from_str(&config)?;
+            crate::env::grf::worker::serve(&config, envs)
+        }
     }
 }
 
@@ -230,9 +259,6 @@ fn run_train(args: TrainArgs) -> Result<()> {
         }
         None => {
             let scenario = Scenario::load(args.scenario.as_deref().expect("clap requires it"))?;
-            if let EnvConfig::Grf(_) = scenario.env {
-                bail!("GRF training is not built yet: it needs the gfootball bridge, the next piece of work (scenario {} is valid)", scenario.name);
-            }
             let mut config = scenario.train.clone().unwrap_or_default();
             macro_rules! set {
                 ($($flag:ident => $field:ident),*) => { $(if let Some(v) = args.$flag { config.$field = v; })* };
@@ -254,27 +280,16 @@ fn run_train(args: TrainArgs) -> Result<()> {
         summary.meta.step, summary.meta.update, summary.meta.episodes, summary.meta.wall_s
     );
     if let Some(eval) = summary.last_eval {
-        println!(
-            "final evaluation ({} episodes, {}): return {:.3} +/- {:.3}, end step {:.2} +/- {:.2}, solved {:.0}%",
-            eval.episodes,
-            if eval.greedy { "greedy" } else { "sampled" },
-            eval.return_mean,
-            eval.return_std,
-            eval.end_step_mean,
-            eval.end_step_std,
-            100.0 * eval.success_rate
-        );
+        let actions = if eval.greedy { "greedy" } else { "sampled" };
+        println!("final evaluation ({} episodes, {actions}): {}", eval.episodes, eval.describe());
     }
     Ok(())
 }
 
 fn run_random_eval(scenario: &str, episodes: usize, csv: Option<PathBuf>) -> Result<()> {
     let scenario = Scenario::load(scenario)?;
-    if let EnvConfig::Grf(_) = scenario.env {
-        bail!("GRF evaluation is not built yet: it needs the gfootball bridge (scenario {} is valid)", scenario.name);
-    }
-    let seed = scenario.train.as_ref().map_or(0, |t| t.seed);
-    let results = train::random_episodes(&scenario, episodes, seed)?;
+    let config = scenario.train.clone().unwrap_or_default();
+    let results = train::random_episodes(&scenario, episodes, config.seed, &train::Hosting::of(&config, None))?;
     print_eval_summary(&format!("random actions on {}", scenario.name), 0, &results, "uniform random", csv)
 }
 
@@ -287,20 +302,13 @@ fn print_eval_summary(
     csv: Option<PathBuf>,
 ) -> Result<()> {
     let row = train::summarise(step, results, actions == "greedy");
-    println!(
-        "{what}, {} episodes ({actions}): return {:.3} +/- {:.3}, end step {:.2} +/- {:.2}, solved {:.0}%",
-        row.episodes,
-        row.return_mean,
-        row.return_std,
-        row.end_step_mean,
-        row.end_step_std,
-        100.0 * row.success_rate
-    );
+    println!("{what}, {} episodes ({actions}): {}", row.episodes, row.describe());
     if let Some(path) = csv {
         let mut writer = ::csv::Writer::from_writer(Vec::new());
-        writer.write_record(["episode", "return", "length", "end_step", "success"])?;
+        writer.write_record(["episode", "return", "length", "end_step", "success", "goals_for", "goals_against"])?;
         for (k, ep) in results.iter().enumerate() {
-            writer.serialize((k, ep.episode_return, ep.length, ep.end_step, ep.success))?;
+            let (goals_for, against) = ep.score.map_or((None, None), |s| (Some(s.goals_for), Some(s.goals_against)));
+            writer.serialize((k, ep.episode_return, ep.length, ep.end_step, ep.success, goals_for, against))?;
         }
         crate::io::write_atomic(&path, &writer.into_inner()?)?;
     }
@@ -318,11 +326,8 @@ fn run_eval(
     let dir = checkpoint::run_dir_of(checkpoint_path);
     let run = RunConfig::read(&dir)?;
     let meta = checkpoint::load_meta(&dir)?;
-    if let EnvConfig::Grf(_) = scenario.env {
-        bail!("GRF evaluation is not built yet: it needs the gfootball bridge (scenario {} is valid)", scenario.name);
-    }
-    let env = train::make_env(&scenario, 1, 0, crate::seeding::Stream::EvalEnv)?;
-    if *env.info() != meta.env_info {
+    let info = scenario.env.info();
+    if info != meta.env_info {
         bail!(
             "the checkpoint in {} was trained on {} ({} agents, obs {}, state {}, {:?}); scenario {} has {} agents, obs {}, state {}, {:?}",
             dir.display(),
@@ -332,10 +337,10 @@ fn run_eval(
             meta.env_info.state_dim,
             meta.env_info.action_space,
             scenario.name,
-            env.info().n_agents,
-            env.info().obs_dim,
-            env.info().state_dim,
-            env.info().action_space
+            info.n_agents,
+            info.obs_dim,
+            info.state_dim,
+            info.action_space
         );
     }
     tch::set_num_threads(run.train.threads as i32);

@@ -73,6 +73,11 @@ pub struct TrainConfig {
     pub rollout_length: usize,
     /// libtorch intra-op threads. One is the safe default on a shared 2-core machine.
     pub threads: usize,
+    /// GRF: engine worker processes (0: one per core). The environments are split among them.
+    pub workers: usize,
+    /// GRF: a worker that takes longer than this (seconds) over one batch step is killed and
+    /// replaced.
+    pub worker_timeout_s: f64,
 
     // PPO (common MAPPO practice).
     pub gamma: f64,
@@ -146,6 +151,8 @@ impl Default for TrainConfig {
             num_envs: 32,
             rollout_length: 100,
             threads: 1,
+            workers: 0,
+            worker_timeout_s: 60.0,
             gamma: 0.99,
             gae_lambda: 0.95,
             clip: 0.2,
@@ -248,6 +255,12 @@ impl TrainConfig {
         );
         ensure!((1..=64).contains(&self.threads), "train.threads = {}: must be between 1 and 64", self.threads);
         ensure!(self.epochs > 0, "train.epochs must be positive");
+        ensure!(self.workers <= 256, "train.workers = {}: at most 256 (0 means one per core)", self.workers);
+        ensure!(
+            self.worker_timeout_s.is_finite() && self.worker_timeout_s >= 1.0,
+            "train.worker_timeout_s = {}: must be at least 1 second",
+            self.worker_timeout_s
+        );
         for (name, v) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda), ("jump", self.jump)] {
             ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
         }

@@ -24,6 +24,13 @@ pub struct GrfConfig {
     pub controlled_players: usize,
     pub representation: String,
     pub rewards: String,
+    /// The engine's episode length (`game_duration`: 400 in every academy scenario).
+    #[serde(default = "academy_episode_limit")]
+    pub episode_limit: usize,
+}
+
+fn academy_episode_limit() -> usize {
+    400
 }
 
 impl GrfConfig {
@@ -44,6 +51,16 @@ impl GrfConfig {
 pub enum EnvConfig {
     Cn(CnConfig),
     Grf(GrfConfig),
+}
+
+impl EnvConfig {
+    /// The shapes of the scenario's environment, without building one.
+    pub fn info(&self) -> crate::env::EnvInfo {
+        match self {
+            EnvConfig::Cn(cn) => cn.info(),
+            EnvConfig::Grf(grf) => crate::env::grf::info(grf),
+        }
+    }
 }
 
 /// A scenario file.

@@ -49,6 +49,12 @@ pub fn derive_seed(run_seed: u64, purpose: Stream, index: u64) -> u64 {
     mix(mix(mix(run_seed) ^ purpose.tag()) ^ index)
 }
 
+/// The seed of episode `episode` of the environment whose stream seed is `env_seed` (engines
+/// that are seeded per episode, such as gfootball, take one of these at every reset).
+pub fn episode_seed(env_seed: u64, episode: u64) -> u64 {
+    mix(mix(env_seed) ^ episode)
+}
+
 /// A generator for stream `(purpose, index)` of the run seeded with `run_seed`.
 pub fn rng(run_seed: u64, purpose: Stream, index: u64) -> Rng {
     Rng::seed_from_u64(derive_seed(run_seed, purpose, index))

@@ -6,6 +6,7 @@
 //! Finished environments reset themselves inside `step`; what ended is reported per episode.
 
 pub mod cn;
+pub mod grf;
 
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
@@ -124,6 +125,14 @@ impl StepBuffers {
     }
 }
 
+/// Environments that run in worker processes: how often one was lost and what that cost.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Health {
+    pub restarts: u64,
+    /// Episodes that were under way in a lost worker and were dropped (never reported).
+    pub dropped_episodes: u64,
+}
+
 /// E environments of N agents stepped together, with automatic reset.
 pub trait VecEnv {
     fn info(&self) -> &EnvInfo;
@@ -133,6 +142,10 @@ pub trait VecEnv {
     /// Applies one action per agent in every environment. An invalid action is an error and
     /// changes nothing.
     fn step(&mut self, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()>;
+    /// Worker restarts so far (environments that run in-process never lose any).
+    fn health(&self) -> Health {
+        Health::default()
+    }
 }
 
 /// Checks that an action buffer has the shape `info` and `num_envs` call for.
@@ -190,5 +203,8 @@ impl<T: VecEnv + ?Sized> VecEnv for Box<T> {
     }
     fn step(&mut self, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
         (**self).step(actions, out)
+    }
+    fn health(&self) -> Health {
+        (**self).health()
     }
 }

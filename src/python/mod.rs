@@ -15,6 +15,8 @@ use std::{
 use anyhow::{anyhow, bail, Result};
 use pyo3::{ffi, prelude::*, types::PyModule};
 
+pub mod engine;
+
 /// The set-up command named whenever the venv is missing or broken.
 pub const SETUP_HINT: &str = "run `make setup` (scripts/setup.sh) in the cos-grf checkout";
 

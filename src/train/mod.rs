@@ -17,7 +17,8 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 
 use crate::config::TrainConfig;
-use crate::env::{cn::CnVecEnv, EpisodeStats, VecEnv};
+use crate::env::grf::{pool::PoolOptions, GrfVecEnv, Placement};
+use crate::env::{cn::CnVecEnv, EpisodeStats, Health, VecEnv};
 use crate::model::{optim::Adam, policy::Policy};
 use crate::scenario::{EnvConfig, Scenario};
 use crate::seeding::{self, Stream};
@@ -59,7 +60,10 @@ pub struct TrainRow {
     /// Mean return of the training episodes that ended in this rollout (empty if none did).
     pub return_mean: Option<f64>,
     pub end_step_mean: Option<f64>,
+    /// CN: solved; GRF: won.
     pub success_rate: Option<f64>,
+    /// GRF only: goals scored minus goals conceded, per episode.
+    pub goal_diff_mean: Option<f64>,
     pub policy_loss: f64,
     pub value_loss: f64,
     pub entropy: f64,
@@ -77,6 +81,9 @@ pub struct TrainRow {
     pub gcp_active: bool,
     pub steps_per_s: f64,
     pub wall_s: f64,
+    /// GRF: engine workers replaced so far, and the episodes they held (dropped, not counted).
+    pub worker_restarts: u64,
+    pub dropped_episodes: u64,
 }
 
 /// One row of `eval.csv`.
@@ -88,8 +95,30 @@ pub struct EvalRow {
     pub return_std: f64,
     pub end_step_mean: f64,
     pub end_step_std: f64,
+    /// CN: solved; GRF: won.
     pub success_rate: f64,
+    /// GRF only.
+    pub goals_for_mean: Option<f64>,
+    pub goals_against_mean: Option<f64>,
     pub greedy: bool,
+}
+
+impl EvalRow {
+    /// One line: return, end steps, and solved (CN) or win rate and goals (GRF).
+    pub fn describe(&self) -> String {
+        let mut line = format!(
+            "return {:.3} +/- {:.3}, end step {:.2} +/- {:.2}",
+            self.return_mean, self.return_std, self.end_step_mean, self.end_step_std
+        );
+        match (self.goals_for_mean, self.goals_against_mean) {
+            (Some(goals_for), Some(against)) => line += &format!(
+                ", win rate {:.0}%, goals for {goals_for:.2} against {against:.2} per episode",
+                100.0 * self.success_rate
+            ),
+            _ => line += &format!(", solved {:.0}%", 100.0 * self.success_rate),
+        }
+        line
+    }
 }
 
 /// Mean and (population) standard deviation.
@@ -112,18 +141,57 @@ pub fn summarise(step: u64, episodes: &[EpisodeStats], greedy: bool) -> EvalRow 
         end_step_mean,
         end_step_std,
         success_rate: episodes.iter().filter(|e| e.success).count() as f64 / episodes.len().max(1) as f64,
+        goals_for_mean: mean_score(episodes, |s| s.goals_for),
+        goals_against_mean: mean_score(episodes, |s| s.goals_against),
         greedy,
     }
 }
 
+/// The mean of a score count over episodes, if they are football episodes.
+fn mean_score(episodes: &[EpisodeStats], count: impl Fn(&crate::env::Score) -> u32) -> Option<f64> {
+    let scores: Vec<f64> = episodes.iter().filter_map(|e| e.score.as_ref().map(|s| f64::from(count(s)))).collect();
+    (!scores.is_empty()).then(|| mean_std(&scores).0)
+}
+
+/// How a batch's GRF engines are hosted (CN runs in-process and ignores it).
+#[derive(Clone, Debug, Default)]
+pub struct Hosting {
+    /// Worker processes; 0: one per core.
+    pub workers: usize,
+    /// A worker silent for longer than this over one step is replaced; 0: the default.
+    pub timeout_s: f64,
+    /// Where the workers' stderr is appended.
+    pub log: Option<PathBuf>,
+}
+
+impl Hosting {
+    pub fn of(config: &TrainConfig, log: Option<PathBuf>) -> Hosting {
+        Hosting { workers: config.workers, timeout_s: config.worker_timeout_s, log }
+    }
+
+    fn placement(&self) -> Placement {
+        let mut options = PoolOptions { log: self.log.clone(), ..PoolOptions::default() };
+        if self.timeout_s > 0.0 {
+            options.step_timeout = std::time::Duration::from_secs_f64(self.timeout_s);
+        }
+        match self.workers {
+            0 => Placement::per_core(options),
+            workers => Placement::Workers { workers, options },
+        }
+    }
+}
+
 /// Environments for a scenario: `num_envs` of them, the stream `(seed, purpose)`.
-pub fn make_env(scenario: &Scenario, num_envs: usize, seed: u64, purpose: Stream) -> Result<Box<dyn VecEnv>> {
+pub fn make_env(
+    scenario: &Scenario,
+    num_envs: usize,
+    seed: u64,
+    purpose: Stream,
+    hosting: &Hosting,
+) -> Result<Box<dyn VecEnv>> {
     match &scenario.env {
         EnvConfig::Cn(cn) => Ok(Box::new(CnVecEnv::with_first_index(cn.clone(), num_envs, seed, 0, purpose)?)),
-        EnvConfig::Grf(_) => bail!(
-            "GRF environments are not built yet: the gfootball bridge is the next piece of work (scenario {} is valid)",
-            scenario.name
-        ),
+        EnvConfig::Grf(grf) => Ok(Box::new(GrfVecEnv::new(grf, num_envs, seed, purpose, hosting.placement())?)),
     }
 }
 
@@ -256,7 +324,8 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     let segment = resumed.as_ref().map_or(0, |m| m.segments);
     tch::manual_seed(seeding::derive_seed(config.seed, Stream::Torch, segment) as i64);
     let env_seed = if segment == 0 { config.seed } else { seeding::derive_seed(config.seed, Stream::Resume, segment) };
-    let env = make_env(&run.scenario, config.num_envs, env_seed, Stream::Env)?;
+    let hosting = Hosting::of(config, Some(dir.join("workers.log")));
+    let env = make_env(&run.scenario, config.num_envs, env_seed, Stream::Env, &hosting)?;
     let info = env.info().clone();
     let mut learner = Learner::new(&info, config);
     let mut meta = CheckpointMeta {
@@ -319,28 +388,16 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             &stats,
             gcp_active,
             config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
+            runner.env.health(),
         );
         progress.set_position(meta.step.min(config.total_steps));
-        progress.set_message(format!(
-            "return {} end step {} | {:.0} steps/s",
-            row.return_mean.map_or("-".into(), |v| format!("{v:.2}")),
-            row.end_step_mean.map_or("-".into(), |v| format!("{v:.1}")),
-            row.steps_per_s
-        ));
+        progress.set_message(progress_message(&row));
         train_rows.push(row);
         write_csv(&train_csv, &train_rows)?;
         let last = meta.update == total_updates;
         if meta.step >= next_eval || last {
             let eval = evaluate(&run.scenario, &learner.policy, config, meta.step)?;
-            let line = format!(
-                "step {:>9}  eval: return {:.2} +/- {:.2}, end step {:.2} +/- {:.2}, solved/won {:.0}%",
-                eval.step,
-                eval.return_mean,
-                eval.return_std,
-                eval.end_step_mean,
-                eval.end_step_std,
-                100.0 * eval.success_rate
-            );
+            let line = format!("step {:>9}  eval: {}", eval.step, eval.describe());
             // Off a terminal the bar hides itself; the evaluation lines still belong in the log.
             match (progress.is_hidden(), quiet) {
                 (false, _) => progress.println(line),
@@ -360,12 +417,28 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     Ok(RunSummary { dir, meta, last_eval: eval_rows.last().cloned() })
 }
 
+/// The progress bar's message: the last rollout's episodes and the speed.
+fn progress_message(row: &TrainRow) -> String {
+    let show = |v: Option<f64>, digits: usize| v.map_or("-".into(), |v| format!("{v:.digits$}"));
+    let mut message =
+        format!("return {} end step {}", show(row.return_mean, 2), show(row.end_step_mean, 1));
+    if row.goal_diff_mean.is_some() {
+        let win = row.success_rate.map(|r| 100.0 * r);
+        message += &format!(" win {}% goal diff {}", show(win, 0), show(row.goal_diff_mean, 2));
+    }
+    if row.worker_restarts > 0 {
+        message += &format!(" | {} worker restarts", row.worker_restarts);
+    }
+    message + &format!(" | {:.0} steps/s", row.steps_per_s)
+}
+
 fn train_row(
     meta: &CheckpointMeta,
     episodes: &[EpisodeStats],
     stats: &UpdateStats,
     gcp_active: bool,
     steps_per_s: f64,
+    health: Health,
 ) -> TrainRow {
     let mean = |f: &dyn Fn(&EpisodeStats) -> f64| {
         (!episodes.is_empty()).then(|| episodes.iter().map(f).sum::<f64>() / episodes.len() as f64)
@@ -377,6 +450,9 @@ fn train_row(
         return_mean: mean(&|e| e.episode_return),
         end_step_mean: mean(&|e| e.end_step as f64),
         success_rate: mean(&|e| f64::from(u8::from(e.success))),
+        goal_diff_mean: mean_score(episodes, |s| s.goals_for)
+            .zip(mean_score(episodes, |s| s.goals_against))
+            .map(|(f, a)| f - a),
         policy_loss: stats.policy_loss,
         value_loss: stats.value_loss,
         entropy: stats.entropy,
@@ -394,6 +470,8 @@ fn train_row(
         gcp_active,
         steps_per_s,
         wall_s: meta.wall_s,
+        worker_restarts: health.restarts,
+        dropped_episodes: health.dropped_episodes,
     }
 }
 
@@ -405,8 +483,8 @@ pub fn evaluate(scenario: &Scenario, policy: &Policy, config: &TrainConfig, step
 }
 
 /// The evaluation environments of `seed`: up to 32 stepped together, whatever policy acts.
-fn eval_env(scenario: &Scenario, episodes: usize, seed: u64) -> Result<Box<dyn VecEnv>> {
-    make_env(scenario, episodes.clamp(1, 32), seed, Stream::EvalEnv)
+fn eval_env(scenario: &Scenario, episodes: usize, seed: u64, hosting: &Hosting) -> Result<Box<dyn VecEnv>> {
+    make_env(scenario, episodes.clamp(1, 32), seed, Stream::EvalEnv, hosting)
 }
 
 /// `episodes` evaluation episodes of `policy` (GCP acting as it would at `step`).
@@ -418,7 +496,7 @@ pub fn run_episodes(
     greedy: bool,
     step: u64,
 ) -> Result<Vec<EpisodeStats>> {
-    let env = eval_env(scenario, episodes, config.seed)?;
+    let env = eval_env(scenario, episodes, config.seed, &Hosting::of(config, None))?;
     let mut runner = Runner::new(env, policy, config.context_length as i64)?;
     runner.evaluate(policy, episodes, policy.gcp_acts(step, config), greedy)
 }
@@ -441,10 +519,15 @@ fn progress_bar(total: u64, position: u64, quiet: bool) -> indicatif::ProgressBa
 
 /// `episodes` episodes of uniformly random actions on the evaluation environments of `seed`:
 /// the baseline every learning result is compared with.
-pub fn random_episodes(scenario: &Scenario, episodes: usize, seed: u64) -> Result<Vec<EpisodeStats>> {
+pub fn random_episodes(
+    scenario: &Scenario,
+    episodes: usize,
+    seed: u64,
+    hosting: &Hosting,
+) -> Result<Vec<EpisodeStats>> {
     use crate::env::{ActionSpace, Actions, StepBuffers};
     use rand::RngExt;
-    let mut env = eval_env(scenario, episodes, seed)?;
+    let mut env = eval_env(scenario, episodes, seed, hosting)?;
     let (info, envs) = (env.info().clone(), env.num_envs());
     let mut out = StepBuffers::new(&info, envs);
     env.reset(&mut out)?;

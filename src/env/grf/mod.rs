@@ -1,0 +1,357 @@
+//! Google Research Football as a [`VecEnv`]: E gfootball engines spread over W worker processes
+//! (or run in this process), each engine seeded per episode from the run seed.
+//!
+//! - Observations: each controlled player's `simple115v2` vector (115 floats).
+//! - Global state for the critic: the part of `simple115v2` that every player shares, i.e. all
+//!   of it but the active-player one-hot (entries 97..108): 104 floats. The players' vectors
+//!   differ only in that one-hot, so concatenating them (the CN choice) would repeat the same
+//!   104 numbers N times; marlbenchmark/on-policy gives its critic each agent's own vector, which
+//!   suits a per-agent value, while ours is one value per environment.
+//! - Reward: the team reward, the sum of the controlled players' `scoring,checkpoints` rewards,
+//!   written into every player's slot (the [`VecEnv`] convention).
+//! - An episode ends on a goal, a lost ball or possession, or at the engine's 400 steps. Only the
+//!   last is a truncation (the value is bootstrapped there): the simple115v2 observation carries
+//!   no clock, so to the policy that cut is not part of the task.
+//! - A worker that dies or hangs is replaced; the episodes it held are dropped (counted in
+//!   [`GrfVecEnv::health`], never reported as episodes), and those environments start afresh.
+
+pub mod batch;
+pub mod pool;
+pub mod protocol;
+pub mod worker;
+
+use std::ops::Range;
+
+use anyhow::{bail, Result};
+
+use crate::env::{
+    check_action_shape, check_buffers, ActionSpace, Actions, EnvInfo, EpisodeStats, Health, Score, StepBuffers, VecEnv,
+};
+use crate::python::engine::{ACTIONS, OBS_DIM};
+use crate::scenario::GrfConfig;
+use crate::seeding::{self, Stream};
+use batch::{BatchStep, EngineBatch};
+use pool::{Outcome, PoolOptions, WorkerPool};
+use protocol::{Reply, Request};
+
+/// The active-player one-hot of simple115v2, left out of the global state.
+const ACTIVE_PLAYER: Range<usize> = 97..108;
+pub const STATE_DIM: usize = OBS_DIM - (ACTIVE_PLAYER.end - ACTIVE_PLAYER.start);
+
+/// The shapes of a GRF scenario.
+pub fn info(config: &GrfConfig) -> EnvInfo {
+    EnvInfo {
+        n_agents: config.controlled_players,
+        obs_dim: OBS_DIM,
+        state_dim: STATE_DIM,
+        action_space: ActionSpace::Discrete { n: ACTIONS },
+        episode_limit: config.episode_limit,
+    }
+}
+
+/// Writes the global state (see the module notes) of one environment from its first player's
+/// observation.
+pub fn global_state(first_player_obs: &[f32], state: &mut [f32]) {
+    let (head, tail) = state.split_at_mut(ACTIVE_PLAYER.start);
+    head.copy_from_slice(&first_player_obs[..ACTIVE_PLAYER.start]);
+    tail.copy_from_slice(&first_player_obs[ACTIVE_PLAYER.end..OBS_DIM]);
+}
+
+/// Where the engines run.
+#[derive(Clone, Debug)]
+pub enum Placement {
+    /// In this process, one after another (no parallelism; for evaluation of a few episodes,
+    /// tests and the bridge benchmark).
+    InProcess,
+    /// In `workers` worker processes, the environments split as evenly as possible.
+    Workers { workers: usize, options: PoolOptions },
+}
+
+impl Placement {
+    /// One worker per core (at most one per environment).
+    pub fn per_core(options: PoolOptions) -> Placement {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Placement::Workers { workers: cores, options }
+    }
+}
+
+enum Backend {
+    InProcess(EngineBatch),
+    Workers { pool: WorkerPool, ranges: Vec<Range<usize>> },
+}
+
+pub struct GrfVecEnv {
+    info: EnvInfo,
+    backend: Backend,
+    /// Per environment: the seed of its stream, and how many episodes it has started.
+    env_seeds: Vec<u64>,
+    episodes_started: Vec<u64>,
+    episode_return: Vec<f64>,
+    episode_length: Vec<usize>,
+    score: Vec<Score>,
+    health: Health,
+    /// The last error a lost worker reported, for the log.
+    last_loss: Option<String>,
+}
+
+impl GrfVecEnv {
+    /// `num_envs` environments of `config`; environment `i`'s episodes are seeded from the
+    /// stream `(seed, stream, i)`.
+    pub fn new(config: &GrfConfig, num_envs: usize, seed: u64, stream: Stream, placement: Placement) -> Result<GrfVecEnv> {
+        config.validate()?;
+        if num_envs == 0 {
+            bail!("a GRF batch needs at least one environment");
+        }
+        let backend = match placement {
+            Placement::InProcess => Backend::InProcess(EngineBatch::new(config, num_envs)?),
+            Placement::Workers { workers, options } => {
+                let ranges = split(num_envs, workers.clamp(1, num_envs));
+                let sizes: Vec<usize> = ranges.iter().map(|r| r.len()).collect();
+                Backend::Workers { pool: WorkerPool::start(config, &sizes, options)?, ranges }
+            }
+        };
+        Ok(GrfVecEnv {
+            info: info(config),
+            backend,
+            env_seeds: (0..num_envs as u64).map(|i| seeding::derive_seed(seed, stream, i)).collect(),
+            episodes_started: vec![0; num_envs],
+            episode_return: vec![0.0; num_envs],
+            episode_length: vec![0; num_envs],
+            score: vec![Score::default(); num_envs],
+            health: Health::default(),
+            last_loss: None,
+        })
+    }
+
+    /// What the last lost worker died of.
+    pub fn last_loss(&self) -> Option<&str> {
+        self.last_loss.as_deref()
+    }
+
+    /// Worker process ids (empty in-process).
+    pub fn worker_pids(&self) -> Vec<u32> {
+        match &self.backend {
+            Backend::InProcess(_) => Vec::new(),
+            Backend::Workers { pool, .. } => pool.pids(),
+        }
+    }
+
+    /// The seed for the next episode of environment `e` (advancing its count).
+    fn next_seed(&mut self, e: usize) -> u64 {
+        self.episodes_started[e] += 1;
+        seeding::episode_seed(self.env_seeds[e], self.episodes_started[e] - 1)
+    }
+
+    fn begin_episode(&mut self, e: usize) {
+        self.episode_return[e] = 0.0;
+        self.episode_length[e] = 0;
+        self.score[e] = Score::default();
+    }
+
+    /// The seeds each environment will start its next episode from if this step ends it (the
+    /// count advances only for those that do end).
+    fn peek_seeds(&self, range: Range<usize>) -> Vec<u64> {
+        range.map(|e| seeding::episode_seed(self.env_seeds[e], self.episodes_started[e])).collect()
+    }
+
+    fn reset_seeds(&mut self, range: Range<usize>) -> Vec<u64> {
+        range.map(|e| {
+            self.begin_episode(e);
+            self.next_seed(e)
+        })
+        .collect()
+    }
+
+    /// Runs `request_of(range)` on every part of the batch and returns each part's outcome,
+    /// replacing lost workers (their parts come back reset, marked `lost`).
+    fn run(&mut self, request_of: &dyn Fn(&GrfVecEnv, Range<usize>) -> Request) -> Result<Vec<Part>> {
+        let ranges: Vec<Range<usize>> = match &self.backend {
+            Backend::InProcess(batch) => vec![0..batch.len()],
+            Backend::Workers { ranges, .. } => ranges.clone(),
+        };
+        let requests: Vec<Option<Request>> = ranges.iter().map(|r| Some(request_of(self, r.clone()))).collect();
+        let outcomes: Vec<Option<Outcome>> = match &mut self.backend {
+            Backend::InProcess(batch) => {
+                let step = match requests[0].as_ref().expect("one request") {
+                    Request::Reset { seeds } => batch.reset(seeds)?,
+                    Request::Step { actions, next_seeds } => {
+                        let actions: Vec<i64> = actions.iter().map(|&a| i64::from(a)).collect();
+                        batch.step(&actions, next_seeds)?
+                    }
+                };
+                vec![Some(Outcome::Done(Reply::Batch(step.clone())))]
+            }
+            Backend::Workers { pool, .. } => {
+                let timeout = match requests[0] {
+                    Some(Request::Reset { .. }) => pool.start_timeout(),
+                    _ => pool.step_timeout(),
+                };
+                pool.round(&requests, timeout)
+            }
+        };
+        let mut parts = Vec::with_capacity(ranges.len());
+        for (w, (range, outcome)) in ranges.into_iter().zip(outcomes).enumerate() {
+            let (reply, lost) = match outcome {
+                Some(Outcome::Done(reply)) => (reply, false),
+                Some(Outcome::Lost(why)) => {
+                    self.health.restarts += 1;
+                    self.health.dropped_episodes += range.len() as u64;
+                    self.last_loss = Some(why);
+                    let seeds = self.reset_seeds(range.clone());
+                    let Backend::Workers { pool, .. } = &mut self.backend else { unreachable!("only workers are lost") };
+                    (pool.restart(w, seeds)?, true)
+                }
+                None => bail!("no outcome for worker {w}"),
+            };
+            match reply {
+                Reply::Batch(step) if step.has_shape(range.len(), self.info.n_agents) => {
+                    parts.push(Part { range, step, lost })
+                }
+                Reply::Batch(_) => bail!("worker {w} answered with arrays of the wrong sizes"),
+                Reply::Failed { message } => bail!("the gfootball engine failed: {message}"),
+            }
+        }
+        Ok(parts)
+    }
+
+    fn write_obs(&self, e: usize, obs: &[f32], out: &mut StepBuffers) {
+        let width = self.info.n_agents * OBS_DIM;
+        out.obs[e * width..(e + 1) * width].copy_from_slice(obs);
+        global_state(obs, &mut out.state[e * STATE_DIM..(e + 1) * STATE_DIM]);
+    }
+}
+
+/// The outcome for one worker's share of the batch.
+struct Part {
+    range: Range<usize>,
+    step: BatchStep,
+    /// The worker was lost and replaced: `step` holds the new episodes' first observations.
+    lost: bool,
+}
+
+/// `n` items in `parts` contiguous ranges whose sizes differ by at most one.
+fn split(n: usize, parts: usize) -> Vec<Range<usize>> {
+    let mut start = 0;
+    (0..parts)
+        .map(|p| {
+            let len = n / parts + usize::from(p < n % parts);
+            start += len;
+            start - len..start
+        })
+        .collect()
+}
+
+impl VecEnv for GrfVecEnv {
+    fn info(&self) -> &EnvInfo {
+        &self.info
+    }
+
+    fn num_envs(&self) -> usize {
+        self.env_seeds.len()
+    }
+
+    fn reset(&mut self, out: &mut StepBuffers) -> Result<()> {
+        check_buffers(&self.info, self.num_envs(), out)?;
+        let seeds = self.reset_seeds(0..self.num_envs());
+        let parts = self.run(&|_, range| Request::Reset { seeds: seeds[range].to_vec() })?;
+        let width = self.info.n_agents * OBS_DIM;
+        for Part { range, step, .. } in parts {
+            for (k, e) in range.enumerate() {
+                self.write_obs(e, &step.obs[k * width..(k + 1) * width], out);
+            }
+        }
+        out.reward.fill(0.0);
+        out.terminated.fill(false);
+        out.truncated.fill(false);
+        out.episodes.clear();
+        Ok(())
+    }
+
+    fn step(&mut self, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
+        check_buffers(&self.info, self.num_envs(), out)?;
+        check_action_shape(&self.info, self.num_envs(), actions)?;
+        let Actions::Discrete(actions) = actions else { unreachable!("checked: GRF actions are discrete") };
+        if let Some(a) = actions.iter().find(|&&a| !(0..ACTIONS as i64).contains(&a)) {
+            bail!("action {a} is not one of gfootball's {ACTIONS} actions (0..{ACTIONS})");
+        }
+        let n = self.info.n_agents;
+        let parts = self.run(&|env, range| Request::Step {
+            actions: actions[range.start * n..range.end * n].iter().map(|&a| a as u8).collect(),
+            next_seeds: env.peek_seeds(range),
+        })?;
+        let width = n * OBS_DIM;
+        out.episodes.clear();
+        for Part { range, step, lost } in parts {
+            for (k, e) in range.enumerate() {
+                let obs = &step.obs[k * width..(k + 1) * width];
+                if lost {
+                    // A lost worker: the step never happened. The episode is cut where the
+                    // last observation left it (bootstrapped as a truncation), and dropped.
+                    let state = out.state[e * STATE_DIM..(e + 1) * STATE_DIM].to_vec();
+                    out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM].copy_from_slice(&state);
+                    out.reward[e * n..(e + 1) * n].fill(0.0);
+                    out.terminated[e] = false;
+                    out.truncated[e] = true;
+                    self.write_obs(e, obs, out);
+                    continue;
+                }
+                let team: f32 = step.reward[k * n..(k + 1) * n].iter().sum();
+                out.reward[e * n..(e + 1) * n].fill(team);
+                self.episode_return[e] += f64::from(team);
+                self.episode_length[e] += 1;
+                let score = step.score_reward[k];
+                if score > 0.0 {
+                    self.score[e].goals_for += 1;
+                } else if score < 0.0 {
+                    self.score[e].goals_against += 1;
+                }
+                let done = step.done[k];
+                let truncated = done && self.episode_length[e] >= self.info.episode_limit && score == 0.0;
+                out.terminated[e] = done && !truncated;
+                out.truncated[e] = truncated;
+                if done {
+                    global_state(&step.final_obs[k * width..(k + 1) * width], &mut out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM]);
+                    out.episodes.push(EpisodeStats {
+                        env_index: e,
+                        episode_return: self.episode_return[e],
+                        length: self.episode_length[e],
+                        end_step: self.episode_length[e],
+                        success: score > 0.0,
+                        score: Some(self.score[e]),
+                    });
+                    self.begin_episode(e);
+                    self.next_seed(e);
+                }
+                self.write_obs(e, obs, out);
+            }
+        }
+        Ok(())
+    }
+
+    fn health(&self) -> Health {
+        self.health
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_is_even_and_covers_everything() {
+        assert_eq!(split(7, 3), vec![0..3, 3..5, 5..7]);
+        assert_eq!(split(4, 4), vec![0..1, 1..2, 2..3, 3..4]);
+        assert_eq!(split(5, 1), vec![0..5]);
+    }
+
+    #[test]
+    fn global_state_drops_only_the_active_player_one_hot() {
+        let obs: Vec<f32> = (0..OBS_DIM).map(|i| i as f32).collect();
+        let mut state = vec![0.0; STATE_DIM];
+        global_state(&obs, &mut state);
+        assert_eq!(STATE_DIM, 104);
+        assert_eq!(state[96], 96.0);
+        assert_eq!(state[97], 108.0, "entries 97..108 (the active player) are skipped");
+        assert_eq!(state[103], 114.0);
+    }
+}

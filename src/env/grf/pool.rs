@@ -1,0 +1,221 @@
+//! Worker processes: spawning, sending every request before gathering any reply (so all engines
+//! run at once), noticing a worker that died or hangs, and killing them all on drop.
+
+use std::io::{BufReader, BufWriter};
+use std::path::PathBuf;
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{channel, Receiver, RecvTimeoutError, Sender};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+
+use super::protocol::{read_reply, write_request, Reply, Request};
+use super::worker::worker_args;
+use crate::scenario::GrfConfig;
+
+/// How the worker processes are started and watched.
+#[derive(Clone, Debug)]
+pub struct PoolOptions {
+    /// The `cos-grf` binary to run in worker mode (default: this executable; tests, whose
+    /// executable is the test harness, name the binary).
+    pub exe: Option<PathBuf>,
+    /// A reply slower than this means the worker hangs: it is killed and replaced.
+    pub step_timeout: Duration,
+    /// Time a new worker has to build its engines and answer its first reset.
+    pub start_timeout: Duration,
+    /// Where the workers' stderr goes (appended); none: discarded.
+    pub log: Option<PathBuf>,
+}
+
+impl Default for PoolOptions {
+    fn default() -> Self {
+        PoolOptions {
+            exe: std::env::var_os("COS_GRF_WORKER_EXE").map(PathBuf::from),
+            step_timeout: Duration::from_secs(60),
+            start_timeout: Duration::from_secs(180),
+            log: None,
+        }
+    }
+}
+
+/// What became of one request.
+pub enum Outcome {
+    Done(Reply),
+    /// The worker died or hung; it has been killed and must be [`WorkerPool::restart`]ed.
+    Lost(String),
+}
+
+struct Worker {
+    child: Child,
+    stdin: BufWriter<ChildStdin>,
+    /// Bumped at every restart, so that a late line from a dead worker's reader is ignored.
+    generation: u64,
+    envs: usize,
+}
+
+type Message = (usize, u64, Result<Option<Reply>>);
+
+pub struct WorkerPool {
+    config: GrfConfig,
+    options: PoolOptions,
+    workers: Vec<Worker>,
+    replies: Receiver<Message>,
+    sender: Sender<Message>,
+}
+
+impl WorkerPool {
+    /// Starts one worker per entry of `envs_per_worker`, hosting that many environments.
+    pub fn start(config: &GrfConfig, envs_per_worker: &[usize], options: PoolOptions) -> Result<WorkerPool> {
+        let (sender, replies) = channel();
+        let mut pool = WorkerPool { config: config.clone(), options, workers: Vec::new(), replies, sender };
+        for (w, &envs) in envs_per_worker.iter().enumerate() {
+            let worker = pool.spawn(w, envs, 0)?;
+            pool.workers.push(worker);
+        }
+        Ok(pool)
+    }
+
+    pub fn len(&self) -> usize {
+        self.workers.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.workers.is_empty()
+    }
+
+    /// The process ids of the workers (for tests and diagnostics).
+    pub fn pids(&self) -> Vec<u32> {
+        self.workers.iter().map(|w| w.child.id()).collect()
+    }
+
+    fn spawn(&self, index: usize, envs: usize, generation: u64) -> Result<Worker> {
+        let exe = match &self.options.exe {
+            Some(exe) => exe.clone(),
+            None => std::env::current_exe().context("cannot find the cos-grf executable to start workers")?,
+        };
+        let stderr = match &self.options.log {
+            Some(path) => Stdio::from(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(path)
+                    .with_context(|| format!("cannot open the worker log {}", path.display()))?,
+            ),
+            None => Stdio::null(),
+        };
+        let mut child = Command::new(&exe)
+            .args(worker_args(&self.config, envs)?)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(stderr)
+            .spawn()
+            .with_context(|| format!("cannot start worker {index} ({})", exe.display()))?;
+        let stdout = child.stdout.take().expect("piped");
+        let stdin = BufWriter::new(child.stdin.take().expect("piped"));
+        let sender = self.sender.clone();
+        std::thread::Builder::new()
+            .name(format!("grf-worker-{index}"))
+            .spawn(move || {
+                let mut stdout = BufReader::new(stdout);
+                loop {
+                    let reply = read_reply(&mut stdout);
+                    let end = !matches!(reply, Ok(Some(_)));
+                    if sender.send((index, generation, reply)).is_err() || end {
+                        break;
+                    }
+                }
+            })
+            .context("cannot start a worker reader thread")?;
+        Ok(Worker { child, stdin, generation, envs })
+    }
+
+    /// Sends `requests[w]` to every worker `w` that has one, then gathers the replies.
+    pub fn round(&mut self, requests: &[Option<Request>], timeout: Duration) -> Vec<Option<Outcome>> {
+        let mut outcomes: Vec<Option<Outcome>> = (0..self.workers.len()).map(|_| None).collect();
+        let mut waiting = 0;
+        for (w, request) in requests.iter().enumerate() {
+            let Some(request) = request else { continue };
+            match write_request(&mut self.workers[w].stdin, request) {
+                Ok(()) => waiting += 1,
+                Err(e) => outcomes[w] = Some(Outcome::Lost(self.kill(w, &format!("cannot send to it ({e})")))),
+            }
+        }
+        let deadline = Instant::now() + timeout;
+        while waiting > 0 {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.replies.recv_timeout(left) {
+                Ok((w, generation, reply)) => {
+                    if generation != self.workers[w].generation || outcomes[w].is_some() {
+                        continue;
+                    }
+                    waiting -= 1;
+                    outcomes[w] = Some(match reply {
+                        Ok(Some(reply)) => Outcome::Done(reply),
+                        Ok(None) => Outcome::Lost(self.kill(w, "it exited")),
+                        Err(e) => Outcome::Lost(self.kill(w, &format!("its reply was unreadable ({e:#})"))),
+                    });
+                }
+                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => {
+                    for (w, request) in requests.iter().enumerate() {
+                        if request.is_some() && outcomes[w].is_none() {
+                            let why = format!("it did not answer within {:.0} s", timeout.as_secs_f64());
+                            outcomes[w] = Some(Outcome::Lost(self.kill(w, &why)));
+                        }
+                    }
+                    break;
+                }
+            }
+        }
+        outcomes
+    }
+
+    /// Kills worker `w` and reaps it; returns a description of what happened to it.
+    fn kill(&mut self, w: usize, why: &str) -> String {
+        let worker = &mut self.workers[w];
+        let _ = worker.child.kill();
+        let status = worker.child.wait().map(|s| s.to_string()).unwrap_or_else(|e| e.to_string());
+        worker.generation += 1;
+        format!("worker {w} (pid {}) was lost: {why}; {status}", worker.child.id())
+    }
+
+    /// Replaces worker `w` (already killed by [`round`](Self::round)) and resets its
+    /// environments from `seeds`.
+    pub fn restart(&mut self, w: usize, seeds: Vec<u64>) -> Result<Reply> {
+        let (envs, generation) = (self.workers[w].envs, self.workers[w].generation);
+        self.workers[w] = self.spawn(w, envs, generation)?;
+        let mut requests: Vec<Option<Request>> = (0..self.workers.len()).map(|_| None).collect();
+        requests[w] = Some(Request::Reset { seeds });
+        match self.round(&requests, self.options.start_timeout).swap_remove(w) {
+            Some(Outcome::Done(reply)) => Ok(reply),
+            Some(Outcome::Lost(why)) => bail!("a replacement worker failed to start: {why}"),
+            None => Err(anyhow!("no outcome for worker {w}")),
+        }
+    }
+
+    pub fn start_timeout(&self) -> Duration {
+        self.options.start_timeout
+    }
+
+    pub fn step_timeout(&self) -> Duration {
+        self.options.step_timeout
+    }
+}
+
+impl Drop for WorkerPool {
+    /// Closing stdin ends a worker cleanly; one that does not end promptly is killed.
+    fn drop(&mut self) {
+        let grace = Instant::now() + Duration::from_secs(2);
+        let workers = std::mem::take(&mut self.workers);
+        let mut children: Vec<Child> = workers.into_iter().map(|w| w.child).collect();
+        for child in &mut children {
+            while Instant::now() < grace {
+                match child.try_wait() {
+                    Ok(Some(_)) | Err(_) => break,
+                    Ok(None) => std::thread::sleep(Duration::from_millis(10)),
+                }
+            }
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
