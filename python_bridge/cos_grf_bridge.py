@@ -33,9 +33,11 @@ class Engine:
     """One gfootball environment: simple115v2 observations, one reward per controlled player.
 
     Seeding: gfootball draws a fresh engine seed from Python's global `random` at every reset
-    unless `game_engine_random_seed` is set in its config; setting it before each reset makes an
-    episode a function of the seed the caller passes (and of the actions), whichever process or
-    batch the environment lives in.
+    unless `game_engine_random_seed` is set in its config, and fixes `reverse_team_processing`
+    (the order in which the engine processes the teams) for the environment's lifetime from the
+    parity of the first seed it drew. Setting both before each reset, the second from the seed's
+    parity as gfootball itself does, makes an episode a function of the seed the caller passes
+    (and of the actions), whichever process or batch the environment lives in.
     """
 
     def __init__(self, scenario, players, representation, rewards, dump_dir=None):
@@ -58,6 +60,7 @@ class Engine:
     def reset(self, seed):
         """Starts an episode from engine seed `seed`; returns obs, float32 (players, 115)."""
         self._config._values["game_engine_random_seed"] = int(seed)
+        self._config._values["reverse_team_processing"] = bool(seed % 2)
         return _float32(self._env.reset(), (self.players, -1))
 
     def step(self, actions):

@@ -43,6 +43,9 @@ pub enum Command {
         /// Also write one row per episode to this CSV file.
         #[arg(long)]
         csv: Option<PathBuf>,
+        /// Allow a checkpoint trained on another scenario of the same shapes (transfer).
+        #[arg(long)]
+        cross_scenario: bool,
     },
     /// Benchmarks that print figures and ratios against peers measured in the same run.
     #[command(subcommand)]
@@ -179,8 +182,8 @@ impl From<ActionKind> for CnActions {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train(args) => run_train(args),
-        Command::Eval { scenario, checkpoint, random, episodes, greedy, csv } => match checkpoint {
-            Some(checkpoint) if !random => run_eval(&scenario, &checkpoint, episodes, greedy, csv),
+        Command::Eval { scenario, checkpoint, random, episodes, greedy, csv, cross_scenario } => match checkpoint {
+            Some(checkpoint) if !random => run_eval(&scenario, &checkpoint, episodes, greedy, csv, cross_scenario),
             _ => run_random_eval(&scenario, episodes, csv),
         },
         Command::Bench(Bench::Cn { agents, batches, actions, seconds, peers, csv }) => {
@@ -321,11 +324,23 @@ fn run_eval(
     episodes: usize,
     greedy: bool,
     csv: Option<PathBuf>,
+    cross_scenario: bool,
 ) -> Result<()> {
     let scenario = Scenario::load(scenario)?;
     let dir = checkpoint::run_dir_of(checkpoint_path);
     let run = RunConfig::read(&dir)?;
     let meta = checkpoint::load_meta(&dir)?;
+    if meta.scenario != scenario.name && !cross_scenario {
+        bail!(
+            "the checkpoint in {} was trained on {}, not {}: evaluate it with `cos-grf eval {} --checkpoint {}`, or pass --cross-scenario to evaluate it on {} anyway",
+            dir.display(),
+            meta.scenario,
+            scenario.name,
+            meta.scenario,
+            dir.display(),
+            scenario.name
+        );
+    }
     let info = scenario.env.info();
     if info != meta.env_info {
         bail!(

@@ -24,13 +24,14 @@ pub struct GrfConfig {
     pub controlled_players: usize,
     pub representation: String,
     pub rewards: String,
-    /// The engine's episode length (`game_duration`: 400 in every academy scenario).
+    /// The most steps an episode lasts: the academy scenarios set `game_duration = 400`, and
+    /// gfootball ends such an episode at its 401st `step()`.
     #[serde(default = "academy_episode_limit")]
     pub episode_limit: usize,
 }
 
 fn academy_episode_limit() -> usize {
-    400
+    401
 }
 
 impl GrfConfig {

@@ -22,13 +22,11 @@ fn help_lists_the_subcommands() {
 }
 
 #[test]
-fn grf_training_says_plainly_that_it_is_not_built_yet() {
-    for args in [&["train", "3vs1"][..], &["eval", "counterattack_hard", "--checkpoint", "/nonexistent"][..]] {
-        let out = cos_grf(args);
-        assert!(!out.status.success(), "{args:?} must fail until the gfootball bridge exists");
-        let err = text(&out.stderr);
-        assert!(err.contains("not built yet") || err.contains("not a run folder"), "{err}");
-    }
+fn eval_of_a_missing_checkpoint_says_what_is_missing() {
+    let out = cos_grf(&["eval", "counterattack_hard", "--checkpoint", "/nonexistent"]);
+    assert!(!out.status.success());
+    let err = text(&out.stderr);
+    assert!(err.contains("/nonexistent is not a run folder"), "{err}");
 }
 
 #[test]

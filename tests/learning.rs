@@ -42,7 +42,7 @@ fn tiny(variant: Variant, updates: u64) -> RunConfig {
 
 fn learns(variant: Variant, steps: u64) {
     let run = smoke(variant, steps);
-    let random = train::random_episodes(&run.scenario, 100, run.train.seed).unwrap();
+    let random = train::random_episodes(&run.scenario, 100, run.train.seed, &train::Hosting::default()).unwrap();
     let random = train::summarise(0, &random, false);
     let dir = temp_dir(&format!("learns-{}", variant.name()));
     let summary = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap();

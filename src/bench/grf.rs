@@ -116,15 +116,6 @@ fn parse_plain(text: &str) -> Result<f64> {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn reads_the_plain_loop_line() {
-        assert_eq!(super::parse_plain("banner\n3000 10.0\n").unwrap(), 300.0);
-        assert!(super::parse_plain("Traceback ...").is_err());
-    }
-}
-
 /// Runs every measurement and prints the table with its ratios.
 pub fn report(
     scenario: &str,
@@ -158,7 +149,10 @@ pub fn report(
     for r in [&plain_1, &bridge_1, &pool_1, &plain_w, &pool_w] {
         println!("{:<22} {:>9} {:>6} {:>12.1}", r.what, r.processes, r.envs, r.steps_per_s);
     }
-    println!("bridge in-process / plain loop, 1 process:     {:.3}  (goal >= 0.97)", bridge_1.steps_per_s / plain_1.steps_per_s);
+    println!(
+        "bridge in-process / plain loop, 1 process:     {:.3}  (goal >= 0.97)",
+        bridge_1.steps_per_s / plain_1.steps_per_s
+    );
     println!("one worker / plain loop, 1 process:            {:.3}", pool_1.steps_per_s / plain_1.steps_per_s);
     println!(
         "{w} workers / (W x one worker):                  {:.3}  (goal >= 0.90)",
@@ -180,4 +174,13 @@ pub fn report(
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn reads_the_plain_loop_line() {
+        assert_eq!(super::parse_plain("banner\n3000 10.0\n").unwrap(), 300.0);
+        assert!(super::parse_plain("Traceback ...").is_err());
+    }
 }

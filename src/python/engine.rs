@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use pyo3::{buffer::PyBuffer, prelude::*};
 
 use super::{to_error, with_bridge};
@@ -41,6 +41,13 @@ impl Engine {
                 dump,
             ))?;
             Ok(engine.unbind())
+        })
+        .with_context(|| {
+            format!(
+                "cannot create the gfootball environment {:?} (if gfootball is missing or broken: {})",
+                config.engine_scenario,
+                super::SETUP_HINT
+            )
         })?;
         Ok(Engine { handle, players: config.controlled_players })
     }

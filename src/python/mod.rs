@@ -99,13 +99,14 @@ pub fn with_bridge<R>(f: impl for<'py> FnOnce(Python<'py>, &Bound<'py, PyModule>
 }
 
 fn bridge_module<'py>(py: Python<'py>) -> PyResult<Bound<'py, PyModule>> {
-    let modules = py.import("sys")?.getattr("modules")?;
-    if let Ok(module) = modules.get_item("cos_grf_bridge") {
-        return Ok(module.cast_into()?);
-    }
-    let module = PyModule::from_code(py, BRIDGE_SOURCE, c"python_bridge/cos_grf_bridge.py", c"cos_grf_bridge")?;
-    modules.set_item("cos_grf_bridge", &module)?;
-    Ok(module)
+    // Executed once and kept here, not looked up in sys.modules: a module being executed is
+    // already listed there, and another thread could pick it up half-initialised while the
+    // first one's imports had released the GIL.
+    static BRIDGE: pyo3::sync::PyOnceLock<Py<PyModule>> = pyo3::sync::PyOnceLock::new();
+    let module = BRIDGE.get_or_try_init(py, || {
+        PyModule::from_code(py, BRIDGE_SOURCE, c"python_bridge/cos_grf_bridge.py", c"cos_grf_bridge").map(Bound::unbind)
+    })?;
+    Ok(module.bind(py).clone())
 }
 
 /// Facts about the embedded interpreter and the gfootball engine (`cos-grf doctor`).

@@ -111,10 +111,12 @@ impl EvalRow {
             self.return_mean, self.return_std, self.end_step_mean, self.end_step_std
         );
         match (self.goals_for_mean, self.goals_against_mean) {
-            (Some(goals_for), Some(against)) => line += &format!(
-                ", win rate {:.0}%, goals for {goals_for:.2} against {against:.2} per episode",
-                100.0 * self.success_rate
-            ),
+            (Some(goals_for), Some(against)) => {
+                line += &format!(
+                    ", win rate {:.0}%, goals for {goals_for:.2} against {against:.2} per episode",
+                    100.0 * self.success_rate
+                )
+            }
             _ => line += &format!(", solved {:.0}%", 100.0 * self.success_rate),
         }
         line
@@ -420,8 +422,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
 /// The progress bar's message: the last rollout's episodes and the speed.
 fn progress_message(row: &TrainRow) -> String {
     let show = |v: Option<f64>, digits: usize| v.map_or("-".into(), |v| format!("{v:.digits$}"));
-    let mut message =
-        format!("return {} end step {}", show(row.return_mean, 2), show(row.end_step_mean, 1));
+    let mut message = format!("return {} end step {}", show(row.return_mean, 2), show(row.end_step_mean, 1));
     if row.goal_diff_mean.is_some() {
         let win = row.success_rate.map(|r| 100.0 * r);
         message += &format!(" win {}% goal diff {}", show(win, 0), show(row.goal_diff_mean, 2));

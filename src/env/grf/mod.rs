@@ -97,7 +97,13 @@ pub struct GrfVecEnv {
 impl GrfVecEnv {
     /// `num_envs` environments of `config`; environment `i`'s episodes are seeded from the
     /// stream `(seed, stream, i)`.
-    pub fn new(config: &GrfConfig, num_envs: usize, seed: u64, stream: Stream, placement: Placement) -> Result<GrfVecEnv> {
+    pub fn new(
+        config: &GrfConfig,
+        num_envs: usize,
+        seed: u64,
+        stream: Stream,
+        placement: Placement,
+    ) -> Result<GrfVecEnv> {
         config.validate()?;
         if num_envs == 0 {
             bail!("a GRF batch needs at least one environment");
@@ -155,18 +161,19 @@ impl GrfVecEnv {
     }
 
     fn reset_seeds(&mut self, range: Range<usize>) -> Vec<u64> {
-        range.map(|e| {
-            self.begin_episode(e);
-            self.next_seed(e)
-        })
-        .collect()
+        range
+            .map(|e| {
+                self.begin_episode(e);
+                self.next_seed(e)
+            })
+            .collect()
     }
 
     /// Runs `request_of(range)` on every part of the batch and returns each part's outcome,
     /// replacing lost workers (their parts come back reset, marked `lost`).
     fn run(&mut self, request_of: &dyn Fn(&GrfVecEnv, Range<usize>) -> Request) -> Result<Vec<Part>> {
         let ranges: Vec<Range<usize>> = match &self.backend {
-            Backend::InProcess(batch) => vec![0..batch.len()],
+            Backend::InProcess(batch) => std::iter::once(0..batch.len()).collect(),
             Backend::Workers { ranges, .. } => ranges.clone(),
         };
         let requests: Vec<Option<Request>> = ranges.iter().map(|r| Some(request_of(self, r.clone()))).collect();
@@ -198,7 +205,9 @@ impl GrfVecEnv {
                     self.health.dropped_episodes += range.len() as u64;
                     self.last_loss = Some(why);
                     let seeds = self.reset_seeds(range.clone());
-                    let Backend::Workers { pool, .. } = &mut self.backend else { unreachable!("only workers are lost") };
+                    let Backend::Workers { pool, .. } = &mut self.backend else {
+                        unreachable!("only workers are lost")
+                    };
                     (pool.restart(w, seeds)?, true)
                 }
                 None => bail!("no outcome for worker {w}"),
@@ -310,7 +319,10 @@ impl VecEnv for GrfVecEnv {
                 out.terminated[e] = done && !truncated;
                 out.truncated[e] = truncated;
                 if done {
-                    global_state(&step.final_obs[k * width..(k + 1) * width], &mut out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM]);
+                    global_state(
+                        &step.final_obs[k * width..(k + 1) * width],
+                        &mut out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM],
+                    );
                     out.episodes.push(EpisodeStats {
                         env_index: e,
                         episode_return: self.episode_return[e],

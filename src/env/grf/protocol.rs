@@ -33,7 +33,9 @@ pub enum Request {
 pub enum Reply {
     Batch(BatchStep),
     /// The request could not be carried out (a Python exception, with its traceback).
-    Failed { message: String },
+    Failed {
+        message: String,
+    },
 }
 
 pub fn write_request(out: &mut impl Write, request: &Request) -> std::io::Result<()> {

@@ -1,0 +1,282 @@
+//! The GRF bridge on the real gfootball engine: shapes, per-player rewards, how episodes end,
+//! seeding, workers that die or hang, and a short training run that `eval` loads.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use cos_grf::config::TrainConfig;
+use cos_grf::env::grf::{pool::PoolOptions, GrfVecEnv, Placement, STATE_DIM};
+use cos_grf::env::{Actions, EpisodeStats, StepBuffers, VecEnv};
+use cos_grf::python::engine::{Engine, OBS_DIM};
+use cos_grf::scenario::{EnvConfig, GrfConfig, Scenario};
+use cos_grf::seeding::Stream;
+
+// gfootball's default action set.
+const IDLE: i64 = 0;
+const LEFT: i64 = 1;
+const RIGHT: i64 = 5;
+const SHOT: i64 = 12;
+
+fn grf(name: &str) -> GrfConfig {
+    match Scenario::load(name).unwrap().env {
+        EnvConfig::Grf(grf) => grf,
+        EnvConfig::Cn(_) => panic!("{name} is a GRF scenario"),
+    }
+}
+
+fn workers(n: usize, step_timeout: Duration) -> Placement {
+    let options =
+        PoolOptions { exe: Some(PathBuf::from(env!("CARGO_BIN_EXE_cos-grf"))), step_timeout, ..PoolOptions::default() };
+    Placement::Workers { workers: n, options }
+}
+
+type Ended = (EpisodeStats, bool, bool);
+
+/// Steps `env` with every player of every environment doing `action(t)` (t: the step within
+/// its episode) until `episodes` episodes have ended; returns them with their end flags.
+fn play(env: &mut GrfVecEnv, episodes: usize, action: impl Fn(usize) -> i64) -> Vec<Ended> {
+    play_until(env, episodes, action, |_| false)
+}
+
+/// As [`play`], stopping early once `enough` says so of the episodes so far.
+fn play_until(
+    env: &mut GrfVecEnv,
+    episodes: usize,
+    action: impl Fn(usize) -> i64,
+    enough: impl Fn(&[Ended]) -> bool,
+) -> Vec<Ended> {
+    let (info, envs) = (env.info().clone(), env.num_envs());
+    let mut out = StepBuffers::new(&info, envs);
+    env.reset(&mut out).unwrap();
+    let mut t = vec![0usize; envs];
+    let mut ended = Vec::new();
+    while ended.len() < episodes && !enough(&ended) {
+        let actions: Vec<i64> = (0..envs * info.n_agents).map(|row| action(t[row / info.n_agents])).collect();
+        env.step(Actions::Discrete(&actions), &mut out).unwrap();
+        for e in 0..envs {
+            t[e] += 1;
+            if out.done(e) {
+                t[e] = 0;
+            }
+        }
+        for ep in &out.episodes {
+            let e = ep.env_index;
+            assert_eq!(out.terminated[e] || out.truncated[e], true);
+            if out.truncated[e] {
+                let final_state = &out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM];
+                assert!(final_state.iter().any(|&x| x != 0.0), "a truncated episode keeps its final state");
+            }
+            ended.push((*ep, out.terminated[e], out.truncated[e]));
+        }
+    }
+    ended
+}
+
+#[test]
+fn observations_and_per_player_rewards_have_the_engine_shapes() {
+    for (name, players) in [("3vs1", 3), ("counterattack_easy", 4)] {
+        let config = grf(name);
+        let mut engine = Engine::new(&config, None).unwrap();
+        let mut obs = vec![0.0; players * OBS_DIM];
+        let mut reward = vec![0.0; players];
+        engine.reset(1, &mut obs).unwrap();
+        for p in 0..players {
+            let o = &obs[p * OBS_DIM..(p + 1) * OBS_DIM];
+            assert!(o[..22].iter().all(|x| (-1.05..=1.05).contains(x)), "{name}: left team positions");
+            let active: f32 = o[97..108].iter().sum();
+            assert_eq!(active, 1.0, "{name}: one active player in each observation");
+        }
+        // The three players' vectors differ in the active-player one-hot only.
+        assert_eq!(obs[..97], obs[OBS_DIM..OBS_DIM + 97]);
+        assert_ne!(obs[97..108], obs[OBS_DIM + 97..OBS_DIM + 108]);
+        // Checkpoint rewards are per player: paid to the one that owns the ball, in 0.1 steps.
+        let mut uneven = false;
+        for _ in 0..30 {
+            let step = engine.step(&vec![RIGHT; players], &mut obs, &mut reward).unwrap();
+            for r in &reward {
+                assert!((r * 10.0 - (r * 10.0).round()).abs() < 1e-4, "{name}: reward {r} is not a multiple of 0.1");
+            }
+            uneven |= reward.iter().any(|&r| r != reward[0]);
+            if step.done {
+                break;
+            }
+        }
+        assert!(uneven, "{name}: some step paid one player and not the others");
+    }
+    let mut engine = Engine::new(&grf("3vs1"), None).unwrap();
+    let mut obs = vec![0.0; 3 * OBS_DIM];
+    let err = engine.step(&[0, 19, 0], &mut obs, &mut [0.0; 3]).unwrap_err().to_string();
+    assert!(err.contains("action 19"), "{err}");
+}
+
+#[test]
+fn a_goal_a_lost_ball_and_the_step_limit_end_episodes_as_the_engine_says() {
+    let config = grf("3vs1");
+    let mut env = GrfVecEnv::new(&config, 1, 0, Stream::Env, Placement::InProcess).unwrap();
+    assert_eq!(env.info().state_dim, STATE_DIM);
+
+    // A goal: gfootball's empty-goal academy (one player, the ball at his feet), shooting.
+    let empty_goal =
+        GrfConfig { engine_scenario: "academy_empty_goal_close".into(), controlled_players: 1, ..config.clone() };
+    let mut shooting = GrfVecEnv::new(&empty_goal, 1, 0, Stream::Env, Placement::InProcess).unwrap();
+    for (ep, terminated, truncated) in play(&mut shooting, 2, |t| if t < 3 { SHOT } else { IDLE }) {
+        assert!(terminated && !truncated && ep.success && ep.length < 20, "{ep:?}");
+        assert_eq!((ep.score.unwrap().goals_for, ep.score.unwrap().goals_against), (1, 0));
+        // 1 for the goal, and the checkpoints not yet claimed (all 10 of them) paid at once.
+        assert!((ep.episode_return - 2.0).abs() < 1e-5, "{}", ep.episode_return);
+    }
+
+    // Running right with the ball loses it (out of play or to the keeper) without a goal.
+    let lost = play(&mut env, 2, |_| RIGHT);
+    for (ep, terminated, truncated) in &lost {
+        assert!(*terminated && !truncated && ep.length < 401 && !ep.success, "{ep:?}");
+        assert_eq!(ep.score.unwrap().goals_for, 0);
+    }
+
+    // Running left towards our own goal ends in an own goal: a goal against.
+    let own = play(&mut env, 1, |_| LEFT);
+    let (ep, terminated, _) = &own[0];
+    assert!(*terminated && !ep.success);
+    assert_eq!((ep.score.unwrap().goals_for, ep.score.unwrap().goals_against), (0, 1));
+
+    // Standing still: in some episodes the defence never takes the ball (the engine's team
+    // processing order, drawn from the seed, decides), and the 400-step duration (401 step()
+    // calls) ends them: a truncation, bootstrapped.
+    let idle = play_until(&mut env, 16, |_| IDLE, |ended| ended.iter().any(|e| e.2));
+    let timed_out: Vec<_> = idle.iter().filter(|(_, _, truncated)| *truncated).collect();
+    assert!(!timed_out.is_empty(), "{idle:?}");
+    for (ep, terminated, _) in timed_out {
+        assert!(!terminated);
+        assert_eq!(ep.length, 401);
+    }
+}
+
+#[test]
+fn seeded_resets_repeat_and_other_seeds_differ() {
+    let config = grf("3vs1");
+    let trajectory = |seed: u64| -> Vec<f32> {
+        let mut env = GrfVecEnv::new(&config, 2, seed, Stream::Env, Placement::InProcess).unwrap();
+        let mut out = StepBuffers::new(env.info(), 2);
+        env.reset(&mut out).unwrap();
+        let mut seen = out.obs.clone();
+        for t in 0..40 {
+            let actions: Vec<i64> = (0..6).map(|k| ((t * 7 + k * 3) % 19) as i64).collect();
+            env.step(Actions::Discrete(&actions), &mut out).unwrap();
+            seen.extend_from_slice(&out.obs);
+        }
+        seen
+    };
+    let a = trajectory(3);
+    assert_eq!(a, trajectory(3), "the same seed and actions give the same observations");
+    assert_ne!(a, trajectory(4));
+}
+
+fn alive(pid: u32) -> bool {
+    // A reaped process has no /proc entry; a zombie would still show one with state Z.
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|stat| !stat.split_whitespace().nth(2).is_some_and(|state| state == "Z"))
+        .unwrap_or(false)
+}
+
+#[test]
+fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
+    let config = grf("3vs1");
+    let env = GrfVecEnv::new(&config, 4, 0, Stream::Env, workers(2, Duration::from_secs(3))).unwrap();
+    let first = env.worker_pids();
+    assert_eq!(first.len(), 2);
+
+    // A rollout of the real learner, with worker 0 killed (SIGKILL) while it runs.
+    let train = TrainConfig { rollout_length: 200, ..TrainConfig::default() };
+    let learner = cos_grf::train::Learner::new(env.info(), &train);
+    let mut runner = cos_grf::train::rollout::Runner::new(env, &learner.policy, 1).unwrap();
+    let victim = first[0];
+    let started = Instant::now();
+    let killer = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(1500));
+        // SAFETY: sending a signal to a child process id.
+        unsafe { libc::kill(victim as i32, libc::SIGKILL) };
+        started.elapsed()
+    });
+    let (rollout, _) = runner.collect(&learner.policy, 200, false, None, true).unwrap();
+    let killed_at = killer.join().unwrap();
+    assert!(killed_at < started.elapsed(), "the kill happened during the rollout");
+    assert_eq!(rollout.rewards.len(), 200 * 4, "the rollout completed");
+    let health = runner.env.health();
+    assert_eq!((health.restarts, health.dropped_episodes), (1, 2), "{:?}", runner.env.last_loss());
+    assert!(runner.env.last_loss().unwrap().contains("signal: 9"), "{:?}", runner.env.last_loss());
+    let second = runner.env.worker_pids();
+    assert_ne!(second[0], first[0]);
+    assert_eq!(second[1], first[1]);
+    assert!(!alive(first[0]), "the killed worker was reaped");
+
+    // A worker that stops answering (SIGSTOP) is killed after the timeout and replaced.
+    // SAFETY: as above.
+    unsafe { libc::kill(second[1] as i32, libc::SIGSTOP) };
+    let (rollout, _) = runner.collect(&learner.policy, 20, false, None, true).unwrap();
+    assert_eq!(rollout.rewards.len(), 20 * 4);
+    assert_eq!(runner.env.health().restarts, 2);
+    assert!(runner.env.last_loss().unwrap().contains("did not answer"), "{:?}", runner.env.last_loss());
+    let third = runner.env.worker_pids();
+
+    // A clean shutdown leaves no worker behind.
+    drop(runner);
+    for pid in first.iter().chain(&second).chain(&third) {
+        assert!(!alive(*pid), "worker {pid} outlived its pool");
+    }
+}
+
+#[test]
+fn a_short_3vs1_run_writes_its_folder_and_eval_loads_it() {
+    let dir = std::env::temp_dir().join(format!("cos-grf-grf-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let bin = env!("CARGO_BIN_EXE_cos-grf");
+    let out = std::process::Command::new(bin)
+        .args(["train", "3vs1", "--steps", "1600", "--num-envs", "4", "--eval-episodes", "4", "--quiet"])
+        .args(["--set", "rollout_length=200", "--set", "workers=2", "--run-dir", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("steps: 1600") && stdout.contains("win rate"), "{stdout}");
+    for file in ["config.toml", "train.csv", "eval.csv", "checkpoints/latest.safetensors", "checkpoints/latest.toml"] {
+        assert!(dir.join(file).exists(), "{file} missing");
+    }
+    let train_csv = std::fs::read_to_string(dir.join("train.csv")).unwrap();
+    let header = train_csv.lines().next().unwrap();
+    assert!(header.contains("goal_diff_mean") && header.contains("worker_restarts"), "{header}");
+    assert_eq!(train_csv.lines().count(), 1 + 2, "two updates of 800 steps");
+
+    let csv = dir.join("episodes.csv");
+    let out = std::process::Command::new(bin)
+        .args(["eval", "3vs1", "--checkpoint", dir.to_str().unwrap(), "--episodes", "4"])
+        .args(["--csv", csv.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("4 episodes") && stdout.contains("win rate") && stdout.contains("goals for"), "{stdout}");
+    let rows = std::fs::read_to_string(&csv).unwrap();
+    assert!(rows.starts_with("episode,return,length,end_step,success,goals_for,goals_against"), "{rows}");
+    assert_eq!(rows.lines().count(), 5);
+
+    for other in ["counterattack_easy", "dcn-4"] {
+        let out = std::process::Command::new(bin)
+            .args(["eval", other, "--checkpoint", dir.to_str().unwrap(), "--episodes", "4"])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("trained on 3vs1"), "{other}: {err}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_broken_engine_install_names_the_set_up_command() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf"))
+        .args(["eval", "3vs1", "--random", "--episodes", "1"])
+        .env("COS_GRF_PYTHON", "/nonexistent/.venv/bin/python")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("make setup"), "{err}");
+}
