@@ -53,15 +53,12 @@ fn play_until(
     while ended.len() < episodes && !enough(&ended) {
         let actions: Vec<i64> = (0..envs * info.n_agents).map(|row| action(t[row / info.n_agents])).collect();
         env.step(Actions::Discrete(&actions), &mut out).unwrap();
-        for e in 0..envs {
-            t[e] += 1;
-            if out.done(e) {
-                t[e] = 0;
-            }
+        for (e, t) in t.iter_mut().enumerate() {
+            *t = if out.done(e) { 0 } else { *t + 1 };
         }
         for ep in &out.episodes {
             let e = ep.env_index;
-            assert_eq!(out.terminated[e] || out.truncated[e], true);
+            assert!(out.terminated[e] != out.truncated[e], "an episode ends one way");
             if out.truncated[e] {
                 let final_state = &out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM];
                 assert!(final_state.iter().any(|&x| x != 0.0), "a truncated episode keeps its final state");
@@ -174,7 +171,7 @@ fn seeded_resets_repeat_and_other_seeds_differ() {
 fn alive(pid: u32) -> bool {
     // A reaped process has no /proc entry; a zombie would still show one with state Z.
     std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .map(|stat| !stat.split_whitespace().nth(2).is_some_and(|state| state == "Z"))
+        .map(|stat| stat.split_whitespace().nth(2).is_none_or(|state| state != "Z"))
         .unwrap_or(false)
 }
 
