@@ -19,9 +19,10 @@ stamp="$venv/.cos-grf-setup"
 torch_pins=("torch==2.13.0" "nvidia-cuda-runtime==13.0.96.*" "nvidia-cuda-cupti==13.0.85.*")
 torch_install=${TORCH_INSTALL:-lean}
 
+# The engine build's packages, and the font the report's plots are labelled with.
 apt_packages=(cmake build-essential pkg-config libgl1-mesa-dev libegl-dev libsdl2-dev libsdl2-image-dev
   libsdl2-ttf-dev libsdl2-gfx-dev libboost-python-dev libboost-thread-dev libboost-system-dev
-  libboost-filesystem-dev)
+  libboost-filesystem-dev fonts-dejavu-core)
 
 say() { echo "setup: $*" >&2; }
 

@@ -27,25 +27,39 @@ pub enum Command {
     /// Train a variant on a scenario (`cos-grf scenarios` lists them).
     Train(TrainArgs),
     /// Evaluate a checkpoint on a scenario.
-    Eval {
+    Eval(EvalArgs),
+    /// Train the grid of variants x seeds of a scenario (skips finished runs, resumes unfinished).
+    Sweep {
         scenario: String,
-        /// A run folder, or its checkpoints/latest.safetensors.
-        #[arg(long, required_unless_present = "random")]
-        checkpoint: Option<PathBuf>,
-        /// Evaluate uniformly random actions instead (the baseline), on the same episodes.
-        #[arg(long, conflicts_with_all = ["checkpoint", "greedy"])]
-        random: bool,
-        #[arg(long, default_value_t = 100)]
-        episodes: usize,
-        /// Most likely actions instead of sampled ones.
+        #[arg(long, value_delimiter = ',', default_value = "cos,mappo")]
+        variants: Vec<Variant>,
+        /// `A..B` (B excluded) or a list, e.g. `0..10` or `0,3,7`.
+        #[arg(long, default_value = "0..3")]
+        seeds: String,
+        /// Runs at a time, each its own process.
+        #[arg(long, default_value_t = 1)]
+        parallel: usize,
+        /// Environment steps per run (default: the scenario's).
         #[arg(long)]
-        greedy: bool,
-        /// Also write one row per episode to this CSV file.
+        steps: Option<u64>,
+        /// Training options for every run, as `train --set`.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// The root of the run folders (OUT/SCENARIO/VARIANT/seedS).
+        #[arg(long, default_value = "results/runs")]
+        out: PathBuf,
+    },
+    /// Aggregate finished runs: end-step tables (CSV, Markdown), learning curves and group pictures (PNG).
+    Report {
+        /// Folders to search for run folders.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        #[arg(long, default_value = "results/report")]
+        out: PathBuf,
+        /// A training option that differs between runs on purpose (e.g. codebook_size): it joins
+        /// the cells' keys, and the final return is plotted against it.
         #[arg(long)]
-        csv: Option<PathBuf>,
-        /// Allow a checkpoint trained on another scenario of the same shapes (transfer).
-        #[arg(long)]
-        cross_scenario: bool,
+        vs: Option<String>,
     },
     /// Benchmarks that print figures and ratios against peers measured in the same run.
     #[command(subcommand)]
@@ -63,6 +77,34 @@ pub enum Command {
         #[arg(long)]
         config: String,
     },
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    scenario: String,
+    /// A run folder, or its checkpoints/latest.safetensors.
+    #[arg(long, required_unless_present = "random")]
+    checkpoint: Option<PathBuf>,
+    /// Evaluate uniformly random actions instead (the baseline), on the same episodes.
+    #[arg(long, conflicts_with_all = ["checkpoint", "greedy"])]
+    random: bool,
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Most likely actions instead of sampled ones (the default samples: the trained policy).
+    #[arg(long)]
+    greedy: bool,
+    /// The evaluation seed (default: the run's eval_seed, 0 unless set).
+    #[arg(long)]
+    eval_seed: Option<u64>,
+    /// Write episodes.csv (one row per episode) and summary.csv into this folder.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// With --out, also groups.csv: every agent's group and position at every step.
+    #[arg(long, requires = "out")]
+    trace: bool,
+    /// Allow a checkpoint trained on another scenario of the same shapes (transfer).
+    #[arg(long)]
+    cross_scenario: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -135,10 +177,13 @@ pub enum Bench {
         #[arg(long)]
         workers: Option<usize>,
         /// Environments each worker hosts.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 8)]
         envs_per_worker: usize,
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
+        /// Times each comparison is repeated (the median ratio is reported).
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
         /// Stepping before each measured window (engines warm up, resets spread out).
         #[arg(long, default_value_t = 3.0)]
         warmup: f64,
@@ -182,10 +227,20 @@ impl From<ActionKind> for CnActions {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train(args) => run_train(args),
-        Command::Eval { scenario, checkpoint, random, episodes, greedy, csv, cross_scenario } => match checkpoint {
-            Some(checkpoint) if !random => run_eval(&scenario, &checkpoint, episodes, greedy, csv, cross_scenario),
-            _ => run_random_eval(&scenario, episodes, csv),
+        Command::Eval(args) => match &args.checkpoint {
+            Some(checkpoint) if !args.random => run_eval(&args, checkpoint),
+            _ => run_random_eval(&args),
         },
+        Command::Sweep { scenario, variants, seeds, parallel, steps, set, out } => {
+            let seeds = crate::sweep::parse_seeds(&seeds)?;
+            crate::sweep::SweepSpec { scenario, variants, seeds, parallel, steps, sets: set, out }.run()
+        }
+        Command::Report { dirs, out, vs } => {
+            for path in crate::report::write(&dirs, &out, vs.as_deref())? {
+                println!("wrote {}", path.display());
+            }
+            Ok(())
+        }
         Command::Bench(Bench::Cn { agents, batches, actions, seconds, peers, csv }) => {
             let spec = BenchSpec { agents, batches, actions: actions.into(), seconds };
             spec.validate()?;
@@ -206,8 +261,17 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Bench(Bench::Grf { scenario, workers, envs_per_worker, seconds, warmup, train, updates }) => {
-            crate::bench::grf::report(&scenario, workers, envs_per_worker, seconds, warmup, &train, updates)
+        Command::Bench(Bench::Grf { scenario, workers, envs_per_worker, seconds, warmup, rounds, train, updates }) => {
+            crate::bench::grf::report(&crate::bench::grf::ReportSpec {
+                scenario,
+                workers,
+                envs_per_worker,
+                seconds,
+                warmup_s: warmup,
+                rounds,
+                train,
+                updates,
+            })
         }
         Command::Bench(Bench::Train { scenarios, variants, updates, threads }) => {
             println!("training loop throughput, {updates} updates each (median), {threads} thread(s), GCP acting from the start");
@@ -215,7 +279,7 @@ pub fn run(cli: Cli) -> Result<()> {
             for scenario in &scenarios {
                 let rates: Vec<(Variant, f64)> = variants
                     .iter()
-                    .map(|&v| crate::bench::train::measure(scenario, v, updates, threads).map(|r| (v, r)))
+                    .map(|&v| crate::bench::train::measure(scenario, v, updates, threads, 0).map(|r| (v, r)))
                     .collect::<Result<_>>()?;
                 let mappo = rates.iter().find(|(v, _)| *v == Variant::Mappo).map(|(_, r)| *r);
                 for (variant, rate) in &rates {
@@ -289,48 +353,41 @@ fn run_train(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-fn run_random_eval(scenario: &str, episodes: usize, csv: Option<PathBuf>) -> Result<()> {
-    let scenario = Scenario::load(scenario)?;
+fn run_random_eval(args: &EvalArgs) -> Result<()> {
+    let scenario = Scenario::load(&args.scenario)?;
     let config = scenario.train.clone().unwrap_or_default();
-    let results = train::random_episodes(&scenario, episodes, config.seed, &train::Hosting::of(&config, None))?;
-    print_eval_summary(&format!("random actions on {}", scenario.name), 0, &results, "uniform random", csv)
+    let seed = args.eval_seed.unwrap_or(config.eval_seed);
+    let results = train::random_episodes(&scenario, args.episodes, seed, &train::Hosting::of(&config, None))?;
+    let what = format!("random actions on {}", scenario.name);
+    report_evaluation(args, &scenario, &what, seed, 0, &results, "uniform random")
 }
 
-/// Prints the summary of evaluation episodes and, with `csv`, writes one row per episode.
-fn print_eval_summary(
+/// Prints the summary of evaluation episodes and, with `--out`, writes its files.
+fn report_evaluation(
+    args: &EvalArgs,
+    scenario: &Scenario,
     what: &str,
+    seed: u64,
     step: u64,
-    results: &[crate::env::EpisodeStats],
+    results: &[train::rollout::Evaluated],
     actions: &str,
-    csv: Option<PathBuf>,
 ) -> Result<()> {
-    let row = train::summarise(step, results, actions == "greedy");
-    println!("{what}, {} episodes ({actions}): {}", row.episodes, row.describe());
-    if let Some(path) = csv {
-        let mut writer = ::csv::Writer::from_writer(Vec::new());
-        writer.write_record(["episode", "return", "length", "end_step", "success", "goals_for", "goals_against"])?;
-        for (k, ep) in results.iter().enumerate() {
-            let (goals_for, against) = ep.score.map_or((None, None), |s| (Some(s.goals_for), Some(s.goals_against)));
-            writer.serialize((k, ep.episode_return, ep.length, ep.end_step, ep.success, goals_for, against))?;
-        }
-        crate::io::write_atomic(&path, &writer.into_inner()?)?;
+    let row = train::summarise(step, &train::evaluation::stats(results), actions == "greedy");
+    println!("{what}, {} episodes ({actions}, evaluation seed {seed}): {}", row.episodes, row.describe());
+    if let Some(dir) = &args.out {
+        let files = train::evaluation::EvaluationFiles { dir, scenario, seed, step, greedy: actions == "greedy" };
+        train::evaluation::write_evaluation(&files, results)?;
+        println!("wrote {}", dir.display());
     }
     Ok(())
 }
 
-fn run_eval(
-    scenario: &str,
-    checkpoint_path: &std::path::Path,
-    episodes: usize,
-    greedy: bool,
-    csv: Option<PathBuf>,
-    cross_scenario: bool,
-) -> Result<()> {
-    let scenario = Scenario::load(scenario)?;
+fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
+    let scenario = Scenario::load(&args.scenario)?;
     let dir = checkpoint::run_dir_of(checkpoint_path);
-    let run = RunConfig::read(&dir)?;
+    let mut run = RunConfig::read(&dir)?;
     let meta = checkpoint::load_meta(&dir)?;
-    if meta.scenario != scenario.name && !cross_scenario {
+    if meta.scenario != scenario.name && !args.cross_scenario {
         bail!(
             "the checkpoint in {} was trained on {}, not {}: evaluate it with `cos-grf eval {} --checkpoint {}`, or pass --cross-scenario to evaluate it on {} anyway",
             dir.display(),
@@ -361,9 +418,15 @@ fn run_eval(
     tch::set_num_threads(run.train.threads as i32);
     let mut learner = train::Learner::new(&meta.env_info, &run.train);
     learner.load(&dir, false)?;
-    let results = train::run_episodes(&scenario, &learner.policy, &run.train, episodes, greedy, meta.step)?;
+    if let Some(seed) = args.eval_seed {
+        run.train.eval_seed = seed;
+    }
+    let greedy = args.greedy;
+    let results =
+        train::run_episodes(&scenario, &learner.policy, &run.train, args.episodes, greedy, meta.step, args.trace)?;
     let what = format!("{} on {} after {} steps", meta.variant.name(), scenario.name, meta.step);
-    print_eval_summary(&what, meta.step, &results, if greedy { "greedy" } else { "sampled" }, csv)
+    let actions = if greedy { "greedy" } else { "sampled" };
+    report_evaluation(args, &scenario, &what, run.train.eval_seed, meta.step, &results, actions)
 }
 
 fn doctor() -> Result<()> {

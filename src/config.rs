@@ -73,6 +73,9 @@ pub struct TrainConfig {
     pub rollout_length: usize,
     /// libtorch intra-op threads. One is the safe default on a shared 2-core machine.
     pub threads: usize,
+    /// libtorch threads for the PPO and VQ epochs, while the environments wait (0: one per
+    /// core). More than one makes runs no longer bit-for-bit repeatable.
+    pub update_threads: usize,
     /// GRF: engine worker processes (0: one per core). The environments are split among them.
     pub workers: usize,
     /// GRF: a worker that takes longer than this (seconds) over one batch step is killed and
@@ -138,6 +141,12 @@ pub struct TrainConfig {
     pub eval_episodes: usize,
     /// Greedy (most likely action, or the mean) instead of sampled actions in evaluation.
     pub eval_greedy: bool,
+    /// The seed of the evaluation episodes (their own stream, apart from every training one):
+    /// the same for every run and variant by default, so all are tested on the same episodes.
+    pub eval_seed: u64,
+    /// Steps at the end of the last rollout whose group embeddings are saved
+    /// (`embeddings.csv`, VQ variants).
+    pub group_window: usize,
     /// Write a checkpoint every so many updates (and at the end).
     pub checkpoint_interval: usize,
 }
@@ -151,6 +160,7 @@ impl Default for TrainConfig {
             num_envs: 32,
             rollout_length: 100,
             threads: 1,
+            update_threads: 1,
             workers: 0,
             worker_timeout_s: 60.0,
             gamma: 0.99,
@@ -188,6 +198,8 @@ impl Default for TrainConfig {
             eval_interval: 200_000,
             eval_episodes: 100,
             eval_greedy: false,
+            eval_seed: 0,
+            group_window: 25,
             checkpoint_interval: 20,
         }
     }
@@ -236,6 +248,24 @@ impl TrainConfig {
             .map_err(|e| anyhow::anyhow!("--set {assignment}: {}", e.to_string().trim_end()))
     }
 
+    /// The settings that decide what a run learns, as a table: everything but how it is run
+    /// (threads, workers, timeouts, checkpoint spacing). Runs that agree here are comparable.
+    pub fn learning_settings(&self) -> Result<toml::Table> {
+        let mut table = toml::Table::try_from(self)?;
+        for key in ["threads", "update_threads", "workers", "worker_timeout_s", "checkpoint_interval"] {
+            table.remove(key);
+        }
+        Ok(table)
+    }
+
+    /// The threads the update runs on.
+    pub fn update_thread_count(&self) -> usize {
+        match self.update_threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        }
+    }
+
     /// Checks every value; errors name the field.
     pub fn validate(&self) -> Result<()> {
         ensure!(self.total_steps > 0, "train.total_steps must be positive");
@@ -255,6 +285,11 @@ impl TrainConfig {
         );
         ensure!((1..=64).contains(&self.threads), "train.threads = {}: must be between 1 and 64", self.threads);
         ensure!(self.epochs > 0, "train.epochs must be positive");
+        ensure!(
+            self.update_threads <= 64,
+            "train.update_threads = {}: at most 64 (0 means one per core)",
+            self.update_threads
+        );
         ensure!(self.workers <= 256, "train.workers = {}: at most 256 (0 means one per core)", self.workers);
         ensure!(
             self.worker_timeout_s.is_finite() && self.worker_timeout_s >= 1.0,

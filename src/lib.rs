@@ -12,6 +12,8 @@ pub mod env;
 pub mod io;
 pub mod model;
 pub mod python;
+pub mod report;
 pub mod scenario;
 pub mod seeding;
+pub mod sweep;
 pub mod train;

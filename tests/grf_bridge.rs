@@ -243,17 +243,21 @@ fn a_short_3vs1_run_writes_its_folder_and_eval_loads_it() {
     assert!(header.contains("goal_diff_mean") && header.contains("worker_restarts"), "{header}");
     assert_eq!(train_csv.lines().count(), 1 + 2, "two updates of 800 steps");
 
-    let csv = dir.join("episodes.csv");
+    let csv = dir.join("evaluation").join("episodes.csv");
     let out = std::process::Command::new(bin)
         .args(["eval", "3vs1", "--checkpoint", dir.to_str().unwrap(), "--episodes", "4"])
-        .args(["--csv", csv.to_str().unwrap()])
+        .arg("--out")
+        .arg(dir.join("evaluation"))
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("4 episodes") && stdout.contains("win rate") && stdout.contains("goals for"), "{stdout}");
     let rows = std::fs::read_to_string(&csv).unwrap();
-    assert!(rows.starts_with("episode,return,length,end_step,success,goals_for,goals_against"), "{rows}");
+    assert!(
+        rows.starts_with("episode,seed,env,env_episode,return,length,end_step,success,goals_for,goals_against"),
+        "{rows}"
+    );
     assert_eq!(rows.lines().count(), 5);
 
     for other in ["counterattack_easy", "dcn-4"] {

@@ -43,7 +43,7 @@ fn tiny(variant: Variant, updates: u64) -> RunConfig {
 fn learns(variant: Variant, steps: u64) {
     let run = smoke(variant, steps);
     let random = train::random_episodes(&run.scenario, 100, run.train.seed, &train::Hosting::default()).unwrap();
-    let random = train::summarise(0, &random, false);
+    let random = train::summarise(0, &train::evaluation::stats(&random), false);
     let dir = temp_dir(&format!("learns-{}", variant.name()));
     let summary = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap();
     let trained = summary.last_eval.expect("a final evaluation");
@@ -190,24 +190,29 @@ fn eval_loads_a_checkpoint_and_refuses_another_scenario() {
     let dir = temp_dir("eval");
     train::train(Start::Fresh { dir: dir.clone(), run: Box::new(tiny(Variant::CosNoGcp, 1)) }, true).unwrap();
     let bin = env!("CARGO_BIN_EXE_cos-grf");
-    let csv = dir.join("episodes.csv");
+    let out_dir = dir.join("evaluation");
+    let csv = out_dir.join("episodes.csv");
     let out = std::process::Command::new(bin)
-        .args([
-            "eval",
-            "dcn-2",
-            "--checkpoint",
-            dir.to_str().unwrap(),
-            "--episodes",
-            "10",
-            "--csv",
-            csv.to_str().unwrap(),
-        ])
+        .args(["eval", "dcn-2", "--checkpoint", dir.to_str().unwrap(), "--episodes", "10", "--trace", "--out"])
+        .arg(&out_dir)
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("cos-no-gcp on dcn-2") && stdout.contains("10 episodes"), "{stdout}");
     assert_eq!(read_rows(&csv).len(), 10);
+    assert_eq!(read_rows(&out_dir.join("summary.csv")).len(), 1);
+    // Every step of every episode: 2 agents and 1 landmark, each with a position; agents have
+    // a group.
+    let groups = std::fs::read_to_string(out_dir.join("groups.csv")).unwrap();
+    assert!(groups.starts_with("episode,step,kind,index,group,x,y\n"), "{groups}");
+    let length = read_header(&csv).iter().position(|h| h == "length").unwrap();
+    let steps: usize = read_rows(&csv).iter().map(|r| r[length].parse::<usize>().unwrap()).sum();
+    assert_eq!(groups.lines().count() - 1, steps * 3);
+    for line in groups.lines().skip(1) {
+        let fields: Vec<&str> = line.split(',').collect();
+        assert_eq!(fields[4].is_empty(), fields[2] != "agent", "only agents have a group: {line}");
+    }
     let out = std::process::Command::new(bin)
         .args(["eval", "dcn-4", "--checkpoint", checkpoint::tensors_path(&dir).to_str().unwrap()])
         .output()

@@ -116,64 +116,117 @@ fn parse_plain(text: &str) -> Result<f64> {
     }
 }
 
-/// Runs every measurement and prints the table with its ratios.
-pub fn report(
-    scenario: &str,
-    workers: Option<usize>,
-    envs_per_worker: usize,
-    seconds: f64,
-    warmup_s: f64,
-    train: &[crate::config::Variant],
-    updates: u64,
-) -> Result<()> {
-    let loaded = crate::scenario::Scenario::load(scenario)?;
+/// What `cos-grf bench grf` measures, and how many times.
+#[derive(Clone, Debug)]
+pub struct ReportSpec {
+    pub scenario: String,
+    pub workers: Option<usize>,
+    pub envs_per_worker: usize,
+    pub seconds: f64,
+    pub warmup_s: f64,
+    /// Each comparison is repeated this many times; the median ratio is reported. The machines
+    /// are shared and their speed drifts: only figures taken together are compared.
+    pub rounds: usize,
+    pub train: Vec<crate::config::Variant>,
+    pub updates: u64,
+}
+
+/// Runs every measurement and prints the figures with their ratios.
+///
+/// - Per process: the plain loop and the in-process bridge run *at the same time*, one core
+///   each, so both meet the same machine.
+/// - Scaling: one worker and W workers, alternately; and W workers against W plain loops.
+/// - The learner: the whole training loop against the worker pool alone with the same batch.
+pub fn report(spec: &ReportSpec) -> Result<()> {
+    let loaded = crate::scenario::Scenario::load(&spec.scenario)?;
     let crate::scenario::EnvConfig::Grf(config) = &loaded.env else {
-        bail!("bench grf measures the gfootball bridge; {scenario} is not a GRF scenario (use bench cn)");
+        bail!("bench grf measures the gfootball bridge; {} is not a GRF scenario (use bench cn)", spec.scenario);
     };
-    if !(seconds > 0.0 && warmup_s >= 0.0) || envs_per_worker == 0 {
-        bail!("--seconds must be positive, --warmup not negative and --envs-per-worker at least 1");
+    if !(spec.seconds > 0.0 && spec.warmup_s >= 0.0) || spec.envs_per_worker == 0 || spec.rounds == 0 {
+        bail!("--seconds must be positive, --warmup not negative, --envs-per-worker and --rounds at least 1");
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let w = workers.unwrap_or(cores).max(1);
-    let bench = GrfBench { config: config.clone(), workers: w, envs_per_worker, warmup_s, seconds };
+    let w = spec.workers.unwrap_or(cores).max(1);
+    let bench = GrfBench {
+        config: config.clone(),
+        workers: w,
+        envs_per_worker: spec.envs_per_worker,
+        warmup_s: spec.warmup_s,
+        seconds: spec.seconds,
+    };
     println!(
-        "gfootball {} ({} players), random actions, {seconds} s measured after {warmup_s} s, {cores} cores",
-        config.engine_scenario, config.controlled_players
+        "gfootball {} ({} players), random actions, {} s windows after {} s, {} rounds, {cores} cores, W = {w}, k = {}",
+        config.engine_scenario,
+        config.controlled_players,
+        spec.seconds,
+        spec.warmup_s,
+        spec.rounds,
+        spec.envs_per_worker
     );
-    let plain_1 = bench.plain(1)?;
-    let bridge_1 = bench.in_process()?;
-    let pool_1 = bench.pool(1)?;
-    let plain_w = bench.plain(w)?;
-    let pool_w = bench.pool(w)?;
-    println!("{:<22} {:>9} {:>6} {:>12}", "", "processes", "envs", "env steps/s");
-    for r in [&plain_1, &bridge_1, &pool_1, &plain_w, &pool_w] {
-        println!("{:<22} {:>9} {:>6} {:>12.1}", r.what, r.processes, r.envs, r.steps_per_s);
-    }
     println!(
-        "bridge in-process / plain loop, 1 process:     {:.3}  (goal >= 0.97)",
-        bridge_1.steps_per_s / plain_1.steps_per_s
+        "{:>5} {:>10} {:>10} {:>8} | {:>10} {:>10} {:>10} {:>8} {:>8}",
+        "round", "plain 1", "bridge 1", "ratio", "1 worker", "W workers", "W plain", "scaling", "W/plain"
     );
-    println!("one worker / plain loop, 1 process:            {:.3}", pool_1.steps_per_s / plain_1.steps_per_s);
-    println!(
-        "{w} workers / (W x one worker):                  {:.3}  (goal >= 0.90)",
-        pool_w.steps_per_s / (w as f64 * pool_1.steps_per_s)
-    );
-    println!("{w} workers / {w} plain loops:                   {:.3}", pool_w.steps_per_s / plain_w.steps_per_s);
-    for &variant in train {
-        let mut run = loaded.train.clone().unwrap_or_default();
-        let envs = run.num_envs;
-        run.workers = w;
-        let engine = GrfBench { envs_per_worker: envs.div_ceil(w), ..bench.clone() };
-        let alone = engine.pool(w)?;
-        let whole = crate::bench::train::measure(scenario, variant, updates, run.threads)?;
+    let (mut per_process, mut scaling, mut versus_plain) = (Vec::new(), Vec::new(), Vec::new());
+    for round in 1..=spec.rounds {
+        let plain_bench = bench.clone();
+        let plain = std::thread::spawn(move || plain_bench.plain(1));
+        let bridge_1 = bench.in_process()?;
+        let plain_1 = plain.join().map_err(|_| anyhow::anyhow!("the plain-loop thread panicked"))??;
+        let pool_1 = bench.pool(1)?;
+        let pool_w = bench.pool(w)?;
+        let plain_w = bench.plain(w)?;
+        per_process.push(bridge_1.steps_per_s / plain_1.steps_per_s);
+        scaling.push(pool_w.steps_per_s / (w as f64 * pool_1.steps_per_s));
+        versus_plain.push(pool_w.steps_per_s / plain_w.steps_per_s);
         println!(
-            "train {scenario} {}: {whole:.1} env steps/s; its {envs} envs on {w} workers alone: {:.1}; learner cost {:.1}%",
-            variant.name(),
-            alone.steps_per_s,
-            100.0 * (1.0 - whole / alone.steps_per_s)
+            "{round:>5} {:>10.1} {:>10.1} {:>8.3} | {:>10.1} {:>10.1} {:>10.1} {:>8.3} {:>8.3}",
+            plain_1.steps_per_s,
+            bridge_1.steps_per_s,
+            per_process[round - 1],
+            pool_1.steps_per_s,
+            pool_w.steps_per_s,
+            plain_w.steps_per_s,
+            scaling[round - 1],
+            versus_plain[round - 1]
         );
     }
+    println!(
+        "median bridge / plain loop, one process each, side by side: {:.3}  (goal >= 0.97)",
+        median(&mut per_process)
+    );
+    println!("median W workers / (W x one worker):                        {:.3}  (goal >= 0.90)", median(&mut scaling));
+    println!("median W workers / W plain loops:                           {:.3}", median(&mut versus_plain));
+    for &variant in &spec.train {
+        let run = loaded.train.clone().unwrap_or_default();
+        let engine = GrfBench { envs_per_worker: run.num_envs.div_ceil(w), ..bench.clone() };
+        let mut costs = Vec::new();
+        for _ in 0..spec.rounds {
+            let alone = engine.pool(w)?;
+            let whole = crate::bench::train::measure(&spec.scenario, variant, spec.updates, run.threads, w)?;
+            costs.push(1.0 - whole / alone.steps_per_s);
+            println!(
+                "train {} {}: {whole:.1} env steps/s; its {} envs on {w} workers alone: {:.1}; learner cost {:.1}%",
+                spec.scenario,
+                variant.name(),
+                w * engine.envs_per_worker,
+                alone.steps_per_s,
+                100.0 * costs[costs.len() - 1]
+            );
+        }
+        println!("median learner cost, {}: {:.1}%  (goal < 10%)", variant.name(), 100.0 * median(&mut costs));
+    }
     Ok(())
+}
+
+fn median(xs: &mut [f64]) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    let n = xs.len();
+    if n % 2 == 1 {
+        xs[n / 2]
+    } else {
+        (xs[n / 2 - 1] + xs[n / 2]) / 2.0
+    }
 }
 
 #[cfg(test)]

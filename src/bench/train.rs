@@ -9,12 +9,13 @@ use crate::train::{self, RunConfig, Start, TrainRow};
 
 /// Median environment steps/s of `updates` updates (the first, warm-up, left out), with the GCP
 /// acting from the start (`jump = 0`) so that CoS is measured at its steady-state cost.
-pub fn measure(scenario: &str, variant: Variant, updates: u64, threads: usize) -> Result<f64> {
+pub fn measure(scenario: &str, variant: Variant, updates: u64, threads: usize, workers: usize) -> Result<f64> {
     let scenario = Scenario::load(scenario)?;
     let mut config = scenario.train.clone().unwrap_or_default();
     config.variant = variant;
     config.jump = 0.0;
     config.threads = threads;
+    config.workers = workers;
     config.total_steps = (updates + 1) * config.steps_per_update();
     config.eval_interval = u64::MAX / 2;
     config.eval_episodes = 1;

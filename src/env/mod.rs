@@ -7,6 +7,7 @@
 
 pub mod cn;
 pub mod grf;
+pub mod scene;
 
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};

@@ -5,7 +5,9 @@
 //! `train.csv`, `eval.csv` and `checkpoints/`. `--resume` continues from the last checkpoint.
 
 pub mod checkpoint;
+pub mod evaluation;
 pub mod gae;
+pub mod groups;
 pub mod ppo;
 pub mod rollout;
 
@@ -23,6 +25,7 @@ use crate::model::{optim::Adam, policy::Policy};
 use crate::scenario::{EnvConfig, Scenario};
 use crate::seeding::{self, Stream};
 use checkpoint::CheckpointMeta;
+pub use evaluation::{evaluate, random_episodes, run_episodes};
 use ppo::{Optimisers, UpdateStats};
 use rollout::Runner;
 
@@ -80,6 +83,9 @@ pub struct TrainRow {
     pub codebook_perplexity: f64,
     pub gcp_active: bool,
     pub steps_per_s: f64,
+    /// Seconds of this update spent collecting the rollout, and in the PPO and VQ epochs.
+    pub collect_s: f64,
+    pub update_s: f64,
     pub wall_s: f64,
     /// GRF: engine workers replaced so far, and the episodes they held (dropped, not counted).
     pub worker_restarts: u64,
@@ -261,7 +267,7 @@ pub fn default_run_dir(scenario: &str, config: &TrainConfig) -> PathBuf {
         .join(format!("seed{}", config.seed))
 }
 
-fn write_csv<T: Serialize>(path: &Path, rows: &[T]) -> Result<()> {
+pub(crate) fn write_csv<T: Serialize>(path: &Path, rows: &[T]) -> Result<()> {
     let mut writer = csv::Writer::from_writer(Vec::new());
     for row in rows {
         writer.serialize(row)?;
@@ -269,7 +275,7 @@ fn write_csv<T: Serialize>(path: &Path, rows: &[T]) -> Result<()> {
     crate::io::write_atomic(path, &writer.into_inner()?)
 }
 
-fn read_csv<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<T>> {
+pub(crate) fn read_csv<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<T>> {
     if !path.exists() {
         return Ok(Vec::new());
     }
@@ -369,7 +375,13 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             learner.value_norm.as_ref(),
             config.bootstrap_truncated,
         )?;
+        let collect_s = update_started.elapsed().as_secs_f64();
+        // The environments wait during the update (GRF's engines sit idle in their workers), so
+        // the update may take the cores they leave.
+        tch::set_num_threads(config.update_thread_count() as i32);
         let stats = ppo::update(&mut learner.policy, &mut learner.opt, &rollout, learner.value_norm.as_mut(), config);
+        tch::set_num_threads(config.threads as i32);
+        let update_s = update_started.elapsed().as_secs_f64() - collect_s;
         if !stats.all_finite() {
             bail!(
                 "non-finite loss at update {} (policy {}, value {}, vq {}): training stopped; the last good checkpoint is in {}",
@@ -384,14 +396,12 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         meta.step += config.steps_per_update();
         meta.episodes += episodes.len() as u64;
         meta.wall_s = wall_before + started.elapsed().as_secs_f64();
-        let row = train_row(
-            &meta,
-            &episodes,
-            &stats,
-            gcp_active,
-            config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
-            runner.env.health(),
-        );
+        let timing = Timing {
+            collect_s,
+            update_s,
+            steps_per_s: config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
+        };
+        let row = train_row(&meta, &episodes, &stats, gcp_active, timing, runner.env.health());
         progress.set_position(meta.step.min(config.total_steps));
         progress.set_message(progress_message(&row));
         train_rows.push(row);
@@ -409,6 +419,9 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             eval_rows.push(eval);
             write_csv(&eval_csv, &eval_rows)?;
             next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
+        }
+        if last {
+            groups::save(&dir, &run, &learner.policy, &rollout, meta.step)?;
         }
         if last || meta.update.is_multiple_of(config.checkpoint_interval as u64) {
             meta.finished = last;
@@ -433,12 +446,19 @@ fn progress_message(row: &TrainRow) -> String {
     message + &format!(" | {:.0} steps/s", row.steps_per_s)
 }
 
+/// Where an update's time went.
+struct Timing {
+    collect_s: f64,
+    update_s: f64,
+    steps_per_s: f64,
+}
+
 fn train_row(
     meta: &CheckpointMeta,
     episodes: &[EpisodeStats],
     stats: &UpdateStats,
     gcp_active: bool,
-    steps_per_s: f64,
+    timing: Timing,
     health: Health,
 ) -> TrainRow {
     let mean = |f: &dyn Fn(&EpisodeStats) -> f64| {
@@ -469,37 +489,13 @@ fn train_row(
         codebook_usage: stats.codebook_usage,
         codebook_perplexity: stats.codebook_perplexity,
         gcp_active,
-        steps_per_s,
+        steps_per_s: timing.steps_per_s,
+        collect_s: timing.collect_s,
+        update_s: timing.update_s,
         wall_s: meta.wall_s,
         worker_restarts: health.restarts,
         dropped_episodes: health.dropped_episodes,
     }
-}
-
-/// Evaluates `policy` on fresh environments with the fixed evaluation seed stream, so every
-/// evaluation of a run (and of runs with the same seed) meets the same starting states.
-pub fn evaluate(scenario: &Scenario, policy: &Policy, config: &TrainConfig, step: u64) -> Result<EvalRow> {
-    let episodes = run_episodes(scenario, policy, config, config.eval_episodes, config.eval_greedy, step)?;
-    Ok(summarise(step, &episodes, config.eval_greedy))
-}
-
-/// The evaluation environments of `seed`: up to 32 stepped together, whatever policy acts.
-fn eval_env(scenario: &Scenario, episodes: usize, seed: u64, hosting: &Hosting) -> Result<Box<dyn VecEnv>> {
-    make_env(scenario, episodes.clamp(1, 32), seed, Stream::EvalEnv, hosting)
-}
-
-/// `episodes` evaluation episodes of `policy` (GCP acting as it would at `step`).
-pub fn run_episodes(
-    scenario: &Scenario,
-    policy: &Policy,
-    config: &TrainConfig,
-    episodes: usize,
-    greedy: bool,
-    step: u64,
-) -> Result<Vec<EpisodeStats>> {
-    let env = eval_env(scenario, episodes, config.seed, &Hosting::of(config, None))?;
-    let mut runner = Runner::new(env, policy, config.context_length as i64)?;
-    runner.evaluate(policy, episodes, policy.gcp_acts(step, config), greedy)
 }
 
 fn progress_bar(total: u64, position: u64, quiet: bool) -> indicatif::ProgressBar {
@@ -516,37 +512,4 @@ fn progress_bar(total: u64, position: u64, quiet: bool) -> indicatif::ProgressBa
     );
     bar.set_position(position);
     bar
-}
-
-/// `episodes` episodes of uniformly random actions on the evaluation environments of `seed`:
-/// the baseline every learning result is compared with.
-pub fn random_episodes(
-    scenario: &Scenario,
-    episodes: usize,
-    seed: u64,
-    hosting: &Hosting,
-) -> Result<Vec<EpisodeStats>> {
-    use crate::env::{ActionSpace, Actions, StepBuffers};
-    use rand::RngExt;
-    let mut env = eval_env(scenario, episodes, seed, hosting)?;
-    let (info, envs) = (env.info().clone(), env.num_envs());
-    let mut out = StepBuffers::new(&info, envs);
-    env.reset(&mut out)?;
-    let mut rng = seeding::rng(seed, Stream::Bench, 1);
-    let mut quota = rollout::EpisodeQuota::new(episodes, envs);
-    let rows = envs * info.n_agents;
-    while !quota.full() {
-        match info.action_space {
-            ActionSpace::Discrete { n } => {
-                let a: Vec<i64> = (0..rows).map(|_| rng.random_range(0..n as i64)).collect();
-                env.step(Actions::Discrete(&a), &mut out)?;
-            }
-            ActionSpace::Continuous { dim, low, high } => {
-                let a: Vec<f32> = (0..rows * dim).map(|_| rng.random_range(low..high)).collect();
-                env.step(Actions::Continuous(&a), &mut out)?;
-            }
-        }
-        quota.offer(&out.episodes);
-    }
-    Ok(quota.into_episodes())
 }

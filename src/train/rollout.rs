@@ -5,7 +5,10 @@
 use anyhow::Result;
 use tch::{Kind, Tensor};
 
-use crate::env::{Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv};
+use crate::env::{
+    scene::{Scene, SceneOf},
+    Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv,
+};
 use crate::model::policy::{initial_hidden, token_dim, Policy};
 use crate::train::gae::ValueNorm;
 
@@ -247,23 +250,47 @@ impl<E: VecEnv> Runner<E> {
 
     /// Runs until `episodes` episodes have finished, each environment contributing its fixed
     /// share (so short episodes are not over-represented), and returns them. Greedy: the most
-    /// likely action (the mean for continuous actions) instead of a sample.
+    /// likely action (the mean for continuous actions) instead of a sample. With `scene`, each
+    /// episode also comes with its trace: every step's groups and scene.
     pub fn evaluate(
         &mut self,
         policy: &Policy,
         episodes: usize,
         gcp_active: bool,
         greedy: bool,
-    ) -> Result<Vec<EpisodeStats>> {
+        scene: Option<SceneOf<'_>>,
+    ) -> Result<Vec<Evaluated>> {
         tch::no_grad(|| {
-            let mut quota = EpisodeQuota::new(episodes, self.env.num_envs());
+            let envs = self.env.num_envs();
+            let width = self.info.n_agents * self.info.obs_dim;
+            let mut quota = EpisodeQuota::new(episodes, envs);
+            let mut traces: Vec<Trace> = vec![Trace::default(); envs];
+            let mut done = Vec::with_capacity(episodes);
             while !quota.full() {
                 let (obs, _) = self.observe();
                 let step = self.policy_step(policy, &obs, gcp_active, greedy);
+                if let Some(scene) = scene {
+                    let groups = match &step.group_index {
+                        Some(index) => Vec::<i64>::try_from(index)?,
+                        None => Vec::new(),
+                    };
+                    for (e, trace) in traces.iter_mut().enumerate() {
+                        trace.scenes.push(scene(&self.out.obs[e * width..(e + 1) * width]));
+                        if !groups.is_empty() {
+                            let n = self.info.n_agents;
+                            trace.groups.push(groups[e * n..(e + 1) * n].to_vec());
+                        }
+                    }
+                }
                 self.env_step(&step.actions)?;
-                quota.offer(&self.out.episodes);
+                for stats in &self.out.episodes {
+                    let trace = std::mem::take(&mut traces[stats.env_index]);
+                    if let Some(env_episode) = quota.accept(stats) {
+                        done.push(Evaluated { stats: *stats, env_episode, trace: scene.is_some().then_some(trace) });
+                    }
+                }
             }
-            Ok(quota.into_episodes())
+            Ok(done)
         })
     }
 
@@ -292,6 +319,25 @@ pub fn team_rewards(per_agent: &[f32], agents: usize) -> Vec<f32> {
     per_agent.chunks_exact(agents).map(|r| r.iter().sum::<f32>() / agents as f32).collect()
 }
 
+/// One evaluation episode: what it amounted to, which of its environment's episodes it was, and
+/// (when asked for) what happened in it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Evaluated {
+    pub stats: EpisodeStats,
+    /// 0 for the environment's first episode, 1 for its second, ...
+    pub env_episode: usize,
+    pub trace: Option<Trace>,
+}
+
+/// Every step of one episode (the state each action was taken in).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Trace {
+    /// `[T][N]` the group index of each agent (empty for variants without groups).
+    pub groups: Vec<Vec<i64>>,
+    /// `[T]`
+    pub scenes: Vec<Scene>,
+}
+
 /// Collects a fixed number of episodes from a batch, each environment contributing a fixed share:
 /// taking whichever episodes end first would over-represent short ones.
 pub struct EpisodeQuota {
@@ -314,11 +360,19 @@ impl EpisodeQuota {
     /// Keeps those of `finished` whose environment has not yet given its share.
     pub fn offer(&mut self, finished: &[EpisodeStats]) {
         for ep in finished {
-            if self.taken[ep.env_index] < self.quota[ep.env_index] {
-                self.taken[ep.env_index] += 1;
-                self.episodes.push(*ep);
-            }
+            self.accept(ep);
         }
+    }
+
+    /// Keeps `ep` if its environment has not yet given its share; returns which of that
+    /// environment's episodes it is (its episodes are kept in order, from the first).
+    pub fn accept(&mut self, ep: &EpisodeStats) -> Option<usize> {
+        let e = ep.env_index;
+        (self.taken[e] < self.quota[e]).then(|| {
+            self.taken[e] += 1;
+            self.episodes.push(*ep);
+            self.taken[e] - 1
+        })
     }
 
     pub fn full(&self) -> bool {

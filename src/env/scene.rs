@@ -1,0 +1,68 @@
+//! Where things are on the field, read back from the observations: the agents, and the
+//! landmarks (CN) or the ball (GRF). For pictures of episodes; nothing learns from it.
+
+use crate::env::EnvInfo;
+use crate::scenario::EnvConfig;
+
+/// One step of an episode, in world coordinates.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Scene {
+    /// `[N]` each agent's position.
+    pub agents: Vec<[f32; 2]>,
+    /// CN: the landmarks; GRF: the ball.
+    pub marks: Vec<[f32; 2]>,
+}
+
+/// Reads the scene of one environment from its observations (for tracing episodes).
+pub type SceneOf<'a> = &'a dyn Fn(&[f32]) -> Scene;
+
+/// The scene of one environment from its agents' observations `[N, obs_dim]`.
+pub fn scene_of(env: &EnvConfig, info: &EnvInfo, obs: &[f32]) -> Scene {
+    let rows: Vec<&[f32]> = obs.chunks_exact(info.obs_dim).collect();
+    match env {
+        // CN: own position at 2..4, then the displacement to each landmark.
+        EnvConfig::Cn(cn) => {
+            let agents: Vec<[f32; 2]> = rows.iter().map(|o| [o[2], o[3]]).collect();
+            let first = rows[0];
+            let marks = (0..cn.landmarks).map(|l| [first[2] + first[4 + 2 * l], first[3] + first[5 + 2 * l]]).collect();
+            Scene { agents, marks }
+        }
+        // GRF simple115v2: the active player's one-hot (97..108) indexes the left team's
+        // positions (0..22); the ball is at 88..90.
+        EnvConfig::Grf(_) => {
+            let agents = rows
+                .iter()
+                .map(|o| {
+                    let active = (0..11).max_by(|&a, &b| o[97 + a].total_cmp(&o[97 + b])).unwrap_or(0);
+                    [o[2 * active], o[2 * active + 1]]
+                })
+                .collect();
+            Scene { agents, marks: vec![[rows[0][88], rows[0][89]]] }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::cn::{CnActions, CnConfig, CnVecEnv, OnSolved};
+    use crate::env::{StepBuffers, VecEnv};
+
+    #[test]
+    fn cn_scene_is_the_true_positions() {
+        let config = CnConfig { landmarks: 2, actions: CnActions::Discrete, max_steps: 25, on_solved: OnSolved::Bonus };
+        let mut env = CnVecEnv::new(config.clone(), 1, 3).unwrap();
+        let mut out = StepBuffers::new(env.info(), 1);
+        env.reset(&mut out).unwrap();
+        let scene = scene_of(&EnvConfig::Cn(config), env.info(), &out.obs);
+        let close = |a: [f32; 2], b: &[f32]| (a[0] - b[0]).abs() < 1e-6 && (a[1] - b[1]).abs() < 1e-6;
+        let (agents, landmarks) = (env.agent_positions(0), env.landmark_positions(0));
+        assert_eq!(scene.agents.len(), 4);
+        for (i, p) in scene.agents.iter().enumerate() {
+            assert!(close(*p, &agents[2 * i..2 * i + 2]));
+        }
+        for (l, p) in scene.marks.iter().enumerate() {
+            assert!(close(*p, &landmarks[2 * l..2 * l + 2]));
+        }
+    }
+}

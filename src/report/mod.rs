@@ -1,0 +1,504 @@
+//! `cos-grf report RESULTS_DIR...`: finished runs aggregated into the paper's table form and
+//! learning curves, plus pictures of the learned groups.
+//!
+//! Every run folder (a `config.toml`) under the given directories is read. Runs are grouped by
+//! scenario and variant; within a group, runs must share every setting but the seed (and the
+//! settings that do not change what is learned: threads, workers, timeouts). A run that is
+//! unfinished, has no evaluation, repeats a seed, or differs in its settings is reported and left
+//! out, never averaged in. With `--vs KEY`, KEY may differ too and becomes the x axis of a
+//! study (final return against KEY).
+//!
+//! Files written into the output folder (atomically):
+//! - `end_steps.csv`: `scenario, variant, vs, runs, seeds, step, end_step_mean, end_step_std,
+//!   return_mean, return_std, success_mean, success_std, goals_for_mean, goals_against_mean`
+//!   (means and population standard deviations across seeds of each run's final evaluation);
+//! - `end_steps.md`: rows scenarios, columns variants, cells mean +/- std of end steps (and the
+//!   win rate on GRF), then what was left out and why;
+//! - `curves_SCENARIO_end_step.png`, `curves_SCENARIO_return.png` (and `_win_rate` on GRF):
+//!   the evaluation curves, mean across seeds with a 95% confidence band (Student t);
+//! - `vs_KEY_SCENARIO.png` with `--vs KEY`;
+//! - `groups/SCENARIO_VARIANT_seedS_embeddings.png` (PCA of the group embeddings, coloured by
+//!   group) and `..._episode.png` (the final traced episode, agents coloured by group).
+
+pub mod pca;
+pub mod plot;
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+
+use crate::config::{TrainConfig, Variant};
+use crate::scenario::EnvConfig;
+use crate::train::evaluation::GroupRow;
+use crate::train::{checkpoint, read_csv, write_csv, EvalRow, RunConfig};
+
+/// One run folder as read.
+#[derive(Clone, Debug)]
+pub struct Run {
+    pub dir: PathBuf,
+    pub config: RunConfig,
+    pub finished: bool,
+    pub step: u64,
+    pub evals: Vec<EvalRow>,
+    /// The value of the `--vs` key, if any.
+    pub vs: Option<f64>,
+}
+
+/// Why a run was left out.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Problem {
+    pub dir: PathBuf,
+    pub why: String,
+}
+
+/// One cell of the table.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Cell {
+    pub scenario: String,
+    pub variant: String,
+    /// The `--vs` key's value (empty without it).
+    pub vs: Option<f64>,
+    pub runs: usize,
+    pub seeds: String,
+    /// The step of the final evaluation.
+    pub step: u64,
+    pub end_step_mean: f64,
+    pub end_step_std: f64,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub success_mean: f64,
+    pub success_std: f64,
+    pub goals_for_mean: Option<f64>,
+    pub goals_against_mean: Option<f64>,
+}
+
+/// Everything a report is made of.
+#[derive(Debug)]
+pub struct Aggregate {
+    pub cells: Vec<Cell>,
+    /// The runs in each cell, in the cells' order.
+    pub members: Vec<Vec<Run>>,
+    pub problems: Vec<Problem>,
+}
+
+/// What must agree between the runs of one cell: what they learn, but for the seed (and the
+/// `--vs` key).
+fn comparable(config: &TrainConfig, vs: Option<&str>) -> Result<toml::Table> {
+    let mut table = config.learning_settings()?;
+    table.remove("seed");
+    if let Some(key) = vs {
+        table.remove(key);
+    }
+    Ok(table)
+}
+
+/// The numeric value of `key` in a run's configuration (`codebook_size = 0` reads as the number
+/// of agents it stands for).
+fn key_value(run: &RunConfig, key: &str, n_agents: usize) -> Result<f64> {
+    if key == "codebook_size" {
+        return Ok(run.train.codebook_entries(n_agents) as f64);
+    }
+    let table = toml::Table::try_from(&run.train)?;
+    match table.get(key) {
+        Some(toml::Value::Integer(i)) => Ok(*i as f64),
+        Some(toml::Value::Float(f)) => Ok(*f),
+        Some(other) => bail!("--vs {key}: its values ({other}) are not numbers"),
+        None => bail!("--vs {key}: not a training option"),
+    }
+}
+
+/// Finds every run folder under `roots`, root by root (in order; sorted within each), so that
+/// where a seed appears twice in a cell, the first root given wins.
+pub fn find_runs(roots: &[PathBuf], vs: Option<&str>) -> Result<(Vec<Run>, Vec<Problem>)> {
+    let mut dirs = Vec::new();
+    for root in roots {
+        if !root.exists() {
+            bail!("{} does not exist", root.display());
+        }
+        let mut found = Vec::new();
+        walk(root, &mut found)?;
+        found.sort();
+        dirs.extend(found);
+    }
+    let (mut runs, mut problems) = (Vec::new(), Vec::new());
+    for dir in dirs {
+        match read_run(&dir, vs) {
+            Ok(run) => runs.push(run),
+            Err(e) => problems.push(Problem { dir, why: format!("unreadable: {e:#}") }),
+        }
+    }
+    Ok((runs, problems))
+}
+
+fn walk(dir: &Path, found: &mut Vec<PathBuf>) -> Result<()> {
+    if dir.join("config.toml").exists() {
+        found.push(dir.to_path_buf());
+        return Ok(());
+    }
+    for entry in std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))? {
+        let path = entry?.path();
+        if path.is_dir() {
+            walk(&path, found)?;
+        }
+    }
+    Ok(())
+}
+
+fn read_run(dir: &Path, vs: Option<&str>) -> Result<Run> {
+    let config = RunConfig::read(dir)?;
+    let meta = checkpoint::meta_path(dir).exists().then(|| checkpoint::load_meta(dir)).transpose()?;
+    let evals = read_csv::<EvalRow>(&dir.join("eval.csv"))?;
+    let n_agents = config.scenario.env.info().n_agents;
+    let vs = vs.map(|key| key_value(&config, key, n_agents)).transpose()?;
+    Ok(Run {
+        dir: dir.to_path_buf(),
+        finished: meta.as_ref().is_some_and(|m| m.finished),
+        step: meta.map_or(0, |m| m.step),
+        config,
+        evals,
+        vs,
+    })
+}
+
+/// Groups runs into cells, leaving out (and reporting) what does not belong.
+pub fn aggregate(runs: Vec<Run>, mut problems: Vec<Problem>, vs: Option<&str>) -> Result<Aggregate> {
+    let mut groups: BTreeMap<(String, String, i64), Vec<Run>> = BTreeMap::new();
+    for run in runs {
+        if !run.finished {
+            let total = run.config.train.total_steps;
+            problems.push(Problem { dir: run.dir.clone(), why: format!("unfinished ({} of {total} steps)", run.step) });
+            continue;
+        }
+        if run.evals.is_empty() {
+            problems.push(Problem { dir: run.dir.clone(), why: "finished but has no evaluation".into() });
+            continue;
+        }
+        // Cells are keyed by the --vs value too (in millionths, to be orderable).
+        let vs_key = run.vs.map_or(0, |v| (v * 1e6).round() as i64);
+        let key = (run.config.scenario_name.clone(), run.config.train.variant.name().to_string(), vs_key);
+        groups.entry(key).or_default().push(run);
+    }
+    let (mut cells, mut members) = (Vec::new(), Vec::new());
+    for ((scenario, variant, _), group) in groups {
+        // The reference settings are those most runs of the cell share.
+        let keys: Vec<toml::Table> = group.iter().map(|r| comparable(&r.config.train, vs)).collect::<Result<_>>()?;
+        let reference =
+            keys.iter().max_by_key(|k| keys.iter().filter(|o| o == k).count()).cloned().expect("a cell has runs");
+        let reference_scenario =
+            group[keys.iter().position(|k| *k == reference).expect("present")].config.scenario.clone();
+        let mut kept: Vec<Run> = Vec::new();
+        for (run, key) in group.into_iter().zip(keys) {
+            if key != reference || run.config.scenario != reference_scenario {
+                let fields: Vec<String> = key
+                    .iter()
+                    .filter(|(k, v)| reference.get(*k) != Some(v))
+                    .map(|(k, v)| format!("{k} = {v}"))
+                    .collect();
+                let why = if fields.is_empty() { "its scenario file".to_string() } else { fields.join(", ") };
+                problems.push(Problem {
+                    dir: run.dir.clone(),
+                    why: format!("mismatched: other settings than the other {scenario} {variant} runs ({why})"),
+                });
+            } else if kept.iter().any(|k| k.config.train.seed == run.config.train.seed) {
+                problems.push(Problem {
+                    dir: run.dir.clone(),
+                    why: format!("repeats seed {} of another run in its cell", run.config.train.seed),
+                });
+            } else {
+                kept.push(run);
+            }
+        }
+        let finals: Vec<&EvalRow> = kept.iter().map(|r| r.evals.last().expect("checked")).collect();
+        let col =
+            |f: &dyn Fn(&EvalRow) -> f64| crate::train::mean_std(&finals.iter().map(|e| f(e)).collect::<Vec<_>>());
+        let opt = |f: &dyn Fn(&EvalRow) -> Option<f64>| {
+            let v: Vec<f64> = finals.iter().filter_map(|e| f(e)).collect();
+            (!v.is_empty()).then(|| crate::train::mean_std(&v).0)
+        };
+        let (end_step_mean, end_step_std) = col(&|e| e.end_step_mean);
+        let (return_mean, return_std) = col(&|e| e.return_mean);
+        let (success_mean, success_std) = col(&|e| e.success_rate);
+        let mut seeds: Vec<u64> = kept.iter().map(|r| r.config.train.seed).collect();
+        seeds.sort();
+        cells.push(Cell {
+            scenario,
+            variant,
+            vs: kept[0].vs,
+            runs: kept.len(),
+            seeds: seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(" "),
+            step: finals.iter().map(|e| e.step).max().unwrap_or(0),
+            end_step_mean,
+            end_step_std,
+            return_mean,
+            return_std,
+            success_mean,
+            success_std,
+            goals_for_mean: opt(&|e| e.goals_for_mean),
+            goals_against_mean: opt(&|e| e.goals_against_mean),
+        });
+        members.push(kept);
+    }
+    Ok(Aggregate { cells, members, problems })
+}
+
+/// The two-sided 95% Student t quantile for `df` degrees of freedom.
+pub fn t_quantile_95(df: usize) -> f64 {
+    const TABLE: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => 0.0,
+        1..=30 => TABLE[df - 1],
+        _ => 1.96,
+    }
+}
+
+/// `(step, mean, low, high)` of `metric` across `runs` at every evaluation step they all have.
+pub fn curve(runs: &[Run], metric: &dyn Fn(&EvalRow) -> f64) -> Vec<(f64, f64, f64, f64)> {
+    let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    for run in runs {
+        for e in &run.evals {
+            by_step.entry(e.step).or_default().push(metric(e));
+        }
+    }
+    by_step
+        .into_iter()
+        .filter(|(_, v)| v.len() == runs.len())
+        .map(|(step, v)| {
+            let n = v.len();
+            let mean = v.iter().sum::<f64>() / n as f64;
+            let sd =
+                if n > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt() } else { 0.0 };
+            let half = t_quantile_95(n.saturating_sub(1)) * sd / (n as f64).sqrt();
+            (step as f64, mean, mean - half, mean + half)
+        })
+        .collect()
+}
+
+/// The Markdown table: scenarios down, variants across.
+pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
+    let mut variants: Vec<String> = Vec::new();
+    for c in &aggregate.cells {
+        if !variants.contains(&c.variant) {
+            variants.push(c.variant.clone());
+        }
+    }
+    let row_name = |c: &Cell| match (vs, c.vs) {
+        (Some(key), Some(v)) => format!("{} ({key} = {v})", c.scenario),
+        _ => c.scenario.clone(),
+    };
+    let mut rows: Vec<String> = Vec::new();
+    for c in &aggregate.cells {
+        if !rows.contains(&row_name(c)) {
+            rows.push(row_name(c));
+        }
+    }
+    let mut text = String::from("# End steps (final evaluation, mean +/- std across seeds)\n\n");
+    let _ = writeln!(text, "| scenario | {} |", variants.join(" | "));
+    let _ = writeln!(text, "|---|{}", "---|".repeat(variants.len()));
+    for row in &rows {
+        let mut line = format!("| {row} |");
+        for v in &variants {
+            match aggregate.cells.iter().find(|c| row_name(c) == *row && c.variant == *v) {
+                Some(c) => {
+                    let mut cell = format!(" {:.2} +/- {:.2} (n={})", c.end_step_mean, c.end_step_std, c.runs);
+                    if c.goals_for_mean.is_some() {
+                        cell += &format!(", win {:.0}% +/- {:.0}", 100.0 * c.success_mean, 100.0 * c.success_std);
+                    }
+                    line += &format!("{cell} |");
+                }
+                None => line += " - |",
+            }
+        }
+        text += &line;
+        text.push('\n');
+    }
+    text += "\nEach cell: the runs' final evaluations (their `eval.csv` last row), averaged across seeds; ";
+    text += "`std` is the population standard deviation; `n` the number of seeds.\n";
+    if !aggregate.problems.is_empty() {
+        text += "\n## Left out\n\n";
+        for p in &aggregate.problems {
+            let _ = writeln!(text, "- `{}`: {}", p.dir.display(), p.why);
+        }
+    }
+    text
+}
+
+/// Writes the whole report into `out`; returns the files written.
+pub fn write(roots: &[PathBuf], out: &Path, vs: Option<&str>) -> Result<Vec<PathBuf>> {
+    let (runs, problems) = find_runs(roots, vs)?;
+    if runs.is_empty() {
+        bail!(
+            "no run folders (with a config.toml) under {}",
+            roots.iter().map(|r| r.display().to_string()).collect::<Vec<_>>().join(", ")
+        );
+    }
+    let aggregate = aggregate(runs, problems, vs)?;
+    let mut written = Vec::new();
+    let table = out.join("end_steps.csv");
+    write_csv(&table, &aggregate.cells)?;
+    written.push(table);
+    let md = out.join("end_steps.md");
+    crate::io::write_atomic(&md, markdown(&aggregate, vs).as_bytes())?;
+    written.push(md);
+    written.extend(draw_curves(&aggregate, out, vs)?);
+    written.extend(draw_groups(&aggregate, &out.join("groups"))?);
+    for p in &aggregate.problems {
+        eprintln!("left out {}: {}", p.dir.display(), p.why);
+    }
+    Ok(written)
+}
+
+fn is_grf(runs: &[Run]) -> bool {
+    runs.first().is_some_and(|r| matches!(r.config.scenario.env, EnvConfig::Grf(_)))
+}
+
+fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Vec<PathBuf>> {
+    let mut written = Vec::new();
+    let mut scenarios: Vec<&str> = aggregate.cells.iter().map(|c| c.scenario.as_str()).collect();
+    scenarios.dedup();
+    type Metric = (&'static str, &'static str, fn(&EvalRow) -> f64);
+    let metrics: [Metric; 3] = [
+        ("end_step", "end step", |e| e.end_step_mean),
+        ("return", "return", |e| e.return_mean),
+        ("win_rate", "win rate", |e| e.success_rate),
+    ];
+    for scenario in scenarios {
+        let cells: Vec<(usize, &Cell)> =
+            aggregate.cells.iter().enumerate().filter(|(_, c)| c.scenario == scenario).collect();
+        let grf = cells.iter().any(|(k, _)| is_grf(&aggregate.members[*k]));
+        for (name, label, metric) in metrics {
+            if name == "win_rate" && !grf {
+                continue;
+            }
+            let series: Vec<plot::Series> = cells
+                .iter()
+                .map(|(k, c)| plot::Series {
+                    label: match (vs, c.vs) {
+                        (Some(key), Some(v)) => format!("{} {key}={v} (n={})", c.variant, c.runs),
+                        _ => format!("{} (n={})", c.variant, c.runs),
+                    },
+                    points: curve(&aggregate.members[*k], &metric),
+                })
+                .collect();
+            let path = out.join(format!("curves_{scenario}_{name}.png"));
+            let title = format!("{scenario}: evaluation {label}, mean and 95% CI across seeds");
+            plot::curves(&path, &title, "environment steps", label, &series)?;
+            written.push(path);
+        }
+        if let Some(key) = vs {
+            let mut by_variant: BTreeMap<&str, Vec<(f64, f64, f64, f64)>> = BTreeMap::new();
+            for (_, c) in &cells {
+                if let Some(x) = c.vs {
+                    by_variant.entry(&c.variant).or_default().push((
+                        x,
+                        c.return_mean,
+                        c.return_mean - c.return_std,
+                        c.return_mean + c.return_std,
+                    ));
+                }
+            }
+            let series: Vec<plot::Series> = by_variant
+                .into_iter()
+                .map(|(v, mut points)| {
+                    points.sort_by(|a, b| a.0.total_cmp(&b.0));
+                    plot::Series { label: v.to_string(), points }
+                })
+                .collect();
+            let path = out.join(format!("vs_{key}_{scenario}.png"));
+            let title = format!("{scenario}: final return against {key}, mean +/- std across seeds");
+            plot::curves(&path, &title, key, "final return", &series)?;
+            written.push(path);
+        }
+    }
+    Ok(written)
+}
+
+fn draw_groups(aggregate: &Aggregate, out: &Path) -> Result<Vec<PathBuf>> {
+    let mut written = Vec::new();
+    for run in aggregate.members.iter().flatten() {
+        let name =
+            format!("{}_{}_seed{}", run.config.scenario_name, run.config.train.variant.name(), run.config.train.seed);
+        if run.dir.join("embeddings.csv").exists() && run.config.train.variant != Variant::Mappo {
+            let path = out.join(format!("{name}_embeddings.png"));
+            draw_embeddings(&run.dir, &path, &name)?;
+            written.push(path);
+        }
+        let trace = run.dir.join("final_episode").join("groups.csv");
+        if trace.exists() {
+            let path = out.join(format!("{name}_episode.png"));
+            draw_episode(&trace, &path, &name, &run.config.scenario.env)?;
+            written.push(path);
+        }
+    }
+    Ok(written)
+}
+
+/// Reads a header-led CSV of numbers.
+fn numeric_csv(path: &Path) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
+    let mut reader = csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let header: Vec<String> = reader.headers()?.iter().map(String::from).collect();
+    let mut rows = Vec::new();
+    for record in reader.records() {
+        let record = record?;
+        rows.push(
+            record
+                .iter()
+                .map(|v| v.parse::<f64>())
+                .collect::<Result<Vec<_>, _>>()
+                .with_context(|| format!("a non-number in {}", path.display()))?,
+        );
+    }
+    Ok((header, rows))
+}
+
+/// The PCA scatter of a run's group embeddings, coloured by group, entries marked.
+pub fn draw_embeddings(dir: &Path, path: &Path, name: &str) -> Result<()> {
+    let (header, rows) = numeric_csv(&dir.join("embeddings.csv"))?;
+    let first_z = header.iter().position(|h| h == "z0").context("embeddings.csv has no z0 column")?;
+    let group_col = header.iter().position(|h| h == "group").context("embeddings.csv has no group column")?;
+    let z: Vec<Vec<f64>> = rows.iter().map(|r| r[first_z..].to_vec()).collect();
+    let (_, book) = numeric_csv(&dir.join("codebook.csv"))?;
+    let used: Vec<&Vec<f64>> = book.iter().filter(|r| r[1] > 0.0).collect();
+    let entries: Vec<Vec<f64>> = used.iter().map(|r| r[2..].to_vec()).collect();
+    let (points, centres) = pca::project_2d(&z, &entries);
+    let points: Vec<(f64, f64, usize)> =
+        points.iter().zip(&rows).map(|(p, r)| (p[0], p[1], r[group_col] as usize)).collect();
+    let centres: Vec<(f64, f64, usize)> = centres.iter().zip(&used).map(|(p, r)| (p[0], p[1], r[0] as usize)).collect();
+    let title = format!("{name}: group embeddings z_e (PCA), {} agent-steps", points.len());
+    plot::scatter(path, &title, &points, &centres)
+}
+
+/// The final traced episode: paths coloured by group, landmarks or the ball in black.
+pub fn draw_episode(trace: &Path, path: &Path, name: &str, env: &EnvConfig) -> Result<()> {
+    let rows: Vec<GroupRow> = read_csv(trace)?;
+    let episode = rows.first().map_or(0, |r| r.episode);
+    let rows: Vec<&GroupRow> = rows.iter().filter(|r| r.episode == episode).collect();
+    let agents = rows.iter().filter(|r| r.kind == "agent").map(|r| r.index + 1).max().unwrap_or(0);
+    let marks = rows.iter().filter(|r| r.kind != "agent").map(|r| r.index + 1).max().unwrap_or(0);
+    let mut picture = plot::EpisodePicture {
+        title: String::new(),
+        field: match env {
+            EnvConfig::Cn(_) => (-1.5, 1.5, -1.5, 1.5),
+            EnvConfig::Grf(_) => (-1.05, 1.05, -0.45, 0.45),
+        },
+        agents: vec![Vec::new(); agents],
+        marks: vec![Vec::new(); marks],
+        marks_move: matches!(env, EnvConfig::Grf(_)),
+    };
+    for r in &rows {
+        let (x, y) = (f64::from(r.x), f64::from(r.y));
+        if r.kind == "agent" {
+            picture.agents[r.index].push((x, y, r.group.map(|g| g as usize)));
+        } else {
+            picture.marks[r.index].push((x, y));
+        }
+    }
+    let steps = picture.agents.first().map_or(0, Vec::len);
+    picture.title = format!("{name}: final evaluation episode ({steps} steps), agents coloured by group");
+    plot::episode(path, &picture)
+}

@@ -1,0 +1,240 @@
+//! PNG pictures: learning curves with bands, 2-D scatters coloured by group, and CN/GRF
+//! episodes. plotters draws into an RGB buffer, png encodes it, and the file is written
+//! atomically: a run killed at any moment leaves no half-written image.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use anyhow::{anyhow, bail, Result};
+use plotters::prelude::*;
+
+/// The font every label is drawn with (Debian's fonts-dejavu-core, installed by setup.sh).
+const FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
+
+pub const WIDTH: u32 = 960;
+pub const HEIGHT: u32 = 640;
+
+fn register_font() -> Result<()> {
+    static REGISTERED: OnceLock<Result<(), String>> = OnceLock::new();
+    REGISTERED
+        .get_or_init(|| {
+            let bytes = std::fs::read(FONT).map_err(|e| {
+                format!("cannot read the plot font {FONT} ({e}): run `make setup` (it installs fonts-dejavu-core)")
+            })?;
+            plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(bytes.into_boxed_slice()))
+                .map_err(|_| format!("{FONT} is not a usable font"))
+        })
+        .clone()
+        .map_err(|e| anyhow!(e))
+}
+
+/// A colour per series or group, distinguishable and stable.
+pub fn colour(k: usize) -> RGBColor {
+    const PALETTE: [RGBColor; 10] = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(127, 127, 127),
+        RGBColor(188, 189, 34),
+        RGBColor(23, 190, 207),
+    ];
+    PALETTE[k % PALETTE.len()]
+}
+
+/// Draws with `draw` on a white canvas and writes the PNG to `path`.
+fn render(
+    path: &Path,
+    draw: impl FnOnce(DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> Result<()>,
+) -> Result<()> {
+    register_font()?;
+    let mut rgb = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (WIDTH, HEIGHT)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_error)?;
+        draw(root.clone())?;
+        root.present().map_err(plot_error)?;
+    }
+    let mut bytes = Vec::new();
+    {
+        let mut encoder = png::Encoder::new(&mut bytes, WIDTH, HEIGHT);
+        encoder.set_color(png::ColorType::Rgb);
+        encoder.set_depth(png::BitDepth::Eight);
+        encoder.write_header()?.write_image_data(&rgb)?;
+    }
+    crate::io::write_atomic(path, &bytes)
+}
+
+fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow!("drawing failed: {e:?}")
+}
+
+/// One line with its band: `(x, mean, low, high)` points.
+pub struct Series {
+    pub label: String,
+    pub points: Vec<(f64, f64, f64, f64)>,
+}
+
+fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.05).max(1e-6);
+    (lo - pad, hi + pad)
+}
+
+/// Learning curves: a line per series and its band, shaded.
+pub fn curves(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<()> {
+    if series.iter().all(|s| s.points.is_empty()) {
+        bail!("no points to draw for {title}");
+    }
+    let all = || series.iter().flat_map(|s| s.points.iter());
+    let (x0, x1) = span(all().map(|p| p.0));
+    let (y0, y1) = span(all().flat_map(|p| [p.2, p.3]));
+    render(path, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 24))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(64)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_desc(y_label)
+            .label_style(("sans-serif", 15))
+            .draw()
+            .map_err(plot_error)?;
+        for (k, s) in series.iter().enumerate() {
+            let c = colour(k);
+            let mut band: Vec<(f64, f64)> = s.points.iter().map(|p| (p.0, p.3)).collect();
+            band.extend(s.points.iter().rev().map(|p| (p.0, p.2)));
+            chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.2)))).map_err(plot_error)?;
+            chart
+                .draw_series(LineSeries::new(s.points.iter().map(|p| (p.0, p.1)), c.stroke_width(2)))
+                .map_err(plot_error)?
+                .label(s.label.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 16))
+            .draw()
+            .map_err(plot_error)?;
+        Ok(())
+    })
+}
+
+/// A scatter of points coloured by group, with larger outlined markers for `centres`.
+pub fn scatter(path: &Path, title: &str, points: &[(f64, f64, usize)], centres: &[(f64, f64, usize)]) -> Result<()> {
+    if points.is_empty() {
+        bail!("no points to draw for {title}");
+    }
+    let (x0, x1) = span(points.iter().chain(centres).map(|p| p.0));
+    let (y0, y1) = span(points.iter().chain(centres).map(|p| p.1));
+    render(path, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(16)
+            .x_label_area_size(40)
+            .y_label_area_size(56)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc("PC 1")
+            .y_desc("PC 2")
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(plot_error)?;
+        chart
+            .draw_series(points.iter().map(|&(x, y, g)| Circle::new((x, y), 3, colour(g).mix(0.6).filled())))
+            .map_err(plot_error)?;
+        for &(x, y, g) in centres {
+            chart
+                .draw_series([
+                    Circle::new((x, y), 9, colour(g).filled()),
+                    Circle::new((x, y), 9, BLACK.stroke_width(2)),
+                ])
+                .map_err(plot_error)?
+                .label(format!("group {g}"))
+                .legend(move |(x, y)| Circle::new((x + 8, y), 5, colour(g).filled()));
+        }
+        if !centres.is_empty() {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 15))
+                .draw()
+                .map_err(plot_error)?;
+        }
+        Ok(())
+    })
+}
+
+/// One episode seen from above: each agent's path coloured, step by step, by its group (grey
+/// without groups), its last position numbered; the marks (landmarks or the ball's path) in black.
+pub struct EpisodePicture {
+    pub title: String,
+    /// The field: `(x0, x1, y0, y1)`.
+    pub field: (f64, f64, f64, f64),
+    /// `[agent][step]` `(x, y, group)`.
+    pub agents: Vec<Vec<(f64, f64, Option<usize>)>>,
+    /// `[mark][step]`
+    pub marks: Vec<Vec<(f64, f64)>>,
+    /// Landmarks are fixed (crosses); the ball moves (a path).
+    pub marks_move: bool,
+}
+
+pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
+    let (x0, x1, y0, y1) = picture.field;
+    render(path, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(&picture.title, ("sans-serif", 22))
+            .margin(16)
+            .x_label_area_size(36)
+            .y_label_area_size(48)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(plot_error)?;
+        chart.configure_mesh().label_style(("sans-serif", 14)).draw().map_err(plot_error)?;
+        for track in &picture.marks {
+            if picture.marks_move {
+                chart.draw_series(LineSeries::new(track.iter().copied(), BLACK.stroke_width(1))).map_err(plot_error)?;
+            } else if let Some(&(x, y)) = track.first() {
+                chart.draw_series([Cross::new((x, y), 10, BLACK.stroke_width(3))]).map_err(plot_error)?;
+            }
+        }
+        let shade = |g: Option<usize>| g.map_or(RGBColor(120, 120, 120), colour);
+        for (i, track) in picture.agents.iter().enumerate() {
+            for pair in track.windows(2) {
+                let (a, b) = (pair[0], pair[1]);
+                chart
+                    .draw_series([PathElement::new(vec![(a.0, a.1), (b.0, b.1)], shade(a.2).stroke_width(3))])
+                    .map_err(plot_error)?;
+            }
+            if let Some(&(x, y, g)) = track.last() {
+                chart.draw_series([Circle::new((x, y), 7, shade(g).filled())]).map_err(plot_error)?;
+                chart
+                    .draw_series([Text::new(format!("{i}"), (x, y), ("sans-serif", 16).into_font())])
+                    .map_err(plot_error)?;
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Reads a PNG's width and height (for checks).
+pub fn png_size(path: &Path) -> Result<(u32, u32)> {
+    let decoder = png::Decoder::new(std::fs::File::open(path)?);
+    let reader = decoder.read_info()?;
+    let info = reader.info();
+    Ok((info.width, info.height))
+}

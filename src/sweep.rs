@@ -1,0 +1,215 @@
+//! `cos-grf sweep`: the grid of variants x seeds of one scenario, one run folder each
+//! (`OUT/SCENARIO/VARIANT/seedS`, as `train` makes them), run as `cos-grf train` child processes,
+//! at most P at a time. Finished runs are skipped, unfinished ones resumed, so a sweep that was
+//! interrupted is completed by starting it again.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+
+use crate::config::{TrainConfig, Variant};
+use crate::scenario::Scenario;
+use crate::train::{checkpoint, RunConfig};
+
+#[derive(Clone, Debug)]
+pub struct SweepSpec {
+    pub scenario: String,
+    pub variants: Vec<Variant>,
+    pub seeds: Vec<u64>,
+    /// Runs at a time.
+    pub parallel: usize,
+    /// The budget of every run (default: the scenario's).
+    pub steps: Option<u64>,
+    /// `KEY=VALUE` training options, as `train --set`.
+    pub sets: Vec<String>,
+    /// The root of the run folders.
+    pub out: PathBuf,
+}
+
+/// What a sweep has to do for one run folder.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Todo {
+    Skip,
+    Fresh,
+    Resume,
+}
+
+/// One cell of the grid.
+#[derive(Clone, Debug)]
+pub struct Cell {
+    pub variant: Variant,
+    pub seed: u64,
+    pub dir: PathBuf,
+    pub config: TrainConfig,
+    pub todo: Todo,
+}
+
+/// Parses `A..B` (B excluded) or a comma list into seeds.
+pub fn parse_seeds(text: &str) -> Result<Vec<u64>> {
+    let parse = |s: &str| s.trim().parse::<u64>().with_context(|| format!("--seeds {text:?}: {s:?} is not a seed"));
+    if let Some((a, b)) = text.split_once("..") {
+        let (a, b) = (parse(a)?, parse(b)?);
+        if a >= b {
+            bail!("--seeds {text}: an empty range (A..B runs A up to B-1)");
+        }
+        return Ok((a..b).collect());
+    }
+    text.split(',').map(parse).collect()
+}
+
+impl SweepSpec {
+    /// Every cell with what it needs; a folder whose settings differ from the sweep's is an error
+    /// (nothing is overwritten).
+    pub fn plan(&self) -> Result<Vec<Cell>> {
+        if self.variants.is_empty() || self.seeds.is_empty() || self.parallel == 0 {
+            bail!("a sweep needs at least one variant, one seed and --parallel of at least 1");
+        }
+        let scenario = Scenario::load(&self.scenario)?;
+        let mut cells = Vec::new();
+        for &variant in &self.variants {
+            for &seed in &self.seeds {
+                let mut config = scenario.train.clone().unwrap_or_default();
+                config.variant = variant;
+                config.seed = seed;
+                if let Some(steps) = self.steps {
+                    config.total_steps = steps;
+                }
+                for assignment in &self.sets {
+                    config = config.with_assignment(assignment)?;
+                }
+                config.validate()?;
+                let dir = self.out.join(&scenario.name).join(variant.name()).join(format!("seed{seed}"));
+                let todo = todo(&dir, &scenario, &config)?;
+                cells.push(Cell { variant, seed, dir, config, todo });
+            }
+        }
+        Ok(cells)
+    }
+
+    /// Runs what the plan says, `parallel` at a time, and reports as runs end.
+    pub fn run(&self) -> Result<()> {
+        let cells = self.plan()?;
+        let exe = std::env::current_exe().context("cannot find the cos-grf executable")?;
+        let todo: Vec<&Cell> = cells.iter().filter(|c| c.todo != Todo::Skip).collect();
+        for cell in cells.iter().filter(|c| c.todo == Todo::Skip) {
+            println!("skip    {} (finished)", cell.dir.display());
+        }
+        let (total, started) = (todo.len(), Instant::now());
+        let mut queue = todo.into_iter();
+        let mut running: Vec<(&Cell, Child)> = Vec::new();
+        let (mut done, mut failed) = (0, Vec::new());
+        loop {
+            while running.len() < self.parallel {
+                let Some(cell) = queue.next() else { break };
+                let child = self.spawn(&exe, cell)?;
+                let how = if cell.todo == Todo::Fresh { "train " } else { "resume" };
+                println!("{how}  {} (log: {})", cell.dir.display(), log_path(&cell.dir).display());
+                running.push((cell, child));
+            }
+            if running.is_empty() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+            let mut k = 0;
+            while k < running.len() {
+                match running[k].1.try_wait()? {
+                    None => k += 1,
+                    Some(status) => {
+                        let (cell, _) = running.swap_remove(k);
+                        done += 1;
+                        let elapsed = started.elapsed().as_secs_f64();
+                        if status.success() {
+                            println!("done    {} [{done}/{total}, {elapsed:.0} s]", cell.dir.display());
+                        } else {
+                            println!("FAILED  {} ({status}; see its log) [{done}/{total}]", cell.dir.display());
+                            failed.push(cell.dir.display().to_string());
+                        }
+                    }
+                }
+            }
+        }
+        if !failed.is_empty() {
+            bail!("{} of {total} runs failed: {}", failed.len(), failed.join(", "));
+        }
+        Ok(())
+    }
+
+    fn spawn(&self, exe: &Path, cell: &Cell) -> Result<Child> {
+        std::fs::create_dir_all(&cell.dir)?;
+        let log = std::fs::OpenOptions::new().create(true).append(true).open(log_path(&cell.dir))?;
+        let mut command = Command::new(exe);
+        command.arg("train").arg("--quiet");
+        match cell.todo {
+            Todo::Fresh => {
+                command.arg(&self.scenario).args(["--variant", cell.variant.name()]);
+                command.args(["--seed", &cell.seed.to_string()]).arg("--run-dir").arg(&cell.dir);
+                command.args(["--steps", &cell.config.total_steps.to_string()]);
+                for assignment in &self.sets {
+                    command.args(["--set", assignment]);
+                }
+            }
+            Todo::Resume => {
+                command.arg("--resume").arg(&cell.dir).args(["--steps", &cell.config.total_steps.to_string()]);
+            }
+            Todo::Skip => unreachable!("skipped cells are not started"),
+        }
+        command
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log)
+            .spawn()
+            .with_context(|| format!("cannot start the run in {}", cell.dir.display()))
+    }
+}
+
+fn log_path(dir: &Path) -> PathBuf {
+    dir.join("train.log")
+}
+
+/// What to do with the folder `dir` for a run of `config` on `scenario`.
+fn todo(dir: &Path, scenario: &Scenario, config: &TrainConfig) -> Result<Todo> {
+    if !dir.join("config.toml").exists() {
+        return Ok(Todo::Fresh);
+    }
+    let existing = RunConfig::read(dir)?;
+    let mut theirs = existing.train.clone();
+    theirs.total_steps = config.total_steps;
+    let ours = config.learning_settings()?;
+    if theirs.learning_settings()? != ours || existing.scenario != *scenario {
+        let differing: Vec<String> = theirs
+            .learning_settings()?
+            .iter()
+            .filter(|(k, v)| ours.get(*k) != Some(v))
+            .map(|(k, v)| format!("{k} = {v} there, {} here", ours.get(k).map_or("-".into(), |o| o.to_string())))
+            .collect();
+        bail!(
+            "{} holds a run with other settings ({}): give the sweep another --out, or move that folder",
+            dir.display(),
+            if differing.is_empty() { "the scenario file".to_string() } else { differing.join("; ") }
+        );
+    }
+    if !checkpoint::meta_path(dir).exists() {
+        // Stopped before its first checkpoint: nothing to resume from, so it starts over.
+        for file in ["config.toml", "train.csv", "eval.csv"] {
+            let _ = std::fs::remove_file(dir.join(file));
+        }
+        return Ok(Todo::Fresh);
+    }
+    let meta = checkpoint::load_meta(dir)?;
+    Ok(if meta.finished && meta.step >= config.total_steps { Todo::Skip } else { Todo::Resume })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_parse_as_ranges_and_lists() {
+        assert_eq!(parse_seeds("0..3").unwrap(), vec![0, 1, 2]);
+        assert_eq!(parse_seeds("4,7").unwrap(), vec![4, 7]);
+        assert!(parse_seeds("3..3").unwrap_err().to_string().contains("empty range"));
+        assert!(parse_seeds("a").is_err());
+    }
+}

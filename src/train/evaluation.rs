@@ -1,0 +1,197 @@
+//! The evaluation protocol, for CN and GRF alike: N test episodes (100 by default) on fresh
+//! environments drawn from the evaluation seed stream (`Stream::EvalEnv` of `eval_seed`), apart
+//! from every training stream, so every evaluation of every run and variant meets the same
+//! starting states. Each environment contributes a fixed share of the episodes, in order.
+//! Actions are sampled by default: that is the policy that was trained (and the one whose
+//! returns the training log shows); `greedy` takes the most likely actions instead.
+//!
+//! Files (written atomically): `episodes.csv`, one row per episode; `summary.csv`, one row;
+//! `groups.csv` (optional), one row per agent per step.
+
+use std::path::Path;
+
+use anyhow::Result;
+use serde::Serialize;
+
+use super::rollout::{EpisodeQuota, Evaluated, Runner};
+use super::{make_env, summarise, EvalRow, Hosting};
+use crate::config::TrainConfig;
+use crate::env::{scene::scene_of, VecEnv};
+use crate::model::policy::Policy;
+use crate::scenario::Scenario;
+use crate::seeding::{self, Stream};
+
+/// Evaluates `policy` at `step` with the run's evaluation settings.
+pub fn evaluate(scenario: &Scenario, policy: &Policy, config: &TrainConfig, step: u64) -> Result<EvalRow> {
+    let episodes = run_episodes(scenario, policy, config, config.eval_episodes, config.eval_greedy, step, false)?;
+    Ok(summarise(step, &stats(&episodes), config.eval_greedy))
+}
+
+/// The evaluation environments of `seed`: up to 32 stepped together, whatever policy acts.
+fn eval_env(scenario: &Scenario, episodes: usize, seed: u64, hosting: &Hosting) -> Result<Box<dyn VecEnv>> {
+    make_env(scenario, episodes.clamp(1, 32), seed, Stream::EvalEnv, hosting)
+}
+
+/// `episodes` evaluation episodes of `policy` (GCP acting as it would at `step`), each with its
+/// trace (groups and scenes of every step) when `trace` is set.
+pub fn run_episodes(
+    scenario: &Scenario,
+    policy: &Policy,
+    config: &TrainConfig,
+    episodes: usize,
+    greedy: bool,
+    step: u64,
+    trace: bool,
+) -> Result<Vec<Evaluated>> {
+    let env = eval_env(scenario, episodes, config.eval_seed, &Hosting::of(config, None))?;
+    let info = env.info().clone();
+    let mut runner = Runner::new(env, policy, config.context_length as i64)?;
+    let scene = |obs: &[f32]| scene_of(&scenario.env, &info, obs);
+    let scene: Option<crate::env::scene::SceneOf<'_>> = if trace { Some(&scene) } else { None };
+    runner.evaluate(policy, episodes, policy.gcp_acts(step, config), greedy, scene)
+}
+
+/// `episodes` episodes of uniformly random actions on the evaluation environments of `seed`:
+/// the baseline every learning result is compared with.
+pub fn random_episodes(scenario: &Scenario, episodes: usize, seed: u64, hosting: &Hosting) -> Result<Vec<Evaluated>> {
+    use crate::env::{ActionSpace, Actions, StepBuffers};
+    use rand::RngExt;
+    let mut env = eval_env(scenario, episodes, seed, hosting)?;
+    let (info, envs) = (env.info().clone(), env.num_envs());
+    let mut out = StepBuffers::new(&info, envs);
+    env.reset(&mut out)?;
+    let mut rng = seeding::rng(seed, Stream::Bench, 1);
+    let mut quota = EpisodeQuota::new(episodes, envs);
+    let mut done = Vec::with_capacity(episodes);
+    let rows = envs * info.n_agents;
+    while !quota.full() {
+        match info.action_space {
+            ActionSpace::Discrete { n } => {
+                let a: Vec<i64> = (0..rows).map(|_| rng.random_range(0..n as i64)).collect();
+                env.step(Actions::Discrete(&a), &mut out)?;
+            }
+            ActionSpace::Continuous { dim, low, high } => {
+                let a: Vec<f32> = (0..rows * dim).map(|_| rng.random_range(low..high)).collect();
+                env.step(Actions::Continuous(&a), &mut out)?;
+            }
+        }
+        for stats in &out.episodes {
+            if let Some(env_episode) = quota.accept(stats) {
+                done.push(Evaluated { stats: *stats, env_episode, trace: None });
+            }
+        }
+    }
+    Ok(done)
+}
+
+/// The episodes' statistics alone.
+pub fn stats(episodes: &[Evaluated]) -> Vec<crate::env::EpisodeStats> {
+    episodes.iter().map(|e| e.stats).collect()
+}
+
+/// One row of `episodes.csv`; the field names are the column names.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct EpisodeRow {
+    pub episode: usize,
+    /// The evaluation seed; with `env` and `env_episode` it names the episode's starting state.
+    pub seed: u64,
+    pub env: usize,
+    pub env_episode: usize,
+    #[serde(rename = "return")]
+    pub episode_return: f64,
+    pub length: usize,
+    pub end_step: usize,
+    /// CN: solved; GRF: won.
+    pub success: bool,
+    /// GRF only.
+    pub goals_for: Option<u32>,
+    pub goals_against: Option<u32>,
+}
+
+/// One row of `groups.csv`: an agent (with its group), a landmark (CN) or the ball (GRF) at
+/// one step of an episode.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct GroupRow {
+    pub episode: usize,
+    pub step: usize,
+    /// `agent`, `landmark` or `ball`.
+    pub kind: String,
+    pub index: usize,
+    /// The codebook entry the agent was assigned (empty for variants without groups, and for
+    /// landmarks and the ball).
+    pub group: Option<i64>,
+    pub x: f32,
+    pub y: f32,
+}
+
+pub fn episode_rows(seed: u64, episodes: &[Evaluated]) -> Vec<EpisodeRow> {
+    episodes
+        .iter()
+        .enumerate()
+        .map(|(k, e)| EpisodeRow {
+            episode: k,
+            seed,
+            env: e.stats.env_index,
+            env_episode: e.env_episode,
+            episode_return: e.stats.episode_return,
+            length: e.stats.length,
+            end_step: e.stats.end_step,
+            success: e.stats.success,
+            goals_for: e.stats.score.map(|s| s.goals_for),
+            goals_against: e.stats.score.map(|s| s.goals_against),
+        })
+        .collect()
+}
+
+pub fn group_rows(episodes: &[Evaluated], marks: &str) -> Vec<GroupRow> {
+    let mut rows = Vec::new();
+    for (k, e) in episodes.iter().enumerate() {
+        let Some(trace) = &e.trace else { continue };
+        for (t, scene) in trace.scenes.iter().enumerate() {
+            let row = |kind: &str, index: usize, group: Option<i64>, p: &[f32; 2]| GroupRow {
+                episode: k,
+                step: t,
+                kind: kind.into(),
+                index,
+                group,
+                x: p[0],
+                y: p[1],
+            };
+            for (agent, p) in scene.agents.iter().enumerate() {
+                rows.push(row("agent", agent, trace.groups.get(t).map(|g| g[agent]), p));
+            }
+            for (m, p) in scene.marks.iter().enumerate() {
+                rows.push(row(marks, m, None, p));
+            }
+        }
+    }
+    rows
+}
+
+/// What a scene's marks are on this scenario.
+pub fn marks_name(scenario: &Scenario) -> &'static str {
+    match scenario.env {
+        crate::scenario::EnvConfig::Cn(_) => "landmark",
+        crate::scenario::EnvConfig::Grf(_) => "ball",
+    }
+}
+
+/// Where an evaluation's files go and what they record.
+pub struct EvaluationFiles<'a> {
+    pub dir: &'a Path,
+    pub scenario: &'a Scenario,
+    pub seed: u64,
+    pub step: u64,
+    pub greedy: bool,
+}
+
+/// Writes `episodes.csv`, `summary.csv` and, for traced episodes, `groups.csv`.
+pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated]) -> Result<EvalRow> {
+    super::write_csv(&files.dir.join("episodes.csv"), &episode_rows(files.seed, episodes))?;
+    let summary = summarise(files.step, &stats(episodes), files.greedy);
+    super::write_csv(&files.dir.join("summary.csv"), std::slice::from_ref(&summary))?;
+    if episodes.iter().any(|e| e.trace.is_some()) {
+        super::write_csv(&files.dir.join("groups.csv"), &group_rows(episodes, marks_name(files.scenario)))?;
+    }
+    Ok(summary)
+}

@@ -1,0 +1,272 @@
+//! The evaluation harness: aggregation of hand-made run folders, what is left out and why,
+//! sweeps that complete an interrupted grid, real PNG files, and CSV columns as the README
+//! documents them.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use cos_grf::config::Variant;
+use cos_grf::report::{self, plot};
+use cos_grf::scenario::Scenario;
+use cos_grf::train::{checkpoint::CheckpointMeta, EvalRow, RunConfig};
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cos-grf-report-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A run folder as `train` leaves it, with the given final end steps at steps 100 and 200.
+fn fake_run(dir: &Path, variant: Variant, seed: u64, end_steps: [f64; 2], finished: bool, lr: f64) {
+    let scenario = Scenario::load("dcn-4").unwrap();
+    let mut train = scenario.train.clone().unwrap();
+    train.variant = variant;
+    train.seed = seed;
+    train.actor_lr = lr;
+    let info = scenario.env.info();
+    let run = RunConfig::new(scenario, train);
+    std::fs::create_dir_all(dir.join("checkpoints")).unwrap();
+    std::fs::write(dir.join("config.toml"), toml::to_string(&run).unwrap()).unwrap();
+    let meta = CheckpointMeta {
+        scenario: "dcn-4".into(),
+        variant,
+        env_info: info,
+        step: 200,
+        update: 2,
+        episodes: 10,
+        wall_s: 1.0,
+        segments: 1,
+        finished,
+    };
+    std::fs::write(dir.join("checkpoints/latest.toml"), toml::to_string(&meta).unwrap()).unwrap();
+    let mut writer = csv::Writer::from_path(dir.join("eval.csv")).unwrap();
+    for (k, end_step) in end_steps.iter().enumerate() {
+        let row = EvalRow {
+            step: 100 * (k as u64 + 1),
+            episodes: 100,
+            return_mean: 10.0 * end_step,
+            end_step_mean: *end_step,
+            success_rate: 0.5,
+            ..EvalRow::default()
+        };
+        writer.serialize(row).unwrap();
+    }
+    writer.flush().unwrap();
+}
+
+#[test]
+fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
+    let root = temp_dir("aggregate");
+    let cos = |seed: u64| root.join("runs/dcn-4/cos").join(format!("seed{seed}"));
+    for (seed, last) in [(0, 20.0), (1, 22.0), (2, 24.0)] {
+        fake_run(&cos(seed), Variant::Cos, seed, [25.0, last], true, 7e-4);
+    }
+    for (seed, last) in [(0, 21.0), (1, 23.0)] {
+        fake_run(&root.join(format!("runs/dcn-4/mappo/seed{seed}")), Variant::Mappo, seed, [25.0, last], true, 7e-4);
+    }
+    fake_run(&cos(3), Variant::Cos, 3, [25.0, 10.0], false, 7e-4);
+    fake_run(&cos(4), Variant::Cos, 4, [25.0, 10.0], true, 1e-3);
+    fake_run(&root.join("copy/seed0"), Variant::Cos, 0, [25.0, 10.0], true, 7e-4);
+
+    let roots = [root.join("runs"), root.join("copy")];
+    let (runs, problems) = report::find_runs(&roots, None).unwrap();
+    assert_eq!(runs.len(), 8);
+    let aggregate = report::aggregate(runs, problems, None).unwrap();
+    let cell = |variant: &str| aggregate.cells.iter().find(|c| c.variant == variant).unwrap();
+    let cos_cell = cell("cos");
+    assert_eq!((cos_cell.runs, cos_cell.seeds.as_str(), cos_cell.step), (3, "0 1 2", 200));
+    assert!((cos_cell.end_step_mean - 22.0).abs() < 1e-12);
+    assert!((cos_cell.end_step_std - (8.0f64 / 3.0).sqrt()).abs() < 1e-12, "population std");
+    assert!((cos_cell.return_mean - 220.0).abs() < 1e-9);
+    let mappo_cell = cell("mappo");
+    assert_eq!(mappo_cell.runs, 2);
+    assert!((mappo_cell.end_step_mean - 22.0).abs() < 1e-12 && (mappo_cell.end_step_std - 1.0).abs() < 1e-12);
+
+    let why = |dir: &Path| aggregate.problems.iter().find(|p| p.dir == dir).map(|p| p.why.clone()).unwrap_or_default();
+    assert!(why(&cos(3)).contains("unfinished (200 of"), "{:?}", aggregate.problems);
+    assert!(why(&cos(4)).contains("mismatched") && why(&cos(4)).contains("actor_lr = 0.001"), "{}", why(&cos(4)));
+    assert!(why(&root.join("copy/seed0")).contains("repeats seed 0"), "{:?}", aggregate.problems);
+    assert_eq!(aggregate.problems.len(), 3);
+
+    // The curve: the mean and a 95% Student-t band at every step all runs evaluated.
+    let points = report::curve(&aggregate.members[0], &|e| e.end_step_mean);
+    assert_eq!(points.len(), 2);
+    let (step, mean, low, high) = points[1];
+    assert_eq!((step, mean), (200.0, 22.0));
+    let half = 4.303 * 2.0 / 3f64.sqrt(); // t(0.975, 2) * sample std / sqrt(n)
+    assert!((high - mean - half).abs() < 1e-9 && (mean - low - half).abs() < 1e-9);
+
+    // The files: table, Markdown with what was left out, and real PNGs of the right size.
+    let out = root.join("report");
+    let written = report::write(&roots, &out, None).unwrap();
+    let md = std::fs::read_to_string(out.join("end_steps.md")).unwrap();
+    assert!(md.contains("| dcn-4 | 22.00 +/- 1.63 (n=3) | 22.00 +/- 1.00 (n=2) |"), "{md}");
+    assert!(md.contains("## Left out") && md.contains("unfinished") && md.contains("repeats seed 0"), "{md}");
+    let pngs: Vec<&PathBuf> = written.iter().filter(|p| p.extension().is_some_and(|e| e == "png")).collect();
+    assert_eq!(pngs.len(), 2, "{written:?}");
+    for png in pngs {
+        let bytes = std::fs::read(png).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+        assert_eq!(plot::png_size(png).unwrap(), (plot::WIDTH, plot::HEIGHT));
+    }
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+fn cos_grf(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_cos-grf")).args(args).output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    (out.status.success(), text)
+}
+
+#[test]
+fn an_interrupted_sweep_runs_only_what_is_missing() {
+    let root = temp_dir("sweep");
+    let out = root.to_str().unwrap();
+    let budget = Scenario::load("dcn-2").unwrap().train.unwrap().steps_per_update() * 2;
+    let steps = budget.to_string();
+    let sweep = |seeds: &str| {
+        cos_grf(&[
+            "sweep",
+            "dcn-2",
+            "--variants",
+            "mappo",
+            "--seeds",
+            seeds,
+            "--steps",
+            &steps,
+            "--parallel",
+            "2",
+            "--set",
+            "eval_episodes=4",
+            "--out",
+            out,
+        ])
+    };
+    let (ok, text) = sweep("0..1");
+    assert!(ok && text.contains("done"), "{text}");
+
+    // seed 1 is killed after its first checkpoint: an unfinished run folder.
+    let seed1 = root.join("dcn-2/mappo/seed1");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cos-grf"))
+        .args(["train", "dcn-2", "--variant", "mappo", "--seed", "1", "--quiet", "--steps", "100000000"])
+        .args(["--set", "checkpoint_interval=1", "--set", "eval_episodes=4", "--run-dir"])
+        .arg(&seed1)
+        .spawn()
+        .unwrap();
+    let meta = seed1.join("checkpoints/latest.toml");
+    while !meta.exists() {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(std::fs::read_to_string(&meta).unwrap().contains("finished = false"));
+
+    let (ok, text) = sweep("0..3");
+    assert!(ok, "{text}");
+    assert!(text.contains(&format!("skip    {}", root.join("dcn-2/mappo/seed0").display())), "{text}");
+    assert!(text.contains(&format!("resume  {}", seed1.display())), "{text}");
+    assert!(text.contains(&format!("train   {}", root.join("dcn-2/mappo/seed2").display())), "{text}");
+    for seed in 0..3 {
+        let meta =
+            std::fs::read_to_string(root.join(format!("dcn-2/mappo/seed{seed}/checkpoints/latest.toml"))).unwrap();
+        assert!(meta.contains("finished = true"), "seed {seed}: {meta}");
+    }
+    let (ok, text) = sweep("0..3");
+    assert!(ok && text.matches("skip").count() == 3 && !text.contains("train  "), "{text}");
+
+    // A sweep with other settings over the same folders is refused, naming the setting.
+    let (ok, text) = cos_grf(&[
+        "sweep",
+        "dcn-2",
+        "--variants",
+        "mappo",
+        "--seeds",
+        "0",
+        "--steps",
+        &steps,
+        "--set",
+        "eval_episodes=5",
+        "--out",
+        out,
+    ]);
+    assert!(!ok && text.contains("eval_episodes = 4 there, 5 here"), "{text}");
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+/// The column lists the README documents, by file name: the backticked list after "`FILE`".
+fn documented_columns(file: &str) -> Vec<String> {
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let flat = readme.split_whitespace().collect::<Vec<_>>().join(" ");
+    let at = flat.find(&format!("`{file}`")).unwrap_or_else(|| panic!("README does not document {file}"));
+    let rest = &flat[at + file.len() + 2..];
+    let start = rest.find('`').unwrap() + 1;
+    let end = start + rest[start..].find('`').unwrap();
+    rest[start..end].split(", ").map(|c| c.trim().to_string()).collect()
+}
+
+fn header(path: &Path) -> Vec<String> {
+    csv::Reader::from_path(path).unwrap().headers().unwrap().iter().map(String::from).collect()
+}
+
+#[test]
+fn every_csv_has_the_columns_the_readme_documents() {
+    let root = temp_dir("columns");
+    let run = root.join("runs/dcn-2/cos/seed0");
+    let (ok, text) = cos_grf(&[
+        "train",
+        "dcn-2",
+        "--variant",
+        "cos",
+        "--steps",
+        "1600",
+        "--eval-episodes",
+        "4",
+        "--quiet",
+        "--run-dir",
+        run.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let eval = root.join("eval");
+    let (ok, text) = cos_grf(&[
+        "eval",
+        "dcn-2",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--episodes",
+        "4",
+        "--trace",
+        "--out",
+        eval.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let (ok, text) =
+        cos_grf(&["report", root.join("runs").to_str().unwrap(), "--out", root.join("report").to_str().unwrap()]);
+    assert!(ok, "{text}");
+    assert!(text.contains("dcn-2_cos_seed0_embeddings.png") && text.contains("dcn-2_cos_seed0_episode.png"), "{text}");
+    let files = [
+        ("train.csv", run.join("train.csv")),
+        ("eval.csv", run.join("eval.csv")),
+        ("episodes.csv", eval.join("episodes.csv")),
+        ("summary.csv", eval.join("summary.csv")),
+        ("groups.csv", eval.join("groups.csv")),
+        ("end_steps.csv", root.join("report/end_steps.csv")),
+        ("codebook.csv", run.join("codebook.csv")),
+    ];
+    for (name, path) in files {
+        let documented = documented_columns(name);
+        let mut actual = header(&path);
+        if name == "codebook.csv" {
+            // `e0 .. e{D-1}`: one column per embedding dimension.
+            assert!(actual.len() > 2 && actual[2..].iter().enumerate().all(|(d, h)| *h == format!("e{d}")));
+            actual.truncate(2);
+            assert_eq!(documented[..2], actual[..], "{name}");
+            continue;
+        }
+        assert_eq!(documented, actual, "{name}: README and file disagree");
+    }
+    let embeddings = header(&run.join("embeddings.csv"));
+    assert_eq!(embeddings[..4], ["step", "env", "agent", "group"]);
+    assert_eq!(embeddings.len(), 4 + 32);
+    std::fs::remove_dir_all(root).unwrap();
+}
