@@ -194,15 +194,22 @@ fn an_interrupted_sweep_runs_only_what_is_missing() {
     std::fs::remove_dir_all(root).unwrap();
 }
 
-/// The column lists the README documents, by file name: the backticked list after "`FILE`".
+/// The column lists the README documents, by file name: the backticked list after the list item
+/// "- `FILE`" that defines the file.
 fn documented_columns(file: &str) -> Vec<String> {
     let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
     let flat = readme.split_whitespace().collect::<Vec<_>>().join(" ");
-    let at = flat.find(&format!("`{file}`")).unwrap_or_else(|| panic!("README does not document {file}"));
-    let rest = &flat[at + file.len() + 2..];
+    let item = format!("- `{file}`");
+    let at = flat.find(&item).unwrap_or_else(|| panic!("README does not document {file}"));
+    let rest = &flat[at + item.len()..];
     let start = rest.find('`').unwrap() + 1;
     let end = start + rest[start..].find('`').unwrap();
-    rest[start..end].split(", ").map(|c| c.trim().to_string()).collect()
+    let list = &rest[start..end];
+    if list.ends_with(".csv") {
+        // "the columns of `other.csv`"
+        return documented_columns(list);
+    }
+    list.split(", ").map(|c| c.trim().to_string()).collect()
 }
 
 fn header(path: &Path) -> Vec<String> {
