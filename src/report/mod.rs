@@ -483,7 +483,12 @@ pub fn draw_episode(trace: &Path, path: &Path, name: &str, env: &EnvConfig) -> R
     let mut picture = plot::EpisodePicture {
         title: String::new(),
         field: match env {
-            EnvConfig::Cn(_) => (-1.5, 1.5, -1.5, 1.5),
+            // The arena the agents start in, widened to wherever they went.
+            EnvConfig::Cn(_) => {
+                let reach = rows.iter().flat_map(|r| [r.x.abs(), r.y.abs()]).fold(1.0f32, f32::max);
+                let r = f64::from(reach) * 1.05;
+                (-r, r, -r, r)
+            }
             EnvConfig::Grf(_) => (-1.05, 1.05, -0.45, 0.45),
         },
         agents: vec![Vec::new(); agents],

@@ -181,7 +181,8 @@ pub fn scatter(path: &Path, title: &str, points: &[(f64, f64, usize)], centres: 
 }
 
 /// One episode seen from above: each agent's path coloured, step by step, by its group (grey
-/// without groups), its last position numbered; the marks (landmarks or the ball's path) in black.
+/// without groups), from a ring (its start) to a numbered dot (its end); the marks (landmarks
+/// or the ball's path) in black.
 pub struct EpisodePicture {
     pub title: String,
     /// The field: `(x0, x1, y0, y1)`.
@@ -214,6 +215,9 @@ pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
         }
         let shade = |g: Option<usize>| g.map_or(RGBColor(120, 120, 120), colour);
         for (i, track) in picture.agents.iter().enumerate() {
+            if let Some(&(x, y, g)) = track.first() {
+                chart.draw_series([Circle::new((x, y), 6, shade(g).stroke_width(2))]).map_err(plot_error)?;
+            }
             for pair in track.windows(2) {
                 let (a, b) = (pair[0], pair[1]);
                 chart
@@ -226,6 +230,26 @@ pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
                     .draw_series([Text::new(format!("{i}"), (x, y), ("sans-serif", 16).into_font())])
                     .map_err(plot_error)?;
             }
+        }
+        let mut groups: Vec<usize> = picture.agents.iter().flatten().filter_map(|p| p.2).collect();
+        groups.sort();
+        groups.dedup();
+        for g in &groups {
+            let c = colour(*g);
+            chart
+                .draw_series(std::iter::empty::<Circle<(f64, f64), i32>>())
+                .map_err(plot_error)?
+                .label(format!("group {g}"))
+                .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
+        }
+        if !groups.is_empty() {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 15))
+                .draw()
+                .map_err(plot_error)?;
         }
         Ok(())
     })
