@@ -76,7 +76,8 @@ pub struct TrainConfig {
     /// libtorch threads for the PPO and VQ epochs, while the environments wait (0: one per
     /// core). More than one makes runs no longer bit-for-bit repeatable.
     pub update_threads: usize,
-    /// GRF: engine worker processes (0: one per core). The environments are split among them.
+    /// GRF: engine worker processes (0: four per core, at most one per environment). The
+    /// environments are split among them.
     pub workers: usize,
     /// GRF: a worker that takes longer than this (seconds) over one batch step is killed and
     /// replaced.
@@ -290,7 +291,7 @@ impl TrainConfig {
             "train.update_threads = {}: at most 64 (0 means one per core)",
             self.update_threads
         );
-        ensure!(self.workers <= 256, "train.workers = {}: at most 256 (0 means one per core)", self.workers);
+        ensure!(self.workers <= 256, "train.workers = {}: at most 256 (0 means four per core)", self.workers);
         ensure!(
             self.worker_timeout_s.is_finite() && self.worker_timeout_s >= 1.0,
             "train.worker_timeout_s = {}: must be at least 1 second",

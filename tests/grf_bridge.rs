@@ -182,22 +182,24 @@ fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
     let first = env.worker_pids();
     assert_eq!(first.len(), 2);
 
-    // A rollout of the real learner, with worker 0 killed (SIGKILL) while it runs.
-    let train = TrainConfig { rollout_length: 200, ..TrainConfig::default() };
+    // A rollout of the real learner, with worker 0 killed (SIGKILL) while it runs: 600 steps
+    // take several seconds even on a fast machine, and the kill comes after one.
+    let train = TrainConfig { rollout_length: 600, ..TrainConfig::default() };
     let learner = cos_grf::train::Learner::new(env.info(), &train);
     let mut runner = cos_grf::train::rollout::Runner::new(env, &learner.policy, 1).unwrap();
     let victim = first[0];
     let started = Instant::now();
     let killer = std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_millis(1500));
+        std::thread::sleep(Duration::from_millis(1000));
         // SAFETY: sending a signal to a child process id.
         unsafe { libc::kill(victim as i32, libc::SIGKILL) };
         started.elapsed()
     });
-    let (rollout, _) = runner.collect(&learner.policy, 200, false, None, true).unwrap();
+    let (rollout, _) = runner.collect(&learner.policy, 600, false, None, true).unwrap();
+    let collected_at = started.elapsed();
     let killed_at = killer.join().unwrap();
-    assert!(killed_at < started.elapsed(), "the kill happened during the rollout");
-    assert_eq!(rollout.rewards.len(), 200 * 4, "the rollout completed");
+    assert!(killed_at < collected_at, "the kill came during the rollout ({killed_at:?}, {collected_at:?})");
+    assert_eq!(rollout.rewards.len(), 600 * 4, "the rollout completed");
     let health = runner.env.health();
     assert_eq!((health.restarts, health.dropped_episodes), (1, 2), "{:?}", runner.env.last_loss());
     assert!(runner.env.last_loss().unwrap().contains("signal: 9"), "{:?}", runner.env.last_loss());

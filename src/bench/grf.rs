@@ -199,17 +199,24 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
     println!("median W workers / W plain loops:                           {:.3}", median(&mut versus_plain));
     for &variant in &spec.train {
         let run = loaded.train.clone().unwrap_or_default();
-        let engine = GrfBench { envs_per_worker: run.num_envs.div_ceil(w), ..bench.clone() };
+        // The training layout: `train.workers` of the scenario (0: four per core), at most one
+        // worker per environment.
+        let workers = match run.workers {
+            0 => 4 * cores,
+            n => n,
+        }
+        .min(run.num_envs);
+        let engine = GrfBench { envs_per_worker: run.num_envs.div_ceil(workers), ..bench.clone() };
         let mut costs = Vec::new();
         for _ in 0..spec.rounds {
-            let alone = engine.pool(w)?;
-            let whole = crate::bench::train::measure(&spec.scenario, variant, spec.updates, run.threads, w)?;
+            let alone = engine.pool(workers)?;
+            let whole = crate::bench::train::measure(&spec.scenario, variant, spec.updates, run.threads, workers)?;
             costs.push(1.0 - whole / alone.steps_per_s);
             println!(
-                "train {} {}: {whole:.1} env steps/s; its {} envs on {w} workers alone: {:.1}; learner cost {:.1}%",
+                "train {} {}: {whole:.1} env steps/s; its {} envs on {workers} workers alone: {:.1}; learner cost {:.1}%",
                 spec.scenario,
                 variant.name(),
-                w * engine.envs_per_worker,
+                workers * engine.envs_per_worker,
                 alone.steps_per_s,
                 100.0 * costs[costs.len() - 1]
             );

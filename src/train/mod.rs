@@ -164,7 +164,7 @@ fn mean_score(episodes: &[EpisodeStats], count: impl Fn(&crate::env::Score) -> u
 /// How a batch's GRF engines are hosted (CN runs in-process and ignores it).
 #[derive(Clone, Debug, Default)]
 pub struct Hosting {
-    /// Worker processes; 0: one per core.
+    /// Worker processes; 0: four per core.
     pub workers: usize,
     /// A worker silent for longer than this over one step is replaced; 0: the default.
     pub timeout_s: f64,
@@ -183,7 +183,7 @@ impl Hosting {
             options.step_timeout = std::time::Duration::from_secs_f64(self.timeout_s);
         }
         match self.workers {
-            0 => Placement::per_core(options),
+            0 => Placement::oversubscribed(options),
             workers => Placement::Workers { workers, options },
         }
     }
