@@ -10,6 +10,20 @@ use crate::train::{self, RunConfig, Start, TrainRow};
 /// Median environment steps/s of `updates` updates (the first, warm-up, left out), with the GCP
 /// acting from the start (`jump = 0`) so that CoS is measured at its steady-state cost.
 pub fn measure(scenario: &str, variant: Variant, updates: u64, threads: usize, workers: usize) -> Result<f64> {
+    let rows = measured_rows(scenario, variant, updates, threads, workers)?;
+    let mut rates: Vec<f64> = rows.iter().map(|r| r.steps_per_s).collect();
+    rates.sort_by(f64::total_cmp);
+    Ok(rates[rates.len() / 2])
+}
+
+/// The `train.csv` rows of `updates` updates after a warm-up one (see [`measure`]).
+pub fn measured_rows(
+    scenario: &str,
+    variant: Variant,
+    updates: u64,
+    threads: usize,
+    workers: usize,
+) -> Result<Vec<TrainRow>> {
     let scenario = Scenario::load(scenario)?;
     let mut config = scenario.train.clone().unwrap_or_default();
     config.variant = variant;
@@ -25,7 +39,5 @@ pub fn measure(scenario: &str, variant: Variant, updates: u64, threads: usize, w
     let mut reader = csv::Reader::from_path(dir.join("train.csv"))?;
     let rows: Vec<TrainRow> = reader.deserialize().collect::<std::result::Result<_, _>>()?;
     std::fs::remove_dir_all(&dir)?;
-    let mut rates: Vec<f64> = rows.iter().skip(1).map(|r| r.steps_per_s).collect();
-    rates.sort_by(f64::total_cmp);
-    Ok(rates[rates.len() / 2])
+    Ok(rows.into_iter().skip(1).collect())
 }

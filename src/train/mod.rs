@@ -83,8 +83,11 @@ pub struct TrainRow {
     pub codebook_perplexity: f64,
     pub gcp_active: bool,
     pub steps_per_s: f64,
-    /// Seconds of this update spent collecting the rollout, and in the PPO and VQ epochs.
+    /// Seconds of this update spent collecting the rollout, of them inside the environments'
+    /// `step` (the engines; the rest of the update is the learner's), and in the PPO and VQ
+    /// epochs.
     pub collect_s: f64,
+    pub env_s: f64,
     pub update_s: f64,
     pub wall_s: f64,
     /// GRF: engine workers replaced so far, and the episodes they held (dropped, not counted).
@@ -398,6 +401,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         meta.wall_s = wall_before + started.elapsed().as_secs_f64();
         let timing = Timing {
             collect_s,
+            env_s: rollout.env_s,
             update_s,
             steps_per_s: config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
         };
@@ -449,6 +453,7 @@ fn progress_message(row: &TrainRow) -> String {
 /// Where an update's time went.
 struct Timing {
     collect_s: f64,
+    env_s: f64,
     update_s: f64,
     steps_per_s: f64,
 }
@@ -491,6 +496,7 @@ fn train_row(
         gcp_active,
         steps_per_s: timing.steps_per_s,
         collect_s: timing.collect_s,
+        env_s: timing.env_s,
         update_s: timing.update_s,
         wall_s: meta.wall_s,
         worker_restarts: health.restarts,

@@ -47,6 +47,8 @@ pub struct Rollout {
     pub dones: Vec<bool>,
     /// Whether the GCP acted during this rollout.
     pub gcp_active: bool,
+    /// Seconds spent inside the environments' `step` (the rest of collecting is the learner's).
+    pub env_s: f64,
 }
 
 /// Environments plus the per-agent state that persists between steps.
@@ -62,6 +64,8 @@ pub struct Runner<E: VecEnv> {
     /// `[B, token - obs]` previous action (one-hot if discrete) and previous reward
     previous: Tensor,
     info: EnvInfo,
+    /// Seconds spent inside `env.step` so far.
+    env_seconds: f64,
 }
 
 impl<E: VecEnv> Runner<E> {
@@ -79,6 +83,7 @@ impl<E: VecEnv> Runner<E> {
             previous: Tensor::zeros([b, token - info.obs_dim as i64], (Kind::Float, tch::Device::Cpu)),
             info,
             env,
+            env_seconds: 0.0,
         })
     }
 
@@ -127,10 +132,14 @@ impl<E: VecEnv> Runner<E> {
     fn env_step(&mut self, actions: &Tensor) -> Result<()> {
         if actions.kind() == Kind::Int64 {
             let a = Vec::<i64>::try_from(actions)?;
+            let started = std::time::Instant::now();
             self.env.step(Actions::Discrete(&a), &mut self.out)?;
+            self.env_seconds += started.elapsed().as_secs_f64();
         } else {
             let a = Vec::<f32>::try_from(actions.flatten(0, -1))?;
+            let started = std::time::Instant::now();
             self.env.step(Actions::Continuous(&a), &mut self.out)?;
+            self.env_seconds += started.elapsed().as_secs_f64();
         }
         let n = self.info.n_agents;
         let team = team_rewards(&self.out.reward, n);
@@ -177,6 +186,7 @@ impl<E: VecEnv> Runner<E> {
         // with the next step's value below.
         let mut at_end: Vec<Option<f32>> = Vec::with_capacity(steps * envs);
         let mut episodes = Vec::new();
+        let env_seconds_before = self.env_seconds;
         for _ in 0..steps {
             let (obs, state) = self.observe();
             let step = self.policy_step(policy, &obs, gcp_active, false);
@@ -243,6 +253,7 @@ impl<E: VecEnv> Runner<E> {
                 next_values,
                 dones,
                 gcp_active,
+                env_s: self.env_seconds - env_seconds_before,
             },
             episodes,
         ))
