@@ -83,7 +83,8 @@ fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
     if !lo.is_finite() {
         return (0.0, 1.0);
     }
-    let pad = ((hi - lo) * 0.05).max(1e-6);
+    // A lone value (one evaluation, a flat line) still gets a readable range around it.
+    let pad = ((hi - lo) * 0.05).max(hi.abs().max(lo.abs()) * 0.05).max(1e-3);
     (lo - pad, hi + pad)
 }
 
@@ -120,6 +121,8 @@ pub fn curves(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[
                 .map_err(plot_error)?
                 .label(s.label.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            // Each evaluation marked, so that a curve of one point still shows.
+            chart.draw_series(s.points.iter().map(|p| Circle::new((p.0, p.1), 3, c.filled()))).map_err(plot_error)?;
         }
         chart
             .configure_series_labels()
