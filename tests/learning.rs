@@ -153,8 +153,8 @@ fn the_same_seed_on_one_thread_reproduces_the_run() {
     };
     let columns_without_timing = |dir: &Path| {
         let header = read_header(&dir.join("train.csv"));
-        let keep: Vec<usize> =
-            (0..header.len()).filter(|&k| header[k] != "steps_per_s" && header[k] != "wall_s").collect();
+        const TIMING: [&str; 5] = ["steps_per_s", "collect_s", "env_s", "update_s", "wall_s"];
+        let keep: Vec<usize> = (0..header.len()).filter(|&k| !TIMING.contains(&header[k].as_str())).collect();
         read_rows(&dir.join("train.csv"))
             .into_iter()
             .map(|r| keep.iter().map(|&k| r[k].clone()).collect::<Vec<_>>())
