@@ -63,6 +63,10 @@ fn render(
         let mut encoder = png::Encoder::new(&mut bytes, WIDTH, HEIGHT);
         encoder.set_color(png::ColorType::Rgb);
         encoder.set_depth(png::BitDepth::Eight);
+        // Plots are mostly flat colour: the best compression with adaptive filtering makes them
+        // several times smaller.
+        encoder.set_compression(png::Compression::Best);
+        encoder.set_adaptive_filter(png::AdaptiveFilterType::Adaptive);
         encoder.write_header()?.write_image_data(&rgb)?;
     }
     crate::io::write_atomic(path, &bytes)
