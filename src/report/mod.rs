@@ -346,7 +346,7 @@ pub fn write(roots: &[PathBuf], out: &Path, vs: Option<&str>) -> Result<Vec<Path
     crate::io::write_atomic(&md, markdown(&aggregate, vs).as_bytes())?;
     written.push(md);
     written.extend(draw_curves(&aggregate, out, vs)?);
-    written.extend(draw_groups(&aggregate, &out.join("groups"))?);
+    written.extend(draw_groups(&aggregate, &out.join("groups"), vs)?);
     for p in &aggregate.problems {
         eprintln!("left out {}: {}", p.dir.display(), p.why);
     }
@@ -418,11 +418,15 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
     Ok(written)
 }
 
-fn draw_groups(aggregate: &Aggregate, out: &Path) -> Result<Vec<PathBuf>> {
+fn draw_groups(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     for run in aggregate.members.iter().flatten() {
-        let name =
+        let mut name =
             format!("{}_{}_seed{}", run.config.scenario_name, run.config.train.variant.name(), run.config.train.seed);
+        // Runs of a study differ in the key only: it belongs in their pictures' names.
+        if let (Some(key), Some(value)) = (vs, run.vs) {
+            name += &format!("_{key}{value}");
+        }
         if run.dir.join("embeddings.csv").exists() && run.config.train.variant != Variant::Mappo {
             let path = out.join(format!("{name}_embeddings.png"));
             draw_embeddings(&run.dir, &path, &name)?;
