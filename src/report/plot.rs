@@ -6,6 +6,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::{anyhow, bail, Result};
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 /// The font every label is drawn with (Debian's fonts-dejavu-core, installed by setup.sh).
@@ -72,6 +73,19 @@ fn render(
     crate::io::write_atomic(path, &bytes)
 }
 
+type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// The legend of the labelled series, in the top-right corner.
+fn draw_legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, font_size: u32) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", font_size))
+        .draw()
+        .map_err(plot_error)
+}
+
 fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("drawing failed: {e:?}")
 }
@@ -128,13 +142,7 @@ pub fn curves(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[
             // Each evaluation marked, so that a curve of one point still shows.
             chart.draw_series(s.points.iter().map(|p| Circle::new((p.0, p.1), 3, c.filled()))).map_err(plot_error)?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 16))
-            .draw()
-            .map_err(plot_error)?;
+        draw_legend(&mut chart, 16)?;
         Ok(())
     })
 }
@@ -175,13 +183,7 @@ pub fn scatter(path: &Path, title: &str, points: &[(f64, f64, usize)], centres: 
                 .legend(move |(x, y)| Circle::new((x + 8, y), 5, colour(g).filled()));
         }
         if !centres.is_empty() {
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 15))
-                .draw()
-                .map_err(plot_error)?;
+            draw_legend(&mut chart, 15)?;
         }
         Ok(())
     })
@@ -250,13 +252,7 @@ pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
                 .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
         }
         if !groups.is_empty() {
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 15))
-                .draw()
-                .map_err(plot_error)?;
+            draw_legend(&mut chart, 15)?;
         }
         Ok(())
     })

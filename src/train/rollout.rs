@@ -130,17 +130,17 @@ impl<E: VecEnv> Runner<E> {
 
     /// Sends `actions` to the environments and updates the per-agent state from the outcome.
     fn env_step(&mut self, actions: &Tensor) -> Result<()> {
-        if actions.kind() == Kind::Int64 {
-            let a = Vec::<i64>::try_from(actions)?;
-            let started = std::time::Instant::now();
-            self.env.step(Actions::Discrete(&a), &mut self.out)?;
-            self.env_seconds += started.elapsed().as_secs_f64();
+        let (discrete, continuous);
+        let actions_in = if actions.kind() == Kind::Int64 {
+            discrete = Vec::<i64>::try_from(actions)?;
+            Actions::Discrete(&discrete)
         } else {
-            let a = Vec::<f32>::try_from(actions.flatten(0, -1))?;
-            let started = std::time::Instant::now();
-            self.env.step(Actions::Continuous(&a), &mut self.out)?;
-            self.env_seconds += started.elapsed().as_secs_f64();
-        }
+            continuous = Vec::<f32>::try_from(actions.flatten(0, -1))?;
+            Actions::Continuous(&continuous)
+        };
+        let started = std::time::Instant::now();
+        self.env.step(actions_in, &mut self.out)?;
+        self.env_seconds += started.elapsed().as_secs_f64();
         let n = self.info.n_agents;
         let team = team_rewards(&self.out.reward, n);
         // Rewards enter the history token as symlog(r): the finishing bonus can be hundreds.

@@ -3,6 +3,7 @@
 
 use anyhow::{bail, Result};
 
+use super::protocol::Request;
 use crate::python::engine::{Engine, OBS_DIM};
 use crate::scenario::GrfConfig;
 
@@ -99,6 +100,18 @@ impl EngineBatch {
             }
         }
         Ok(&self.out)
+    }
+
+    /// Carries out a trainer's request: the one place a `Request` meets the engines, whether
+    /// they live in a worker or in the trainer itself.
+    pub fn serve(&mut self, request: &Request) -> Result<&BatchStep> {
+        match request {
+            Request::Reset { seeds } => self.reset(seeds),
+            Request::Step { actions, next_seeds } => {
+                let actions: Vec<i64> = actions.iter().map(|&a| i64::from(a)).collect();
+                self.step(&actions, next_seeds)
+            }
+        }
     }
 
     fn check_len(&self, what: &str, got: usize, per_env: usize) -> Result<()> {

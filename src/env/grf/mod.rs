@@ -183,13 +183,7 @@ impl GrfVecEnv {
         let requests: Vec<Option<Request>> = ranges.iter().map(|r| Some(request_of(self, r.clone()))).collect();
         let outcomes: Vec<Option<Outcome>> = match &mut self.backend {
             Backend::InProcess(batch) => {
-                let step = match requests[0].as_ref().expect("one request") {
-                    Request::Reset { seeds } => batch.reset(seeds)?,
-                    Request::Step { actions, next_seeds } => {
-                        let actions: Vec<i64> = actions.iter().map(|&a| i64::from(a)).collect();
-                        batch.step(&actions, next_seeds)?
-                    }
-                };
+                let step = batch.serve(requests[0].as_ref().expect("one request"))?;
                 vec![Some(Outcome::Done(Reply::Batch(step.clone())))]
             }
             Backend::Workers { pool, .. } => {

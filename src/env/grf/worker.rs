@@ -8,7 +8,7 @@ use std::os::fd::{FromRawFd, RawFd};
 use anyhow::{bail, Context, Result};
 
 use super::batch::EngineBatch;
-use super::protocol::{read_request, write_reply, Reply, Request};
+use super::protocol::{read_request, write_reply, Reply};
 use crate::scenario::GrfConfig;
 
 /// Serves requests until the trainer closes stdin. Python and the engine may print whatever
@@ -27,14 +27,7 @@ pub fn serve(config: &GrfConfig, envs: usize) -> Result<()> {
         }
     };
     while let Some(request) = read_request(&mut input)? {
-        let outcome = match &request {
-            Request::Reset { seeds } => batch.reset(seeds),
-            Request::Step { actions, next_seeds } => {
-                let actions: Vec<i64> = actions.iter().map(|&a| i64::from(a)).collect();
-                batch.step(&actions, next_seeds)
-            }
-        };
-        let reply = match outcome {
+        let reply = match batch.serve(&request) {
             Ok(step) => Reply::Batch(step.clone()),
             Err(e) => Reply::Failed { message: format!("{e:#}") },
         };
