@@ -60,6 +60,25 @@ pub enum PoincareForm {
     Softplus,
 }
 
+/// How the policy and critic weights start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Init {
+    /// libtorch's defaults (Kaiming uniform), a small normal action head.
+    Default,
+    /// MAPPO practice: orthogonal, gain sqrt(2) (ReLU) or 5/3 (tanh) for hidden layers, 0.01
+    /// for the action head, 1 for the value head and the GRU; zero biases.
+    Orthogonal,
+}
+
+/// The hidden activation of the policy and critic networks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    Tanh,
+    Relu,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
@@ -95,10 +114,14 @@ pub struct TrainConfig {
     pub value_coef: f64,
     /// Huber loss threshold of the value loss (on the normalised scale).
     pub huber_delta: f64,
+    /// The value loss's clip range around the rollout's values (normalised scale); 0 turns
+    /// value clipping off.
+    pub value_clip: f64,
     pub max_grad_norm: f64,
     pub value_norm: bool,
     /// Bootstrap from the final state when an episode is cut by its limit (instead of treating
-    /// the cut as terminal).
+    /// the cut as terminal). Only where the limit is not part of the task (GRF): CN's limit
+    /// always ends the returns (`EnvInfo::limit_ends_task`).
     pub bootstrap_truncated: bool,
 
     // Optimisers. Policy: Adam, lr 1e-4, betas (0.9, 0.999), eps 1e-5 (the paper's appendix).
@@ -131,10 +154,19 @@ pub struct TrainConfig {
     pub combine: Combine,
     /// Fraction of `total_steps` during which only the GGP acts (jump-start).
     pub jump: f64,
+    /// Fraction of `total_steps` over which the GCP's share then rises from 0 to full, so that
+    /// the acting policy does not change at once (0: switched on at once).
+    pub jump_ramp: f64,
     pub gcp_hidden: usize,
     pub ggp_hidden: usize,
     pub ggp_head_hidden: usize,
     pub critic_hidden: usize,
+    /// Weight initialisation of the policies and the critic.
+    pub init: Init,
+    /// Hidden activation of the policies and the critic.
+    pub activation: Activation,
+    /// LayerNorm on the GGP's and the critic's inputs.
+    pub input_norm: bool,
 
     // Evaluation and bookkeeping.
     /// Evaluate every so many environment steps (and at the end).
@@ -173,6 +205,7 @@ impl Default for TrainConfig {
             entropy_coef: 0.01,
             value_coef: 1.0,
             huber_delta: 10.0,
+            value_clip: 0.2,
             max_grad_norm: 10.0,
             value_norm: true,
             bootstrap_truncated: true,
@@ -192,10 +225,14 @@ impl Default for TrainConfig {
             rl_grad_to_codebook: false,
             combine: Combine::Mixture,
             jump: 0.3,
+            jump_ramp: 0.1,
             gcp_hidden: 32,
             ggp_hidden: 64,
             ggp_head_hidden: 32,
             critic_hidden: 64,
+            init: Init::Default,
+            activation: Activation::Tanh,
+            input_norm: false,
             eval_interval: 200_000,
             eval_episodes: 100,
             eval_greedy: false,
@@ -297,7 +334,9 @@ impl TrainConfig {
             "train.worker_timeout_s = {}: must be at least 1 second",
             self.worker_timeout_s
         );
-        for (name, v) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda), ("jump", self.jump)] {
+        for (name, v) in
+            [("gamma", self.gamma), ("gae_lambda", self.gae_lambda), ("jump", self.jump), ("jump_ramp", self.jump_ramp)]
+        {
             ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
         }
         for (name, v) in [
@@ -312,6 +351,7 @@ impl TrainConfig {
             ensure!(v > 0.0 && v.is_finite(), "train.{name} = {v}: must be a positive number");
         }
         for (name, v) in [
+            ("value_clip", self.value_clip),
             ("entropy_coef", self.entropy_coef),
             ("value_coef", self.value_coef),
             ("vq_beta", self.vq_beta),

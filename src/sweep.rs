@@ -149,6 +149,11 @@ impl SweepSpec {
                 for assignment in &self.sets {
                     command.args(["--set", assignment]);
                 }
+                // Runs side by side share the cores: each update gets its share, unless set.
+                if self.parallel > 1 && !self.sets.iter().any(|a| a.trim_start().starts_with("update_threads")) {
+                    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+                    command.args(["--set", &format!("update_threads={}", (cores / self.parallel).max(1))]);
+                }
             }
             Todo::Resume => {
                 command.arg("--resume").arg(&cell.dir).args(["--steps", &cell.config.total_steps.to_string()]);

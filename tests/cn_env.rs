@@ -8,7 +8,7 @@ const STOP: i64 = 4;
 const RIGHT: i64 = 3;
 
 fn config(landmarks: usize, actions: CnActions, on_solved: OnSolved) -> CnConfig {
-    CnConfig { landmarks, actions, max_steps: 25, on_solved }
+    CnConfig::new(landmarks, actions, on_solved)
 }
 
 fn env_with(config: CnConfig, num_envs: usize) -> (CnVecEnv, StepBuffers) {
@@ -83,7 +83,9 @@ fn bonus_mode_ends_when_all_double_and_pays_the_steps_left() {
     // The final state is the solved one; obs and state already show the next episode.
     assert_eq!(out.final_state, before.state);
     assert_ne!(out.state, before.state);
-    assert_eq!(&out.state[..], &out.obs[..], "the state is the concatenation of the observations");
+    let d = out.obs.len();
+    assert_eq!(&out.state[..d], &out.obs[..], "the state is the concatenation of the observations");
+    assert_eq!((out.state[d], out.final_state[d]), (1.0, 21.0 / 25.0), "then the time left");
 }
 
 #[test]
@@ -176,7 +178,36 @@ fn observation_layout_entry_by_entry() {
     for (k, (&g, &w)) in got.iter().zip(&want).enumerate() {
         assert_close(g, w, &format!("obs entry {k}"));
     }
-    assert_eq!(&out.state[4 * d..8 * d], &out.obs[4 * d..8 * d], "state of env 1 = its agents' observations");
+    let s = env.info().state_dim;
+    assert_eq!(s, 4 * d + 1);
+    assert_eq!(&out.state[s..s + 4 * d], &out.obs[4 * d..8 * d], "state of env 1 = its agents' observations");
+    assert_eq!(out.state[2 * s - 1], 1.0, "then the time left, all of it before the first step");
+}
+
+#[test]
+fn the_time_left_counts_down_in_the_state_and_optionally_in_the_observation() {
+    let cfg = CnConfig { obs_time: true, obs_agent_id: true, ..config(2, CnActions::Discrete, OnSolved::Bonus) };
+    let (mut env, mut out) = env_with(cfg, 1);
+    let (d, s) = (env.info().obs_dim, env.info().state_dim);
+    // 14 geometric entries, the 4-agent one-hot, the time left.
+    assert_eq!((d, s), (14 + 4 + 1, 4 * (14 + 4 + 1) + 1));
+    env.set_state(0, &AWAY_4, &[0.0; 8], &LANDMARKS_2).unwrap();
+    for t in 1..=24 {
+        stop_steps(&mut env, &mut out, 1);
+        let left = (25 - t) as f32 / 25.0;
+        assert_close(out.state[s - 1], left, &format!("state's time left after step {t}"));
+        for i in 0..4 {
+            let agent = &out.obs[i * d..(i + 1) * d];
+            let id: Vec<f32> = (0..4).map(|k| if k == i { 1.0 } else { 0.0 }).collect();
+            assert_eq!(&agent[14..18], &id[..], "agent {i}'s one-hot");
+            assert_close(agent[18], left, &format!("agent {i}'s time left after step {t}"));
+        }
+    }
+    // The limit: the final state has no time left, the next episode all of it.
+    stop_steps(&mut env, &mut out, 1);
+    assert!(out.truncated[0]);
+    assert_eq!((out.final_state[s - 1], out.state[s - 1], out.obs[18]), (0.0, 1.0, 1.0));
+    assert!(env.info().limit_ends_task, "CN's limit is part of its task");
 }
 
 fn random_discrete(rng: &mut u64, len: usize) -> Vec<i64> {

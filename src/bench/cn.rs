@@ -61,7 +61,7 @@ impl BenchSpec {
 
 /// Steps a native CN batch with random actions for `seconds` and reports its throughput.
 pub fn measure_native(agents: usize, batch: usize, actions: CnActions, seconds: f64) -> Result<Throughput> {
-    let config = CnConfig { landmarks: agents / 2, actions, max_steps: 25, on_solved: OnSolved::End };
+    let config = CnConfig::new(agents / 2, actions, OnSolved::End);
     let mut env = CnVecEnv::new(config, batch, 0)?;
     let mut out = StepBuffers::new(env.info(), batch);
     env.reset(&mut out)?;

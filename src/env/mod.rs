@@ -48,6 +48,11 @@ pub struct EnvInfo {
     pub action_space: ActionSpace,
     /// The most steps an episode can last.
     pub episode_limit: usize,
+    /// Whether reaching `episode_limit` ends the task itself (CN: the time left is part of the
+    /// state and of the reward), so that no return is bootstrapped past it; otherwise the limit
+    /// cuts an episode that could go on (GRF), and a truncation may be bootstrapped.
+    #[serde(default)]
+    pub limit_ends_task: bool,
 }
 
 /// Actions for every agent of every environment, `[E, N]` indices or `[E, N, dim]` components.

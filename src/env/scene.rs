@@ -50,7 +50,7 @@ mod tests {
 
     #[test]
     fn cn_scene_is_the_true_positions() {
-        let config = CnConfig { landmarks: 2, actions: CnActions::Discrete, max_steps: 25, on_solved: OnSolved::Bonus };
+        let config = CnConfig::new(2, CnActions::Discrete, OnSolved::Bonus);
         let mut env = CnVecEnv::new(config.clone(), 1, 3).unwrap();
         let mut out = StepBuffers::new(env.info(), 1);
         env.reset(&mut out).unwrap();

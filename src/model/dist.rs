@@ -21,16 +21,22 @@ impl ActionDist {
     /// Combines the heads that act. `gc` and `gg` are the GCP's and the GGP's outputs; at least one
     /// is present. Discrete: the mixture `(p_gc + p_gg) / 2` or the product (summed logits).
     /// Continuous: the means add up (`u = mu_gc + mu_gg`), one learned state-independent log-std.
+    ///
+    /// `gcp_weight` in (0, 1] scales the GCP's part while it is ramped in: the mixture becomes
+    /// `(w/2) p_gc + (1 - w/2) p_gg`, the product sums `w` times the GCP's logits, and the means
+    /// add `w mu_gc`. At 1 these are the rules above.
     pub fn combine(
         gc: Option<&HeadOut>,
         gg: Option<&HeadOut>,
         log_std: Option<&Tensor>,
         combine: Combine,
+        gcp_weight: f64,
     ) -> ActionDist {
+        let w = gcp_weight;
         match log_std {
             Some(log_std) => {
                 let mean = match (gc, gg) {
-                    (Some(a), Some(b)) => a + b,
+                    (Some(a), Some(b)) => a * w + b,
                     (Some(a), None) | (None, Some(a)) => a.shallow_clone(),
                     (None, None) => panic!("no policy head acts"),
                 };
@@ -39,10 +45,17 @@ impl ActionDist {
             None => {
                 let log_probs = match (gc, gg, combine) {
                     (Some(a), Some(b), Combine::Mixture) => {
-                        let both = Tensor::stack(&[a.log_softmax(-1, Kind::Float), b.log_softmax(-1, Kind::Float)], 0);
-                        both.logsumexp([0], false) - std::f64::consts::LN_2
+                        let (share_gc, share_gg) = (w / 2.0, 1.0 - w / 2.0);
+                        let both = Tensor::stack(
+                            &[
+                                a.log_softmax(-1, Kind::Float) + share_gc.ln(),
+                                b.log_softmax(-1, Kind::Float) + share_gg.ln(),
+                            ],
+                            0,
+                        );
+                        both.logsumexp([0], false)
                     }
-                    (Some(a), Some(b), Combine::Product) => (a + b).log_softmax(-1, Kind::Float),
+                    (Some(a), Some(b), Combine::Product) => (a * w + b).log_softmax(-1, Kind::Float),
                     (Some(a), None, _) | (None, Some(a), _) => a.log_softmax(-1, Kind::Float),
                     (None, None, _) => panic!("no policy head acts"),
                 };
@@ -110,7 +123,7 @@ mod tests {
     #[test]
     fn the_mixture_is_a_distribution_with_the_right_log_probability() {
         let (a, b) = (logits(&[1.0, 0.0, -1.0, 2.0]), logits(&[0.0, 3.0, 0.5, -2.0]));
-        let dist = ActionDist::combine(Some(&a), Some(&b), None, Combine::Mixture);
+        let dist = ActionDist::combine(Some(&a), Some(&b), None, Combine::Mixture, 1.0);
         let ActionDist::Categorical { log_probs } = &dist else { panic!() };
         let p = log_probs.exp();
         assert!((p.sum(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
@@ -128,12 +141,14 @@ mod tests {
     #[test]
     fn the_product_sums_logits_and_one_head_is_itself() {
         let (a, b) = (logits(&[1.0, 0.0, -1.0]), logits(&[0.0, 3.0, 0.5]));
-        let ActionDist::Categorical { log_probs } = ActionDist::combine(Some(&a), Some(&b), None, Combine::Product)
+        let ActionDist::Categorical { log_probs } =
+            ActionDist::combine(Some(&a), Some(&b), None, Combine::Product, 1.0)
         else {
             panic!()
         };
         assert!(log_probs.allclose(&(&a + &b).log_softmax(-1, Kind::Float), 1e-6, 1e-6, false));
-        let ActionDist::Categorical { log_probs } = ActionDist::combine(None, Some(&b), None, Combine::Mixture) else {
+        let ActionDist::Categorical { log_probs } = ActionDist::combine(None, Some(&b), None, Combine::Mixture, 1.0)
+        else {
             panic!()
         };
         assert!(log_probs.allclose(&b.log_softmax(-1, Kind::Float), 1e-6, 1e-6, false));
@@ -143,7 +158,7 @@ mod tests {
     fn gaussian_means_add_and_log_probability_is_right() {
         let (a, b) = (logits(&[0.5, -1.0]), logits(&[0.25, 0.5]));
         let log_std = Tensor::from_slice(&[0.0f32, (2.0f32).ln()]);
-        let dist = ActionDist::combine(Some(&a), Some(&b), Some(&log_std), Combine::Mixture);
+        let dist = ActionDist::combine(Some(&a), Some(&b), Some(&log_std), Combine::Mixture, 1.0);
         assert!(dist.mode().allclose(&logits(&[0.75, -0.5]), 1e-6, 1e-6, false));
         let x = logits(&[1.75, 1.5]);
         // N(1.75; 0.75, 1) N(1.5; -0.5, 2): z = (1, 1).

@@ -1,49 +1,63 @@
 //! A GRU cell stepped one time step at a time, so that the hidden state can be reset inside a
-//! training chunk wherever an episode starts.
+//! training chunk wherever an episode starts. Each step is libtorch's own `gru_cell`: one call
+//! across the boundary instead of a dozen small ones.
 
 use tch::{nn, Tensor};
 
+use super::layers::Layers;
+
 #[derive(Debug)]
 pub struct GruCell {
-    input: nn::Linear,
-    hidden: nn::Linear,
+    /// `[3 H, in]`, `[3 H, H]`, `[3 H]`, `[3 H]` in PyTorch's gate order (reset, update, new).
+    w_ih: Tensor,
+    w_hh: Tensor,
+    b_ih: Tensor,
+    b_hh: Tensor,
     pub hidden_dim: i64,
 }
 
 impl GruCell {
-    pub fn new(p: nn::Path, in_dim: i64, hidden_dim: i64) -> GruCell {
+    /// Parameters `ih.weight`, `ih.bias`, `hh.weight`, `hh.bias` under `p`.
+    pub fn new(p: nn::Path, in_dim: i64, hidden_dim: i64, layers: &Layers) -> GruCell {
+        let (ih, hh) = (&p / "ih", &p / "hh");
         GruCell {
-            input: nn::linear(&p / "ih", in_dim, 3 * hidden_dim, Default::default()),
-            hidden: nn::linear(&p / "hh", hidden_dim, 3 * hidden_dim, Default::default()),
+            w_ih: layers.gru_weight(&ih, "weight", 3 * hidden_dim, in_dim),
+            b_ih: layers.gru_bias(&ih, "bias", 3 * hidden_dim, in_dim),
+            w_hh: layers.gru_weight(&hh, "weight", 3 * hidden_dim, hidden_dim),
+            b_hh: layers.gru_bias(&hh, "bias", 3 * hidden_dim, hidden_dim),
             hidden_dim,
         }
     }
 
     /// One step: `x [B, in]`, `h [B, H]` -> `h' [B, H]` (PyTorch's GRU equations).
     pub fn step(&self, x: &Tensor, h: &Tensor) -> Tensor {
-        let gi = x.apply(&self.input).chunk(3, -1);
-        let gh = h.apply(&self.hidden).chunk(3, -1);
-        let r = (&gi[0] + &gh[0]).sigmoid();
-        let z = (&gi[1] + &gh[1]).sigmoid();
-        let n = (&gi[2] + r * &gh[2]).tanh();
-        (1.0f64 - &z) * n + z * h
+        x.gru_cell(h, &self.w_ih, &self.w_hh, Some(&self.b_ih), Some(&self.b_hh))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::{Activation, Init};
     use tch::{Device, Kind};
 
     #[test]
     fn the_cell_follows_the_gru_equations() {
-        let vs = nn::VarStore::new(Device::Cpu);
-        let cell = GruCell::new(vs.root(), 3, 2);
-        let x = Tensor::randn([4, 3], (Kind::Float, Device::Cpu));
-        let h = Tensor::randn([4, 2], (Kind::Float, Device::Cpu));
-        let got = cell.step(&x, &h);
-        // The same through libtorch's own gru_cell with the same weights.
-        let want = x.gru_cell(&h, &cell.input.ws, &cell.hidden.ws, cell.input.bs.as_ref(), cell.hidden.bs.as_ref());
-        assert!(got.allclose(&want, 1e-5, 1e-6, false));
+        for init in [Init::Default, Init::Orthogonal] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let layers = Layers { init, activation: Activation::Tanh, input_norm: false };
+            let cell = GruCell::new(vs.root(), 3, 2, &layers);
+            let x = Tensor::randn([4, 3], (Kind::Float, Device::Cpu));
+            let h = Tensor::randn([4, 2], (Kind::Float, Device::Cpu));
+            let got = cell.step(&x, &h);
+            // The equations written out: r, z gates, the candidate n, h' = (1 - z) n + z h.
+            let gi = (x.matmul(&cell.w_ih.tr()) + &cell.b_ih).chunk(3, -1);
+            let gh = (h.matmul(&cell.w_hh.tr()) + &cell.b_hh).chunk(3, -1);
+            let r = (&gi[0] + &gh[0]).sigmoid();
+            let z = (&gi[1] + &gh[1]).sigmoid();
+            let n = (&gi[2] + r * &gh[2]).tanh();
+            let want = (1.0f64 - &z) * n + z * &h;
+            assert!(got.allclose(&want, 1e-5, 1e-6, false), "{init:?}");
+        }
     }
 }

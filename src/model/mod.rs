@@ -3,6 +3,7 @@
 pub mod dist;
 pub mod gru;
 pub mod hyper;
+pub mod layers;
 pub mod optim;
 pub mod poincare;
 pub mod policy;

@@ -18,7 +18,10 @@ pub struct Adam {
     eps: f64,
     /// Decoupled weight decay (AdamW); 0 gives Adam.
     weight_decay: f64,
-    steps: i64,
+    /// Steps taken by each parameter, counted from its first gradient (as `torch.optim.Adam`
+    /// does): a network that joins late (the GCP after the jump) starts with the bias
+    /// correction of a first step, not with that of every step before it.
+    steps: Vec<i64>,
 }
 
 impl Adam {
@@ -31,6 +34,7 @@ impl Adam {
         params.sort_by(|a, b| a.0.cmp(&b.0));
         let zeros = |p: &(String, Tensor)| p.1.zeros_like();
         Adam {
+            steps: vec![0; params.len()],
             m: params.iter().map(zeros).collect(),
             v: params.iter().map(zeros).collect(),
             params,
@@ -40,7 +44,6 @@ impl Adam {
             beta2: 0.999,
             eps,
             weight_decay,
-            steps: 0,
         }
     }
 
@@ -63,16 +66,16 @@ impl Adam {
             .sqrt()
             .double_value(&[]);
         let scale = if norm > max_norm { max_norm / (norm + 1e-6) } else { 1.0 };
-        self.steps += 1;
         let (b1, b2) = (self.beta1, self.beta2);
-        let bias1 = 1.0 - b1.powi(self.steps as i32);
-        let bias2 = 1.0 - b2.powi(self.steps as i32);
         tch::no_grad(|| {
             for (k, (_, p)) in self.params.iter_mut().enumerate() {
                 let g = &grads[k];
                 if !g.defined() {
                     continue;
                 }
+                self.steps[k] += 1;
+                let bias1 = 1.0 - b1.powi(self.steps[k] as i32);
+                let bias2 = 1.0 - b2.powi(self.steps[k] as i32);
                 let g = g * scale;
                 let m = &self.m[k] * b1 + &g * (1.0 - b1);
                 let v = &self.v[k] * b2 + g.square() * (1.0 - b2);
@@ -89,7 +92,7 @@ impl Adam {
 
     /// The optimiser's state as named tensors, for a checkpoint.
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        let mut out = vec![(format!("optim.{}.steps", self.prefix), Tensor::from(self.steps))];
+        let mut out = vec![(format!("optim.{}.steps", self.prefix), Tensor::from_slice(&self.steps))];
         for (k, (name, _)) in self.params.iter().enumerate() {
             out.push((format!("optim.m.{name}"), self.m[k].shallow_clone()));
             out.push((format!("optim.v.{name}"), self.v[k].shallow_clone()));
@@ -101,7 +104,12 @@ impl Adam {
     pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
         let steps_key = format!("optim.{}.steps", self.prefix);
         let Some(steps) = saved.get(&steps_key) else { bail!("checkpoint lacks {steps_key}") };
-        self.steps = steps.int64_value(&[]);
+        self.steps = match steps.size().as_slice() {
+            // Checkpoints before per-parameter counts kept one count for all.
+            [] => vec![steps.int64_value(&[]); self.params.len()],
+            [n] if *n == self.params.len() as i64 => Vec::<i64>::try_from(steps)?,
+            shape => bail!("checkpoint {steps_key} has shape {shape:?}, expected [{}]", self.params.len()),
+        };
         for (k, (name, _)) in self.params.iter().enumerate() {
             for (moment, store) in [("m", &mut self.m[k]), ("v", &mut self.v[k])] {
                 let key = format!("optim.{moment}.{name}");
@@ -149,8 +157,33 @@ mod tests {
         let saved: HashMap<_, _> = opt.state().into_iter().collect();
         let mut fresh = Adam::new(&vs, "vq", 0.1, 1e-8, 0.5);
         fresh.load_state(&saved).unwrap();
-        assert_eq!(fresh.steps, 1);
+        assert_eq!(fresh.steps, vec![1]);
         let missing = fresh.load_state(&HashMap::new()).unwrap_err().to_string();
         assert!(missing.contains("optim.vq.steps"), "{missing}");
+    }
+
+    #[test]
+    fn a_parameter_that_joins_late_takes_a_first_step_of_lr() {
+        // `late` gets no gradient for 50 steps (the GCP before the jump), then one. torch's Adam
+        // counts its steps from its first gradient: bias-corrected, that step is lr * sign(g).
+        let vs = nn::VarStore::new(Device::Cpu);
+        let early = vs.root().sub("actor").var_copy("early", &Tensor::from_slice(&[0.0f32]));
+        let late = vs.root().sub("actor").var_copy("late", &Tensor::from_slice(&[0.0f32]));
+        let mut opt = Adam::new(&vs, "actor", 0.01, 1e-8, 0.0);
+        for _ in 0..50 {
+            opt.zero_grad();
+            (&early * 2.0).sum(Kind::Float).backward();
+            opt.clip_and_step(10.0);
+        }
+        opt.zero_grad();
+        (&early * 2.0 + &late * 3.0).sum(Kind::Float).backward();
+        opt.clip_and_step(10.0);
+        assert!((late.double_value(&[0]) + 0.01).abs() < 1e-6, "late moved {}", late.double_value(&[0]));
+        assert_eq!(opt.steps, vec![51, 1], "steps per parameter, in name order");
+        // The counts survive a checkpoint.
+        let saved: HashMap<_, _> = opt.state().into_iter().collect();
+        let mut fresh = Adam::new(&vs, "actor", 0.01, 1e-8, 0.0);
+        fresh.load_state(&saved).unwrap();
+        assert_eq!(fresh.steps, vec![51, 1]);
     }
 }

@@ -9,6 +9,7 @@ use super::{
     dist::ActionDist,
     gru::GruCell,
     hyper::HyperPolicy,
+    layers::Layers,
     vq::{VqShape, Vqgc},
 };
 use crate::config::{Combine, TrainConfig, Variant};
@@ -16,6 +17,8 @@ use crate::env::{ActionSpace, EnvInfo};
 
 #[derive(Debug)]
 struct Ggp {
+    /// LayerNorm on `o` (`input_norm`).
+    norm: Option<nn::LayerNorm>,
     input: nn::Linear,
     gru: GruCell,
     head_hidden: nn::Linear,
@@ -31,6 +34,7 @@ pub struct Policy {
     ggp: Option<Ggp>,
     log_std: Option<Tensor>,
     critic: nn::Sequential,
+    layers: Layers,
     /// Width of the GGP's recurrent state (0 without a GGP).
     pub hidden_dim: i64,
     /// Numbers per agent in an action: 1 (an index) or the continuous dimension.
@@ -58,6 +62,7 @@ impl Policy {
             ActionSpace::Continuous { dim, .. } => (false, dim as i64),
         };
         let d = config.embedding_dim as i64;
+        let layers = Layers { init: config.init, activation: config.activation, input_norm: config.input_norm };
         let vq = variant.uses_vq().then(|| {
             let shape = VqShape {
                 token_dim: token_dim(info),
@@ -76,26 +81,27 @@ impl Policy {
             let in_dim = info.obs_dim as i64 + if variant.uses_vq() { d } else { 0 };
             let head = config.ggp_head_hidden as i64;
             Ggp {
-                input: nn::linear(&p / "input", in_dim, hidden, Default::default()),
-                gru: GruCell::new(&p / "gru", hidden, hidden),
-                head_hidden: nn::linear(&p / "head_hidden", hidden, head, Default::default()),
-                head: nn::linear(
-                    &p / "head",
-                    head,
-                    head_dim,
-                    nn::LinearConfig { ws_init: nn::Init::Randn { mean: 0.0, stdev: 0.01 }, ..Default::default() },
-                ),
+                norm: layers.input_norm(&p / "norm", info.obs_dim as i64),
+                input: layers.hidden(&p / "input", in_dim, hidden),
+                gru: GruCell::new(&p / "gru", hidden, hidden, &layers),
+                head_hidden: layers.hidden(&p / "head_hidden", hidden, head),
+                head: layers.output(&p / "head", head, head_dim, 0.01),
             }
         });
         let log_std = (!discrete).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
         let c = root / "critic";
         let ch = config.critic_hidden as i64;
-        let critic = nn::seq()
-            .add(nn::linear(&c / "l1", info.state_dim as i64, ch, Default::default()))
-            .add_fn(|x| x.tanh())
-            .add(nn::linear(&c / "l2", ch, ch, Default::default()))
-            .add_fn(|x| x.tanh())
-            .add(nn::linear(&c / "out", ch, 1, Default::default()));
+        let mut critic = nn::seq();
+        if let Some(norm) = layers.input_norm(&c / "norm", info.state_dim as i64) {
+            critic = critic.add(norm);
+        }
+        let activation = move |x: &Tensor| layers.activate(x);
+        let critic = critic
+            .add(layers.hidden(&c / "l1", info.state_dim as i64, ch))
+            .add_fn(activation)
+            .add(layers.hidden(&c / "l2", ch, ch))
+            .add_fn(activation)
+            .add(layers.output(&c / "out", ch, 1, 1.0));
         Policy {
             variant,
             combine: config.combine,
@@ -105,30 +111,58 @@ impl Policy {
             ggp,
             log_std,
             critic,
+            layers,
             action_width: if discrete { 1 } else { head_dim },
             discrete,
         }
     }
 
-    /// Whether the GCP takes part at this stage of training (jump-start: only after
-    /// `jump * total_steps`; always when there is no GGP).
-    pub fn gcp_acts(&self, step: u64, config: &TrainConfig) -> bool {
-        self.gcp.is_some() && (self.ggp.is_none() || step as f64 >= config.jump * config.total_steps as f64)
+    /// How much the GCP takes part at this stage of training, in [0, 1] (0: not at all).
+    /// Jump-start: nothing before `jump * total_steps`, then a linear rise to 1 over
+    /// `jump_ramp * total_steps`, so that switching the GCP on does not change the acting policy
+    /// at once. Always 1 when there is no GGP.
+    pub fn gcp_weight(&self, step: u64, config: &TrainConfig) -> f64 {
+        if self.gcp.is_none() {
+            return 0.0;
+        }
+        if self.ggp.is_none() {
+            return 1.0;
+        }
+        let total = config.total_steps as f64;
+        let since = step as f64 - config.jump * total;
+        if since < 0.0 {
+            0.0
+        } else if config.jump_ramp <= 0.0 {
+            1.0
+        } else {
+            // The first rollout after the jump already acts a little.
+            ((since + 1.0) / (config.jump_ramp * total)).min(1.0)
+        }
     }
 
     /// The acting distribution for a batch of agents. `obs [B, obs]`, `group [B, D]` (`e^j`;
-    /// `None` for MAPPO), `hidden [B, H]` (already reset where an episode starts).
-    pub fn act(&self, obs: &Tensor, group: Option<&Tensor>, hidden: &Tensor, gcp_active: bool) -> (ActionDist, Tensor) {
+    /// `None` for MAPPO), `hidden [B, H]` (already reset where an episode starts), `gcp_weight`
+    /// the GCP's share (see [`Policy::gcp_weight`]).
+    pub fn act(&self, obs: &Tensor, group: Option<&Tensor>, hidden: &Tensor, gcp_weight: f64) -> (ActionDist, Tensor) {
         let (gg, hidden) = match &self.ggp {
             Some(ggp) => {
-                let x = self.ggp_input(obs, group).apply(&ggp.input).tanh();
+                let x = self.layers.activate(&self.ggp_input(ggp, obs, group).apply(&ggp.input));
                 let h = ggp.gru.step(&x, hidden);
-                (Some(h.apply(&ggp.head_hidden).tanh().apply(&ggp.head)), h)
+                (Some(self.ggp_head(ggp, &h)), h)
             }
             None => (None, hidden.shallow_clone()),
         };
-        let gc = self.gcp_head(group, gcp_active);
-        (ActionDist::combine(gc.as_ref(), gg.as_ref(), self.log_std.as_ref(), self.combine), hidden)
+        let gc = self.gcp_head(group, gcp_weight);
+        (self.combine(gc.as_ref(), gg.as_ref(), gcp_weight), hidden)
+    }
+
+    fn combine(&self, gc: Option<&Tensor>, gg: Option<&Tensor>, gcp_weight: f64) -> ActionDist {
+        let weight = if gg.is_some() { gcp_weight } else { 1.0 };
+        ActionDist::combine(gc, gg, self.log_std.as_ref(), self.combine, weight)
+    }
+
+    fn ggp_head(&self, ggp: &Ggp, h: &Tensor) -> Tensor {
+        self.layers.activate(&h.apply(&ggp.head_hidden)).apply(&ggp.head)
     }
 
     /// Log-probabilities and entropies of stored actions over a chunk of L steps of B sequences:
@@ -141,13 +175,15 @@ impl Policy {
         h0: &Tensor,
         masks: &Tensor,
         actions: &Tensor,
-        gcp_active: bool,
+        gcp_weight: f64,
     ) -> (Tensor, Tensor) {
         let (l, b) = (obs.size()[0], obs.size()[1]);
         let flat = |t: &Tensor| t.flatten(0, 1);
         let gg = self.ggp.as_ref().map(|ggp| {
             let group = group.map(flat);
-            let x = self.ggp_input(&flat(obs), group.as_ref()).apply(&ggp.input).tanh().view([l, b, -1]);
+            // The input layer of every step at once; only the recurrence goes step by step.
+            let x = self.layers.activate(&self.ggp_input(ggp, &flat(obs), group.as_ref()).apply(&ggp.input));
+            let x = x.view([l, b, -1]);
             let mut h = h0.shallow_clone();
             let mut outs = Vec::with_capacity(l as usize);
             for t in 0..l {
@@ -155,10 +191,10 @@ impl Policy {
                 h = ggp.gru.step(&x.get(t), &h);
                 outs.push(h.shallow_clone());
             }
-            Tensor::stack(&outs, 0).flatten(0, 1).apply(&ggp.head_hidden).tanh().apply(&ggp.head)
+            self.ggp_head(ggp, &Tensor::stack(&outs, 0).flatten(0, 1))
         });
-        let gc = self.gcp_head(group.map(flat).as_ref(), gcp_active);
-        let dist = ActionDist::combine(gc.as_ref(), gg.as_ref(), self.log_std.as_ref(), self.combine);
+        let gc = self.gcp_head(group.map(flat).as_ref(), gcp_weight);
+        let dist = self.combine(gc.as_ref(), gg.as_ref(), gcp_weight);
         let actions = if self.discrete { flat(actions) } else { actions.flatten(0, 1) };
         (dist.log_prob(&actions).view([l, b]), dist.entropy().view([l, b]))
     }
@@ -168,7 +204,12 @@ impl Policy {
         self.critic.forward(state).squeeze_dim(-1)
     }
 
-    fn ggp_input(&self, obs: &Tensor, group: Option<&Tensor>) -> Tensor {
+    fn ggp_input(&self, ggp: &Ggp, obs: &Tensor, group: Option<&Tensor>) -> Tensor {
+        let obs = match &ggp.norm {
+            Some(norm) => obs.apply(norm),
+            None => obs.shallow_clone(),
+        };
+        let obs = &obs;
         match (self.variant.uses_vq(), group) {
             (true, Some(e)) => Tensor::cat(&[obs, e], -1),
             (true, None) => panic!("the GGP of {} needs e^j", self.variant.name()),
@@ -176,8 +217,8 @@ impl Policy {
         }
     }
 
-    fn gcp_head(&self, group: Option<&Tensor>, gcp_active: bool) -> Option<Tensor> {
-        let (Some(gcp), true) = (&self.gcp, gcp_active) else { return None };
+    fn gcp_head(&self, group: Option<&Tensor>, gcp_weight: f64) -> Option<Tensor> {
+        let (Some(gcp), true) = (&self.gcp, gcp_weight > 0.0) else { return None };
         let group = group.expect("the GCP needs e^j");
         if group.requires_grad() {
             return Some(gcp.forward(group));
@@ -215,6 +256,7 @@ mod tests {
                 ActionSpace::Continuous { dim: 2, low: -1.0, high: 1.0 }
             },
             episode_limit: 25,
+            limit_ends_task: true,
         }
     }
 
@@ -236,7 +278,7 @@ mod tests {
                 for t in 0..l {
                     h = &h * masks.get(t).unsqueeze(-1);
                     let g = group.as_ref().map(|g| g.get(t));
-                    let (dist, h2) = policy.act(&obs.get(t), g.as_ref(), &h, true);
+                    let (dist, h2) = policy.act(&obs.get(t), g.as_ref(), &h, 0.4);
                     h = h2;
                     let a = dist.sample();
                     logps.push(dist.log_prob(&a));
@@ -249,7 +291,7 @@ mod tests {
                     &initial_hidden(b, policy.hidden_dim),
                     &masks,
                     &actions,
-                    true,
+                    0.4,
                 );
                 let want = Tensor::stack(&logps, 0);
                 assert!(logp.allclose(&want, 1e-4, 1e-5, false), "{variant:?} discrete={discrete}");
@@ -259,19 +301,45 @@ mod tests {
     }
 
     #[test]
-    fn jump_start_keeps_the_gcp_out_until_its_fraction_of_training() {
+    fn jump_start_keeps_the_gcp_out_until_its_fraction_of_training_then_ramps_it_in() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let config = TrainConfig { total_steps: 1000, jump: 0.3, ..Default::default() };
+        let config = TrainConfig { total_steps: 1000, jump: 0.3, jump_ramp: 0.1, ..Default::default() };
         let policy = Policy::new(&vs.root(), &info(true), &config);
-        assert!(!policy.gcp_acts(299, &config) && policy.gcp_acts(300, &config));
+        let w = |step| policy.gcp_weight(step, &config);
+        assert_eq!(w(299), 0.0);
+        assert!((w(300) - 0.01).abs() < 1e-12 && (w(349) - 0.5).abs() < 1e-12, "{} {}", w(300), w(349));
+        assert_eq!((w(399), w(999)), (1.0, 1.0));
+        let abrupt = TrainConfig { jump_ramp: 0.0, ..config.clone() };
+        assert_eq!((policy.gcp_weight(299, &abrupt), policy.gcp_weight(300, &abrupt)), (0.0, 1.0));
         let no_ggp = TrainConfig { variant: Variant::CosNoGgp, ..config.clone() };
         let vs = nn::VarStore::new(Device::Cpu);
-        assert!(
-            Policy::new(&vs.root(), &info(true), &no_ggp).gcp_acts(0, &no_ggp),
-            "without a GGP the GCP always acts"
-        );
+        assert_eq!(Policy::new(&vs.root(), &info(true), &no_ggp).gcp_weight(0, &no_ggp), 1.0, "without a GGP");
         let mappo = TrainConfig { variant: Variant::Mappo, ..config };
         let vs = nn::VarStore::new(Device::Cpu);
-        assert!(!Policy::new(&vs.root(), &info(true), &mappo).gcp_acts(999, &mappo));
+        assert_eq!(Policy::new(&vs.root(), &info(true), &mappo).gcp_weight(999, &mappo), 0.0);
+    }
+
+    #[test]
+    fn a_small_gcp_weight_barely_changes_the_acting_policy() {
+        // Switching the GCP on at a small weight moves the GGP's distribution by about that
+        // weight, under either combination: the jump is smooth.
+        for combine in [Combine::Mixture, Combine::Product] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let config = TrainConfig { combine, ..Default::default() };
+            let policy = Policy::new(&vs.root(), &info(true), &config);
+            let obs = Tensor::randn([8, 6], (Kind::Float, Device::Cpu));
+            let tokens = Tensor::randn([8, 1, token_dim(&info(true))], (Kind::Float, Device::Cpu));
+            let vq = policy.vq.as_ref().unwrap();
+            let group = vq.policy_embedding(&vq.forward(&tokens), false);
+            let h = initial_hidden(8, policy.hidden_dim);
+            let probs = |w: f64| match policy.act(&obs, Some(&group), &h, w).0 {
+                ActionDist::Categorical { log_probs } => log_probs.exp(),
+                ActionDist::Gaussian { .. } => unreachable!(),
+            };
+            let off = probs(0.0);
+            let change = |w: f64| (probs(w) - &off).abs().max().double_value(&[]);
+            assert!(change(0.01) < 0.01, "{combine:?}: {}", change(0.01));
+            assert!(change(1.0) > 10.0 * change(0.01), "{combine:?}: the GCP takes part at full weight");
+        }
     }
 }

@@ -98,16 +98,30 @@ impl Vqgc {
 
     /// The attention layer's output at every position, `[B, c, D]`.
     fn encode_positions(&self, tokens: &Tensor) -> Tensor {
-        let VqShape { context: c, dim: d, heads: h, .. } = self.shape;
-        let b = tokens.size()[0];
         let x = tokens.apply(&self.token_in) + &self.position;
+        let mixed = if self.shape.context == 1 {
+            // One token attends to itself alone with weight 1: the layer's output is its value
+            // projection (q and k get no gradient either way), so only that third is computed.
+            let d = self.shape.dim;
+            let v_rows = |t: &Tensor| t.narrow(0, 2 * d, d);
+            let bias = self.qkv.bs.as_ref().map(v_rows);
+            x.apply(&self.norm).linear(&v_rows(&self.qkv.ws), bias.as_ref())
+        } else {
+            self.attention(&x)
+        };
+        &x + mixed.apply(&self.out).relu()
+    }
+
+    /// Causal multi-head self-attention over `x [B, c, D]`, before the output projection.
+    fn attention(&self, x: &Tensor) -> Tensor {
+        let VqShape { context: c, dim: d, heads: h, .. } = self.shape;
+        let b = x.size()[0];
         let qkv = x.apply(&self.norm).apply(&self.qkv).view([b, c, 3, h, d / h]).permute([2, 0, 3, 1, 4]);
         let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
-        let causal = Tensor::ones([c, c], (Kind::Bool, tokens.device())).triu(1);
+        let causal = Tensor::ones([c, c], (Kind::Bool, x.device())).triu(1);
         let scores = q.matmul(&k.transpose(-2, -1)) / ((d / h) as f64).sqrt();
         let attention = scores.masked_fill(&causal, f64::NEG_INFINITY).softmax(-1, Kind::Float);
-        let mixed = attention.matmul(&v).permute([0, 2, 1, 3]).reshape([b, c, d]);
-        &x + mixed.apply(&self.out).relu()
+        attention.matmul(&v).permute([0, 2, 1, 3]).reshape([b, c, d])
     }
 
     /// Nearest codebook entry of each row of `z_e [B, D]`.
@@ -247,6 +261,16 @@ mod tests {
         assert!(grad[0].abs().sum(Kind::Float).double_value(&[]) > 0.0, "no gradient reached the encoder");
         // Through the straight-through path the codebook gets nothing: only its own losses train it.
         assert!(!grad[1].defined() || grad[1].abs().sum(Kind::Float).double_value(&[]) == 0.0);
+    }
+
+    #[test]
+    fn one_token_attends_to_itself_alone_and_the_shortcut_is_the_full_layer() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let vq = module(&vs, 1);
+        let tokens = Tensor::randn([6, 1, 5], (Kind::Float, Device::Cpu));
+        let x = tokens.apply(&vq.token_in) + &vq.position;
+        let full = &x + vq.attention(&x).apply(&vq.out).relu();
+        assert!(vq.encode_positions(&tokens).allclose(&full, 1e-5, 1e-6, false));
     }
 
     #[test]

@@ -82,6 +82,8 @@ pub struct TrainRow {
     pub codebook_usage: f64,
     pub codebook_perplexity: f64,
     pub gcp_active: bool,
+    /// The GCP's share in the acting policy (0 before the jump, rising to 1 over the ramp).
+    pub gcp_weight: f64,
     pub steps_per_s: f64,
     /// Seconds of this update spent collecting the rollout, of them inside the environments'
     /// `step` (the engines; the rest of the update is the learner's), and in the PPO and VQ
@@ -370,11 +372,11 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     let mut next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
     while meta.update < total_updates {
         let update_started = Instant::now();
-        let gcp_active = learner.policy.gcp_acts(meta.step, config);
+        let gcp_weight = learner.policy.gcp_weight(meta.step, config);
         let (rollout, episodes) = runner.collect(
             &learner.policy,
             config.rollout_length,
-            gcp_active,
+            gcp_weight,
             learner.value_norm.as_ref(),
             config.bootstrap_truncated,
         )?;
@@ -405,7 +407,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             update_s,
             steps_per_s: config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
         };
-        let row = train_row(&meta, &episodes, &stats, gcp_active, timing, runner.env.health());
+        let row = train_row(&meta, &episodes, &stats, gcp_weight, timing, runner.env.health());
         progress.set_position(meta.step.min(config.total_steps));
         progress.set_message(progress_message(&row));
         train_rows.push(row);
@@ -462,7 +464,7 @@ fn train_row(
     meta: &CheckpointMeta,
     episodes: &[EpisodeStats],
     stats: &UpdateStats,
-    gcp_active: bool,
+    gcp_weight: f64,
     timing: Timing,
     health: Health,
 ) -> TrainRow {
@@ -493,7 +495,8 @@ fn train_row(
         poincare_loss: stats.poincare_loss,
         codebook_usage: stats.codebook_usage,
         codebook_perplexity: stats.codebook_perplexity,
-        gcp_active,
+        gcp_active: gcp_weight > 0.0,
+        gcp_weight,
         steps_per_s: timing.steps_per_s,
         collect_s: timing.collect_s,
         env_s: timing.env_s,

@@ -67,27 +67,43 @@ fn huber(error: &Tensor, delta: f64) -> Tensor {
 }
 
 /// `max(huber(R - v), huber(R - v_clipped))`, the clipped value loss (everything normalised).
+/// `clip = 0` turns the clipping off: `huber(R - v)`.
 pub fn clipped_value_loss(values: &Tensor, old_values: &Tensor, targets: &Tensor, clip: f64, delta: f64) -> Tensor {
+    if clip <= 0.0 {
+        return huber(&(targets - values), delta).mean(Kind::Float);
+    }
     let clipped = old_values + (values - old_values).clamp(-clip, clip);
     huber(&(targets - values), delta).max_other(&huber(&(targets - clipped), delta)).mean(Kind::Float)
 }
 
-/// `[T, X, ...] -> [T / L * X, L, ...]`: every length-L chunk of every series, chunk-major.
+/// `[T, X, ...] -> [L, T / L * X, ...]`: every length-L chunk of every series, time first
+/// (chunk k of series x is column `k * X + x`), laid out once per update.
 fn chunks(t: &Tensor, length: i64) -> Tensor {
     let size = t.size();
     let (steps, rows) = (size[0], size[1]);
     let mut shape = vec![steps / length, length, rows];
     shape.extend_from_slice(&size[2..]);
+    // [T / L, L, X, ...] -> [L, T / L, X, ...]
     let mut order: Vec<i64> = (0..shape.len() as i64).collect();
-    order.swap(1, 2);
-    let mut out_shape = vec![steps / length * rows, length];
+    order.swap(0, 1);
+    let mut out_shape = vec![length, steps / length * rows];
     out_shape.extend_from_slice(&size[2..]);
     t.view(shape.as_slice()).permute(order.as_slice()).contiguous().view(out_shape.as_slice())
 }
 
-/// Picks minibatch chunks `ids` from chunked data and puts time first: `[L, M, ...]`.
-fn take(chunked: &Tensor, ids: &Tensor) -> Tensor {
-    chunked.index_select(0, ids).transpose(0, 1)
+/// The minibatch's chunks `ids` of chunked data, `[L, M, ...]`; with one minibatch, all of them
+/// as they lie (the order of a whole batch does not change its gradient).
+fn take(chunked: &Tensor, ids: Option<&Tensor>) -> Tensor {
+    match ids {
+        Some(ids) => chunked.index_select(1, ids),
+        None => chunked.shallow_clone(),
+    }
+}
+
+/// A fresh order of `n` rows to split into `minibatches`; none for one minibatch, which takes
+/// every row as it lies.
+fn shuffled(n: i64, minibatches: usize) -> Option<Tensor> {
+    (minibatches > 1).then(|| Tensor::randperm(n, (Kind::Int64, tch::Device::Cpu)))
 }
 
 /// One PPO update (and the VQGC update) on a rollout. `value_norm` is updated with the returns.
@@ -120,23 +136,23 @@ pub fn update(
     let per_agent = |v: &[f32]| Tensor::from_slice(v).view([t, e]).repeat_interleave_self_int(n, 1, None);
     let adv = per_agent(&advantages);
     let adv = (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8);
-    let targets = per_agent(&targets);
-    let old_values = per_agent(&rollout.values_raw);
-    let state = rollout.state.repeat_interleave_self_int(n, 1, None);
+    // The critic's data, one row per env step: [T * E, ...].
+    let flat_state = rollout.state.flatten(0, 1);
+    let flat_targets = Tensor::from_slice(&targets);
+    let flat_old_values = Tensor::from_slice(&rollout.values_raw);
+    let env_rows = t * e;
+    let per_env_minibatch = env_rows / config.minibatches as i64;
 
     let l = config.chunk_length as i64;
     let c_obs = chunks(&rollout.obs, l);
-    let c_state = chunks(&state, l);
     let c_group = rollout.group.as_ref().map(|g| chunks(g, l));
     let c_tokens = rollout.tokens.as_ref().map(|g| chunks(g, l));
-    let c_hidden = chunks(&rollout.hidden, l).select(1, 0);
+    let c_hidden = chunks(&rollout.hidden, l).select(0, 0);
     let c_masks = chunks(&rollout.masks, l);
     let c_actions = chunks(&rollout.actions, l);
     let c_logp = chunks(&rollout.log_probs, l);
     let c_adv = chunks(&adv, l);
-    let c_targets = chunks(&targets, l);
-    let c_old_values = chunks(&old_values, l);
-    let total_chunks = c_obs.size()[0];
+    let total_chunks = c_obs.size()[1];
     let per_minibatch = total_chunks / config.minibatches as i64;
 
     if let Some(vq) = policy.vq.as_mut() {
@@ -146,13 +162,17 @@ pub fn update(
     let mut stats = UpdateStats { explained_variance, ..Default::default() };
     let mut count = 0.0;
     for _ in 0..config.epochs {
-        let order = Tensor::randperm(total_chunks, (Kind::Int64, tch::Device::Cpu));
+        let order = shuffled(total_chunks, config.minibatches);
+        let env_order = shuffled(env_rows, config.minibatches);
         for m in 0..config.minibatches as i64 {
-            let ids = order.narrow(0, m * per_minibatch, per_minibatch);
+            let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
+            let ids = ids.as_ref();
+            let env_ids = env_order.as_ref().map(|o| o.narrow(0, m * per_env_minibatch, per_env_minibatch));
+            let rows = |t: &Tensor| env_ids.as_ref().map_or_else(|| t.shallow_clone(), |i| t.index_select(0, i));
             let mut vq_total = None;
             let group = match (&policy.vq, joint_vq) {
                 (Some(vq), true) => {
-                    let tokens = take(c_tokens.as_ref().unwrap(), &ids);
+                    let tokens = take(c_tokens.as_ref().unwrap(), ids);
                     let (steps, rows) = (tokens.size()[0], tokens.size()[1]);
                     let flat = tokens.flatten(0, 1);
                     let losses = vq.losses(&flat, config.vq_beta, config.poincare_coef, config.poincare_form);
@@ -160,24 +180,26 @@ pub fn update(
                     vq_total = Some(losses.total);
                     Some(vq.policy_embedding(&vq.forward(&flat), true).view([steps, rows, -1]))
                 }
-                _ => c_group.as_ref().map(|g| take(g, &ids)),
+                _ => c_group.as_ref().map(|g| take(g, ids)),
             };
             let (log_probs, entropy) = policy.evaluate_chunk(
-                &take(&c_obs, &ids),
+                &take(&c_obs, ids),
                 group.as_ref(),
-                &c_hidden.index_select(0, &ids),
-                &take(&c_masks, &ids),
-                &take(&c_actions, &ids),
-                rollout.gcp_active,
+                &ids.map_or_else(|| c_hidden.shallow_clone(), |ids| c_hidden.index_select(0, ids)),
+                &take(&c_masks, ids),
+                &take(&c_actions, ids),
+                rollout.gcp_weight,
             );
             let (policy_loss, approx_kl, clip_fraction) =
-                clipped_surrogate(&log_probs, &take(&c_logp, &ids), &take(&c_adv, &ids), config.clip);
-            let values = policy.value(&take(&c_state, &ids));
+                clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.clip);
+            // The critic sees one state per environment: its minibatch is a share of the
+            // rollout's env steps, drawn in the same order (no row repeated per agent).
+            let values = policy.value(&rows(&flat_state));
             let value_loss = clipped_value_loss(
                 &values,
-                &take(&c_old_values, &ids),
-                &take(&c_targets, &ids),
-                config.clip,
+                &rows(&flat_old_values),
+                &rows(&flat_targets),
+                config.value_clip,
                 config.huber_delta,
             );
             let entropy = entropy.mean(Kind::Float);
@@ -249,9 +271,11 @@ fn train_vq(
     let per = rows / config.minibatches as i64;
     let mut count = 0.0;
     for _ in 0..config.epochs {
-        let order = Tensor::randperm(rows, (Kind::Int64, tch::Device::Cpu));
+        let order = shuffled(rows, config.minibatches);
         for m in 0..config.minibatches as i64 {
-            let batch = tokens.index_select(0, &order.narrow(0, m * per, per));
+            let batch = order
+                .as_ref()
+                .map_or_else(|| tokens.shallow_clone(), |o| tokens.index_select(0, &o.narrow(0, m * per, per)));
             let losses = vq.losses(&batch, config.vq_beta, config.poincare_coef, config.poincare_form);
             opt.zero_grad();
             losses.total.backward();
@@ -323,6 +347,9 @@ mod tests {
             10.0,
         );
         assert!((big.double_value(&[]) - (50.0 + 20.0)).abs() < 1e-4);
+        // Clipping off: row 0's unclipped error 0 counts, row 1 as before.
+        let unclipped = clipped_value_loss(&new, &old, &target, 0.0, 10.0).double_value(&[]);
+        assert!((unclipped - 0.005 / 2.0).abs() < 1e-6, "{unclipped}");
     }
 
     #[test]
@@ -330,8 +357,11 @@ mod tests {
         // [T = 4, X = 2]: series x has values 10 x + t.
         let t = Tensor::from_slice(&[0.0f32, 10.0, 1.0, 11.0, 2.0, 12.0, 3.0, 13.0]).view([4, 2]);
         let c = chunks(&t, 2);
-        let rows: Vec<Vec<f32>> = (0..4).map(|k| Vec::<f32>::try_from(c.get(k)).unwrap()).collect();
-        assert_eq!(rows, vec![vec![0.0, 1.0], vec![10.0, 11.0], vec![2.0, 3.0], vec![12.0, 13.0]]);
+        assert_eq!(c.size(), vec![2, 4], "time first, then chunks");
+        let columns: Vec<Vec<f32>> = (0..4).map(|k| Vec::<f32>::try_from(c.select(1, k)).unwrap()).collect();
+        assert_eq!(columns, vec![vec![0.0, 1.0], vec![10.0, 11.0], vec![2.0, 3.0], vec![12.0, 13.0]]);
+        let picked = take(&c, Some(&Tensor::from_slice(&[3i64, 0])));
+        assert_eq!(Vec::<f32>::try_from(picked.flatten(0, -1)).unwrap(), vec![12.0, 0.0, 13.0, 1.0]);
     }
 
     #[test]

@@ -45,8 +45,8 @@ pub struct Rollout {
     pub next_values: Vec<f32>,
     /// `[T, E]`
     pub dones: Vec<bool>,
-    /// Whether the GCP acted during this rollout.
-    pub gcp_active: bool,
+    /// The GCP's share in the acting policy during this rollout (0: it did not act).
+    pub gcp_weight: f64,
     /// Seconds spent inside the environments' `step` (the rest of collecting is the learner's).
     pub env_s: f64,
 }
@@ -110,7 +110,7 @@ impl<E: VecEnv> Runner<E> {
 
     /// One policy step: returns the actions tensor, its log-probs, `e^j` and j, and the
     /// recurrent state that entered the step.
-    fn policy_step(&mut self, policy: &Policy, obs: &Tensor, gcp_active: bool, greedy: bool) -> StepOut {
+    fn policy_step(&mut self, policy: &Policy, obs: &Tensor, gcp_weight: f64, greedy: bool) -> StepOut {
         self.advance_window(obs);
         let (group, group_index) = match &policy.vq {
             Some(vq) => {
@@ -121,7 +121,7 @@ impl<E: VecEnv> Runner<E> {
         };
         let hidden_in = self.hidden.shallow_clone();
         let masked = &self.hidden * self.masks.unsqueeze(-1);
-        let (dist, hidden) = policy.act(obs, group.as_ref(), &masked, gcp_active);
+        let (dist, hidden) = policy.act(obs, group.as_ref(), &masked, gcp_weight);
         let actions = if greedy { dist.mode() } else { dist.sample() };
         let log_probs = dist.log_prob(&actions);
         self.hidden = hidden;
@@ -161,18 +161,18 @@ impl<E: VecEnv> Runner<E> {
         &mut self,
         policy: &Policy,
         steps: usize,
-        gcp_active: bool,
+        gcp_weight: f64,
         value_norm: Option<&ValueNorm>,
         bootstrap_truncated: bool,
     ) -> Result<(Rollout, Vec<EpisodeStats>)> {
-        tch::no_grad(|| self.collect_inner(policy, steps, gcp_active, value_norm, bootstrap_truncated))
+        tch::no_grad(|| self.collect_inner(policy, steps, gcp_weight, value_norm, bootstrap_truncated))
     }
 
     fn collect_inner(
         &mut self,
         policy: &Policy,
         steps: usize,
-        gcp_active: bool,
+        gcp_weight: f64,
         value_norm: Option<&ValueNorm>,
         bootstrap_truncated: bool,
     ) -> Result<(Rollout, Vec<EpisodeStats>)> {
@@ -187,9 +187,11 @@ impl<E: VecEnv> Runner<E> {
         let mut at_end: Vec<Option<f32>> = Vec::with_capacity(steps * envs);
         let mut episodes = Vec::new();
         let env_seconds_before = self.env_seconds;
+        // A limit that is part of the task (CN) ends the returns like a terminal state.
+        let bootstrap_truncated = bootstrap_truncated && !self.info.limit_ends_task;
         for _ in 0..steps {
             let (obs, state) = self.observe();
-            let step = self.policy_step(policy, &obs, gcp_active, false);
+            let step = self.policy_step(policy, &obs, gcp_weight, false);
             values_raw.extend(Vec::<f32>::try_from(policy.value(&state))?);
             masks_s.push(self.masks.shallow_clone());
             tokens_s.push(self.window.shallow_clone());
@@ -252,7 +254,7 @@ impl<E: VecEnv> Runner<E> {
                 rewards,
                 next_values,
                 dones,
-                gcp_active,
+                gcp_weight,
                 env_s: self.env_seconds - env_seconds_before,
             },
             episodes,
@@ -267,7 +269,7 @@ impl<E: VecEnv> Runner<E> {
         &mut self,
         policy: &Policy,
         episodes: usize,
-        gcp_active: bool,
+        gcp_weight: f64,
         greedy: bool,
         scene: Option<SceneOf<'_>>,
     ) -> Result<Vec<Evaluated>> {
@@ -279,7 +281,7 @@ impl<E: VecEnv> Runner<E> {
             let mut done = Vec::with_capacity(episodes);
             while !quota.full() {
                 let (obs, _) = self.observe();
-                let step = self.policy_step(policy, &obs, gcp_active, greedy);
+                let step = self.policy_step(policy, &obs, gcp_weight, greedy);
                 if let Some(scene) = scene {
                     let groups = match &step.group_index {
                         Some(index) => Vec::<i64>::try_from(index)?,

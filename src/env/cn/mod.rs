@@ -1,5 +1,6 @@
 //! Cooperative navigation (the paper's CN): n landmarks, 2n agents, and a team that is paid for
-//! landmarks held by exactly two agents. Native, batched and allocation-free per step.
+//! landmarks held by exactly two agents. Native and batched; allocation-free per step with the
+//! observations in index order.
 
 pub mod rules;
 
@@ -32,6 +33,17 @@ pub enum OnSolved {
     Continue,
 }
 
+/// The order of the landmarks and of the other agents in an observation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObsOrder {
+    /// By index, the same for every agent (the particle world's layout).
+    #[default]
+    Index,
+    /// Nearest first, for each agent.
+    Nearest,
+}
+
 /// A CN scenario, as its `[env]` table in `scenarios/*.toml` states it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -44,6 +56,17 @@ pub struct CnConfig {
     pub max_steps: usize,
     #[serde(default)]
     pub on_solved: OnSolved,
+    /// Append the normalised steps left, `(max_steps - t) / max_steps`, to every observation.
+    /// (The critic's state always ends with it: the limit is part of the task.)
+    #[serde(default)]
+    pub obs_time: bool,
+    /// Append a one-hot agent index to every observation (parameter-shared agents can then
+    /// tell themselves apart).
+    #[serde(default)]
+    pub obs_agent_id: bool,
+    /// The order of the landmarks and the other agents in each observation.
+    #[serde(default)]
+    pub obs_order: ObsOrder,
 }
 
 fn default_max_steps() -> usize {
@@ -66,13 +89,33 @@ impl CnConfig {
         Ok(())
     }
 
+    /// A scenario with the defaults for everything but its shape and rules.
+    pub fn new(landmarks: usize, actions: CnActions, on_solved: OnSolved) -> CnConfig {
+        CnConfig {
+            landmarks,
+            actions,
+            max_steps: default_max_steps(),
+            on_solved,
+            obs_time: false,
+            obs_agent_id: false,
+            obs_order: ObsOrder::Index,
+        }
+    }
+
+    /// Entries appended to the geometric observation (`rules::obs_dim`): the agent one-hot, then
+    /// the time left.
+    fn obs_extras(&self) -> usize {
+        (if self.obs_agent_id { self.n_agents() } else { 0 }) + usize::from(self.obs_time)
+    }
+
     pub fn info(&self) -> EnvInfo {
         let n = self.n_agents();
-        let obs_dim = rules::obs_dim(self.landmarks, n);
+        let obs_dim = rules::obs_dim(self.landmarks, n) + self.obs_extras();
         EnvInfo {
             n_agents: n,
             obs_dim,
-            state_dim: n * obs_dim,
+            // The observations, then the normalised time left.
+            state_dim: n * obs_dim + 1,
             action_space: match self.actions {
                 CnActions::Discrete => ActionSpace::Discrete { n: rules::DISCRETE_MOVES.len() },
                 CnActions::Continuous => {
@@ -80,6 +123,7 @@ impl CnConfig {
                 }
             },
             episode_limit: self.max_steps,
+            limit_ends_task: true,
         }
     }
 }
@@ -192,18 +236,41 @@ impl CnVecEnv {
         self.episode_return[e] = 0.0;
     }
 
-    /// Writes env `e`'s observations into `obs` and their concatenation into `state`.
+    /// The normalised steps left in env `e`'s episode: 1 at its start, 0 at the limit.
+    pub fn time_left(&self, e: usize) -> f32 {
+        let limit = self.config.max_steps;
+        (limit - self.t[e].min(limit)) as f32 / limit as f32
+    }
+
+    /// Writes env `e`'s observations into `obs`, and into `state` their concatenation followed
+    /// by the time left.
     fn write_obs_and_state(&self, e: usize, obs: &mut [f32], state: &mut [f32]) {
-        let (n, d) = (self.info.n_agents, self.info.obs_dim);
+        let (n, d, s) = (self.info.n_agents, self.info.obs_dim, self.info.state_dim);
         let pos = self.agent_positions(e);
         let vel = &self.vel[e * n * 2..(e + 1) * n * 2];
         let landmarks = self.landmark_positions(e);
+        let geometric = rules::obs_dim(self.config.landmarks, n);
+        let time_left = self.time_left(e);
         let env_obs = &mut obs[e * n * d..(e + 1) * n * d];
         for (i, agent_obs) in env_obs.chunks_exact_mut(d).enumerate() {
-            rules::write_observation(i, pos, vel, landmarks, agent_obs);
+            let (geo, extras) = agent_obs.split_at_mut(geometric);
+            match self.config.obs_order {
+                ObsOrder::Index => rules::write_observation(i, pos, vel, landmarks, geo),
+                ObsOrder::Nearest => rules::write_observation_nearest_first(i, pos, vel, landmarks, geo),
+            }
+            let id = if self.config.obs_agent_id { n } else { 0 };
+            for (k, x) in extras[..id].iter_mut().enumerate() {
+                *x = f32::from(u8::from(k == i));
+            }
+            if self.config.obs_time {
+                extras[id] = time_left;
+            }
         }
-        // The critic's state is the concatenation of the agents' observations.
-        state[e * n * d..(e + 1) * n * d].copy_from_slice(env_obs);
+        // The critic's state: the agents' observations, then the time left (the value of a
+        // state depends on it: the limit ends the task).
+        let env_state = &mut state[e * s..(e + 1) * s];
+        env_state[..n * d].copy_from_slice(env_obs);
+        env_state[n * d] = time_left;
     }
 
     fn validate_actions(&self, actions: Actions<'_>) -> Result<()> {

@@ -76,11 +76,7 @@ pub fn obs_dim(l: usize, n: usize) -> usize {
 /// displacement to every landmark, displacement to every other agent in index order.
 #[inline]
 pub fn write_observation(i: usize, pos: &[f32], vel: &[f32], landmarks: &[f32], out: &mut [f32]) {
-    let (px, py) = (pos[2 * i], pos[2 * i + 1]);
-    out[0] = vel[2 * i];
-    out[1] = vel[2 * i + 1];
-    out[2] = px;
-    out[3] = py;
+    let (px, py) = write_own_state(i, pos, vel, out);
     let mut k = 4;
     for l in landmarks.chunks_exact(2) {
         out[k] = l[0] - px;
@@ -91,6 +87,31 @@ pub fn write_observation(i: usize, pos: &[f32], vel: &[f32], landmarks: &[f32], 
         if j != i {
             out[k] = p[0] - px;
             out[k + 1] = p[1] - py;
+            k += 2;
+        }
+    }
+}
+
+/// Agent `i`'s velocity and position into `out[..4]`; returns the position.
+#[inline]
+fn write_own_state(i: usize, pos: &[f32], vel: &[f32], out: &mut [f32]) -> (f32, f32) {
+    let (px, py) = (pos[2 * i], pos[2 * i + 1]);
+    out[..4].copy_from_slice(&[vel[2 * i], vel[2 * i + 1], px, py]);
+    (px, py)
+}
+
+/// Like [`write_observation`], but the landmarks and the other agents come nearest first (ties
+/// in index order): the same numbers in an order that means "the nearest one", whichever it is.
+pub fn write_observation_nearest_first(i: usize, pos: &[f32], vel: &[f32], landmarks: &[f32], out: &mut [f32]) {
+    let (px, py) = write_own_state(i, pos, vel, out);
+    let mut k = 4;
+    let others = pos.chunks_exact(2).enumerate().filter(|&(j, _)| j != i).map(|(_, p)| p);
+    for points in [landmarks.chunks_exact(2).collect::<Vec<_>>(), others.collect()] {
+        let mut displacements: Vec<[f32; 2]> = points.iter().map(|p| [p[0] - px, p[1] - py]).collect();
+        displacements.sort_by(|a, b| (a[0] * a[0] + a[1] * a[1]).total_cmp(&(b[0] * b[0] + b[1] * b[1])));
+        for d in displacements {
+            out[k] = d[0];
+            out[k + 1] = d[1];
             k += 2;
         }
     }
@@ -143,6 +164,25 @@ mod tests {
         assert!(close(team_reward(2, 0), 5.9));
         assert!(close(team_reward(0, 5), 49.9));
         assert!(close(team_reward(1, 2), 22.9));
+    }
+
+    #[test]
+    fn nearest_first_observations_sort_landmarks_and_agents_by_distance() {
+        // Agent 0 at the origin; landmarks at distance 0.5, 0.2, 0.9; agents at 0.3, 0.1.
+        let pos = [0.0, 0.0, 0.3, 0.0, 0.0, -0.1];
+        let vel = [1.0, 2.0, 0.0, 0.0, 0.0, 0.0];
+        let landmarks = [0.5, 0.0, 0.0, 0.2, -0.9, 0.0];
+        let mut out = vec![f32::NAN; obs_dim(3, 3)];
+        write_observation_nearest_first(0, &pos, &vel, &landmarks, &mut out);
+        let want = [1.0, 2.0, 0.0, 0.0, 0.0, 0.2, 0.5, 0.0, -0.9, 0.0, 0.0, -0.1, 0.3, 0.0];
+        assert_eq!(out, want);
+        // The same multiset of numbers as the index-ordered observation.
+        let mut plain = vec![f32::NAN; obs_dim(3, 3)];
+        write_observation(0, &pos, &vel, &landmarks, &mut plain);
+        let (mut a, mut b) = (out.clone(), plain);
+        a.sort_by(f32::total_cmp);
+        b.sort_by(f32::total_cmp);
+        assert_eq!(a, b);
     }
 
     #[test]

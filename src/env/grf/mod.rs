@@ -46,6 +46,8 @@ pub fn info(config: &GrfConfig) -> EnvInfo {
         state_dim: STATE_DIM,
         action_space: ActionSpace::Discrete { n: ACTIONS },
         episode_limit: config.episode_limit,
+        // The engine's clock is not in simple115v2: the 400-step limit cuts an episode.
+        limit_ends_task: false,
     }
 }
 

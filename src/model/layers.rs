@@ -1,0 +1,125 @@
+//! How the policy and critic networks are built: the weight initialisation, the hidden
+//! activation and an optional LayerNorm on the inputs, chosen once in the configuration
+//! (`TrainConfig::{init, activation, input_norm}`) so that every network follows the same rule.
+
+use tch::{nn, Tensor};
+
+use crate::config::{Activation, Init};
+
+/// The building rule of a run's networks.
+#[derive(Clone, Copy, Debug)]
+pub struct Layers {
+    pub init: Init,
+    pub activation: Activation,
+    pub input_norm: bool,
+}
+
+/// Gain of a hidden layer under orthogonal initialisation (sqrt(2) for ReLU, 5/3 for tanh).
+fn hidden_gain(activation: Activation) -> f64 {
+    match activation {
+        Activation::Relu => std::f64::consts::SQRT_2,
+        Activation::Tanh => 5.0 / 3.0,
+    }
+}
+
+impl Layers {
+    /// A linear layer feeding a hidden activation.
+    pub fn hidden(&self, p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
+        self.linear(p, in_dim, out_dim, hidden_gain(self.activation))
+    }
+
+    /// A linear output layer with orthogonal `gain` (0.01 for an action head, 1 for a value
+    /// head, as in MAPPO practice); under the default initialisation, libtorch's Kaiming
+    /// uniform, and a small normal action head when `gain < 1`.
+    pub fn output(&self, p: nn::Path, in_dim: i64, out_dim: i64, gain: f64) -> nn::Linear {
+        match self.init {
+            Init::Orthogonal => self.linear(p, in_dim, out_dim, gain),
+            Init::Default if gain < 1.0 => nn::linear(
+                p,
+                in_dim,
+                out_dim,
+                nn::LinearConfig { ws_init: nn::Init::Randn { mean: 0.0, stdev: 0.01 }, ..Default::default() },
+            ),
+            Init::Default => nn::linear(p, in_dim, out_dim, Default::default()),
+        }
+    }
+
+    fn linear(&self, p: nn::Path, in_dim: i64, out_dim: i64, gain: f64) -> nn::Linear {
+        match self.init {
+            Init::Default => nn::linear(p, in_dim, out_dim, Default::default()),
+            Init::Orthogonal => nn::linear(
+                p,
+                in_dim,
+                out_dim,
+                nn::LinearConfig {
+                    ws_init: nn::Init::Orthogonal { gain },
+                    bs_init: Some(nn::Init::Const(0.0)),
+                    bias: true,
+                },
+            ),
+        }
+    }
+
+    /// The GRU's weights `[3 H, in]` and `[3 H, H]` and biases: orthogonal with zero biases, or
+    /// libtorch's default.
+    pub fn gru_weight(&self, p: &nn::Path, name: &str, rows: i64, cols: i64) -> Tensor {
+        let init = match self.init {
+            Init::Orthogonal => nn::Init::Orthogonal { gain: 1.0 },
+            Init::Default => nn::init::DEFAULT_KAIMING_UNIFORM,
+        };
+        p.var(name, &[rows, cols], init)
+    }
+
+    pub fn gru_bias(&self, p: &nn::Path, name: &str, rows: i64, fan_in: i64) -> Tensor {
+        let init = match self.init {
+            Init::Orthogonal => nn::Init::Const(0.0),
+            Init::Default => {
+                let bound = 1.0 / (fan_in as f64).sqrt();
+                nn::Init::Uniform { lo: -bound, up: bound }
+            }
+        };
+        p.var(name, &[rows], init)
+    }
+
+    /// LayerNorm over the last dimension when `input_norm` is on.
+    pub fn input_norm(&self, p: nn::Path, dim: i64) -> Option<nn::LayerNorm> {
+        self.input_norm.then(|| nn::layer_norm(p, vec![dim], Default::default()))
+    }
+
+    pub fn activate(&self, x: &Tensor) -> Tensor {
+        match self.activation {
+            Activation::Tanh => x.tanh(),
+            Activation::Relu => x.relu(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{nn::Module, Device, Kind};
+
+    #[test]
+    fn orthogonal_layers_have_orthonormal_rows_times_the_gain_and_zero_biases() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let layers = Layers { init: Init::Orthogonal, activation: Activation::Relu, input_norm: true };
+        let l = layers.hidden(vs.root() / "h", 16, 8);
+        // W [8, 16] with orthonormal rows scaled by sqrt(2): W W^T = 2 I.
+        let gram = l.ws.matmul(&l.ws.tr());
+        assert!(gram.allclose(&(Tensor::eye(8, (Kind::Float, Device::Cpu)) * 2.0), 1e-4, 1e-4, false));
+        assert_eq!(l.bs.as_ref().unwrap().abs().max().double_value(&[]), 0.0);
+        let head = layers.output(vs.root() / "head", 8, 5, 0.01);
+        let gram = head.ws.matmul(&head.ws.tr());
+        assert!(gram.allclose(&(Tensor::eye(5, (Kind::Float, Device::Cpu)) * 1e-4), 1e-6, 1e-6, false));
+        let w = layers.gru_weight(&(vs.root() / "gru"), "w_hh", 12, 4);
+        // A tall orthogonal matrix has orthonormal columns.
+        assert!(w.tr().matmul(&w).allclose(&Tensor::eye(4, (Kind::Float, Device::Cpu)), 1e-4, 1e-4, false));
+        // The input norm gives each row zero mean and unit variance.
+        let norm = layers.input_norm(vs.root() / "norm", 6).expect("input_norm is on");
+        let x = Tensor::randn([3, 6], (Kind::Float, Device::Cpu)) * 7.0 + 3.0;
+        let y = norm.forward(&x);
+        assert!(y.mean_dim(-1, false, Kind::Float).abs().max().double_value(&[]) < 1e-5);
+        assert!((y.var_dim(-1, false, false) - 1.0).abs().max().double_value(&[]) < 1e-3);
+        assert!(layers.activate(&Tensor::from_slice(&[-1.0f32])).double_value(&[0]) == 0.0);
+    }
+}
