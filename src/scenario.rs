@@ -76,6 +76,10 @@ pub struct Scenario {
     /// Training defaults of this scenario (any `TrainConfig` field; the rest keep their defaults).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub train: Option<TrainConfig>,
+    /// The paper's mean end steps on this scenario, by variant name (what `report` measures
+    /// each run against).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub paper_end_steps: std::collections::BTreeMap<String, f64>,
 }
 
 impl Scenario {

@@ -13,13 +13,17 @@
 //!   return_mean, return_std, success_mean, success_std, goals_for_mean, goals_against_mean`
 //!   (means and population standard deviations across seeds of each run's final evaluation);
 //! - `end_steps.md`: rows scenarios, columns variants, cells mean +/- std of end steps (and the
-//!   win rate on GRF), then what was left out and why;
+//!   win rate on GRF), then what was left out and why, then CoS against MAPPO and the first
+//!   evaluation at which each run reached the paper's end step (see [`compare`]);
+//! - `comparison.csv`: `scenario, metric, a, b, runs_a, runs_b, mean_a, mean_b, difference, low,
+//!   high, df`: cos - mappo of each metric's final values with its 95% Welch interval;
 //! - `curves_SCENARIO_end_step.png`, `curves_SCENARIO_return.png` (and `_win_rate` on GRF):
 //!   the evaluation curves, mean across seeds with a 95% confidence band (Student t);
 //! - `vs_KEY_SCENARIO.png` with `--vs KEY`;
 //! - `groups/SCENARIO_VARIANT_seedS_embeddings.png` (PCA of the group embeddings, coloured by
 //!   group) and `..._episode.png` (the final traced episode, agents coloured by group).
 
+pub mod compare;
 pub mod pca;
 pub mod plot;
 
@@ -342,9 +346,17 @@ pub fn write(roots: &[PathBuf], out: &Path, vs: Option<&str>) -> Result<Vec<Path
     let table = out.join("end_steps.csv");
     write_csv(&table, &aggregate.cells)?;
     written.push(table);
+    let comparisons = compare::cos_against_mappo(&aggregate);
+    if !comparisons.is_empty() {
+        let path = out.join("comparison.csv");
+        write_csv(&path, &comparisons)?;
+        written.push(path);
+    }
     let md = out.join("end_steps.md");
-    crate::io::write_atomic(&md, markdown(&aggregate, vs).as_bytes())?;
+    let text = markdown(&aggregate, vs) + &compare::markdown(&comparisons) + &compare::paper_markdown(&aggregate);
+    crate::io::write_atomic(&md, text.as_bytes())?;
     written.push(md);
+    print!("{}{}", compare::markdown(&comparisons), compare::paper_markdown(&aggregate));
     written.extend(draw_curves(&aggregate, out, vs)?);
     written.extend(draw_groups(&aggregate, &out.join("groups"), vs)?);
     for p in &aggregate.problems {
@@ -387,7 +399,7 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
                 .collect();
             let path = out.join(format!("curves_{scenario}_{name}.png"));
             let title = format!("{scenario}: evaluation {label}, mean and 95% CI across seeds");
-            plot::curves(&path, &title, "environment steps", label, &series)?;
+            plot::curves(&path, &title, plot::STEPS, label, &series)?;
             written.push(path);
         }
         if let Some(key) = vs {

@@ -79,6 +79,7 @@ type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoord
 fn draw_legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, font_size: u32) -> Result<()> {
     chart
         .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .label_font(("sans-serif", font_size))
@@ -106,7 +107,23 @@ fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
-/// Learning curves: a line per series and its band, shaded.
+/// The x label of learning curves, whose axis is then written in k and M.
+pub const STEPS: &str = "environment steps";
+
+/// A step count as people write it: 950, 250k, 1.5M.
+pub fn steps_label(x: f64) -> String {
+    let trim = |v: f64| {
+        let text = format!("{v:.2}");
+        text.trim_end_matches('0').trim_end_matches('.').to_string()
+    };
+    match x.abs() {
+        a if a >= 1e6 => format!("{}M", trim(x / 1e6)),
+        a if a >= 1e3 => format!("{}k", trim(x / 1e3)),
+        _ => trim(x),
+    }
+}
+
+/// Learning curves: a line per series and its band, shaded; the legend above them.
 pub fn curves(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<()> {
     if series.iter().all(|s| s.points.is_empty()) {
         bail!("no points to draw for {title}");
@@ -114,6 +131,11 @@ pub fn curves(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[
     let all = || series.iter().flat_map(|s| s.points.iter());
     let (x0, x1) = span(all().map(|p| p.0));
     let (y0, y1) = span(all().flat_map(|p| [p.2, p.3]));
+    // Headroom above the curves for the legend (about 20 px a line of the ~530 px plot), so
+    // that it never covers a curve.
+    let legend = (20.0 * series.len() as f64 + 28.0) / 530.0;
+    let y1 = y1 + (y1 - y0) * legend / (1.0 - legend);
+    let steps_axis = x_label == STEPS;
     render(path, |root| {
         let mut chart = ChartBuilder::on(&root)
             .caption(title, ("sans-serif", 24))
@@ -122,10 +144,14 @@ pub fn curves(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[
             .y_label_area_size(64)
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(plot_error)?;
+        let steps = |x: &f64| steps_label(*x);
+        let plain = |x: &f64| format!("{x}");
+        let x_format: &dyn Fn(&f64) -> String = if steps_axis { &steps } else { &plain };
         chart
             .configure_mesh()
             .x_desc(x_label)
             .y_desc(y_label)
+            .x_label_formatter(x_format)
             .label_style(("sans-serif", 15))
             .draw()
             .map_err(plot_error)?;

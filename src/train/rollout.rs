@@ -396,3 +396,123 @@ impl EpisodeQuota {
         self.episodes
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{TrainConfig, Variant};
+    use crate::env::ActionSpace;
+    use tch::nn::VarStore;
+
+    /// Two environments of one agent whose episodes end on a script: env 0 terminates after 3
+    /// steps, env 1 is cut at its limit after 5. The state is the step count within the episode.
+    struct Scripted {
+        info: EnvInfo,
+        t: [usize; 2],
+    }
+
+    impl Scripted {
+        fn new(limit_ends_task: bool) -> Scripted {
+            let info = EnvInfo {
+                n_agents: 1,
+                obs_dim: 2,
+                state_dim: 1,
+                action_space: ActionSpace::Discrete { n: 2 },
+                episode_limit: 5,
+                limit_ends_task,
+            };
+            Scripted { info, t: [0, 0] }
+        }
+    }
+
+    impl VecEnv for Scripted {
+        fn info(&self) -> &EnvInfo {
+            &self.info
+        }
+        fn num_envs(&self) -> usize {
+            2
+        }
+        fn reset(&mut self, out: &mut StepBuffers) -> Result<()> {
+            self.t = [0, 0];
+            out.state.fill(0.0);
+            Ok(())
+        }
+        fn step(&mut self, _: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
+            out.episodes.clear();
+            for e in 0..2 {
+                self.t[e] += 1;
+                out.reward[e] = 1.0;
+                out.terminated[e] = e == 0 && self.t[e] == 3;
+                out.truncated[e] = e == 1 && self.t[e] == 5;
+                if out.done(e) {
+                    out.final_state[e] = self.t[e] as f32;
+                    self.t[e] = 0;
+                }
+                out.state[e] = self.t[e] as f32;
+            }
+            Ok(())
+        }
+    }
+
+    /// A MAPPO policy whose critic says `value` for every state.
+    fn constant_critic(info: &EnvInfo, value: f64) -> (VarStore, Policy) {
+        let vs = VarStore::new(tch::Device::Cpu);
+        let policy = Policy::new(&vs.root(), info, &TrainConfig { variant: Variant::Mappo, ..Default::default() });
+        tch::no_grad(|| {
+            for (name, mut t) in vs.variables() {
+                match name.as_str() {
+                    "critic.out.weight" => drop(t.fill_(0.0)),
+                    "critic.out.bias" => drop(t.fill_(value)),
+                    _ => {}
+                }
+            }
+        });
+        (vs, policy)
+    }
+
+    /// The next values of 10 steps of the scripted envs, `[T][E]`.
+    fn next_values(limit_ends_task: bool, bootstrap_truncated: bool) -> Vec<[f32; 2]> {
+        let env = Scripted::new(limit_ends_task);
+        let (_vs, policy) = constant_critic(&env.info, 0.5);
+        let mut runner = Runner::new(env, &policy, 1).unwrap();
+        let (rollout, _) = runner.collect(&policy, 10, 0.0, None, bootstrap_truncated).unwrap();
+        assert_eq!(rollout.values, vec![0.5; 20]);
+        rollout.next_values.chunks_exact(2).map(|v| [v[0], v[1]]).collect()
+    }
+
+    #[test]
+    fn episode_ends_bootstrap_as_their_kind_says() {
+        let v = 0.5;
+        // Env 0 terminates at steps 3, 6, 9 (indices 2, 5, 8): nothing past a terminal state.
+        // Env 1 is cut at steps 5 and 10 (indices 4, 9): V(final state) when bootstrapping.
+        let want = |cut: f32| -> Vec<[f32; 2]> {
+            (0..10)
+                .map(|t| {
+                    let env0 = if t % 3 == 2 { 0.0 } else { v };
+                    let env1 = if t % 5 == 4 { cut } else { v };
+                    [env0, env1]
+                })
+                .collect()
+        };
+        assert_eq!(next_values(false, true), want(v), "a cut episode bootstraps from its final state");
+        assert_eq!(next_values(false, false), want(0.0), "bootstrap_truncated = false: a cut ends the returns");
+        // A limit that is part of the task (CN) ends the returns whatever bootstrap_truncated says.
+        assert_eq!(next_values(true, true), want(0.0), "the limit ends the task");
+    }
+
+    #[test]
+    fn a_cn_episode_at_its_limit_is_not_bootstrapped() {
+        // dcn-2 with actions that never solve it: every 25th step ends the episode at its limit.
+        let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
+        let env = crate::train::make_env(&scenario, 2, 0, crate::seeding::Stream::Env, &Default::default()).unwrap();
+        let (_vs, policy) = constant_critic(env.info(), 2.0);
+        let mut runner = Runner::new(env, &policy, 1).unwrap();
+        let (rollout, episodes) = runner.collect(&policy, 50, 0.0, None, true).unwrap();
+        let unsolved: Vec<_> = episodes.iter().filter(|e| !e.success).collect();
+        assert!(!unsolved.is_empty(), "some episode reaches the limit");
+        for (k, (&next, &done)) in rollout.next_values.iter().zip(&rollout.dones).enumerate() {
+            let want = if done { 0.0 } else { 2.0 };
+            assert_eq!(next, want, "next value at step {} of env {}", k / 2, k % 2);
+        }
+    }
+}

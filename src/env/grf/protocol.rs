@@ -105,11 +105,17 @@ pub fn read_reply(input: &mut impl Read) -> Result<Option<Reply>> {
 }
 
 fn read_frame(input: &mut impl Read) -> Result<Option<Vec<u8>>> {
+    // A clean end of stream falls between frames; one inside the 4-byte length is a torn frame.
     let mut len = [0u8; 4];
-    match input.read_exact(&mut len) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(None),
-        Err(e) => return Err(e).context("reading a frame length"),
+    let mut got = 0;
+    while got < len.len() {
+        match input.read(&mut len[got..]) {
+            Ok(0) if got == 0 => return Ok(None),
+            Ok(0) => bail!("the stream ended {got} of 4 bytes into a frame length: a torn frame"),
+            Ok(n) => got += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e).context("reading a frame length"),
+        }
     }
     let len = u32::from_le_bytes(len) as usize;
     if len > MAX_FRAME {
@@ -240,5 +246,18 @@ mod tests {
         let mut bad_tag = Vec::new();
         Frame(vec![99]).send(&mut bad_tag).unwrap();
         assert!(read_reply(&mut bad_tag.as_slice()).unwrap_err().to_string().contains("tag 99"));
+    }
+
+    #[test]
+    fn a_stream_that_ends_inside_a_frame_length_is_a_torn_frame_not_a_clean_end() {
+        let mut wire = Vec::new();
+        write_request(&mut wire, &Request::Reset { seeds: vec![1, 2] }).unwrap();
+        for cut in 1..4 {
+            let err = read_request(&mut &wire[..cut]).unwrap_err().to_string();
+            assert!(err.contains(&format!("{cut} of 4 bytes")) && err.contains("torn"), "{cut}: {err}");
+            let err = read_reply(&mut &wire[..cut]).unwrap_err().to_string();
+            assert!(err.contains("torn"), "{cut}: {err}");
+        }
+        assert_eq!(read_request(&mut &wire[..0]).unwrap(), None, "no byte at all is a clean end");
     }
 }
