@@ -195,7 +195,7 @@ fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
         unsafe { libc::kill(victim as i32, libc::SIGKILL) };
         started.elapsed()
     });
-    let (rollout, _) = runner.collect(&learner.policy, 600, false, None, true).unwrap();
+    let (rollout, _) = runner.collect(&learner.policy, 600, 0.0, None, true).unwrap();
     let collected_at = started.elapsed();
     let killed_at = killer.join().unwrap();
     assert!(killed_at < collected_at, "the kill came during the rollout ({killed_at:?}, {collected_at:?})");
@@ -211,7 +211,7 @@ fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
     // A worker that stops answering (SIGSTOP) is killed after the timeout and replaced.
     // SAFETY: as above.
     unsafe { libc::kill(second[1] as i32, libc::SIGSTOP) };
-    let (rollout, _) = runner.collect(&learner.policy, 20, false, None, true).unwrap();
+    let (rollout, _) = runner.collect(&learner.policy, 20, 0.0, None, true).unwrap();
     assert_eq!(rollout.rewards.len(), 20 * 4);
     assert_eq!(runner.env.health().restarts, 2);
     assert!(runner.env.last_loss().unwrap().contains("did not answer"), "{:?}", runner.env.last_loss());

@@ -142,8 +142,16 @@ impl Policy {
 
     /// The acting distribution for a batch of agents. `obs [B, obs]`, `group [B, D]` (`e^j`;
     /// `None` for MAPPO), `hidden [B, H]` (already reset where an episode starts), `gcp_weight`
-    /// the GCP's share (see [`Policy::gcp_weight`]).
-    pub fn act(&self, obs: &Tensor, group: Option<&Tensor>, hidden: &Tensor, gcp_weight: f64) -> (ActionDist, Tensor) {
+    /// the GCP's share (see [`Policy::gcp_weight`]). `group_index [B]` (j), when given, lets the
+    /// GCP generate its networks once per codebook entry.
+    pub fn act(
+        &self,
+        obs: &Tensor,
+        group: Option<&Tensor>,
+        group_index: Option<&Tensor>,
+        hidden: &Tensor,
+        gcp_weight: f64,
+    ) -> (ActionDist, Tensor) {
         let (gg, hidden) = match &self.ggp {
             Some(ggp) => {
                 let x = self.layers.activate(&self.ggp_input(ggp, obs, group).apply(&ggp.input));
@@ -152,7 +160,7 @@ impl Policy {
             }
             None => (None, hidden.shallow_clone()),
         };
-        let gc = self.gcp_head(group, gcp_weight);
+        let gc = self.gcp_head(group, group_index, gcp_weight);
         (self.combine(gc.as_ref(), gg.as_ref(), gcp_weight), hidden)
     }
 
@@ -167,11 +175,14 @@ impl Policy {
 
     /// Log-probabilities and entropies of stored actions over a chunk of L steps of B sequences:
     /// `obs [L, B, obs]`, `group [L, B, D]`, `h0 [B, H]`, `masks [L, B]` (0 where an episode
-    /// starts), `actions [L, B]` or `[L, B, A]`. Returns `([L, B], [L, B])`.
+    /// starts), `actions [L, B]` or `[L, B, A]`, `group_index [L, B]` (optional, as in `act`).
+    /// Returns `([L, B], [L, B])`.
+    #[allow(clippy::too_many_arguments)]
     pub fn evaluate_chunk(
         &self,
         obs: &Tensor,
         group: Option<&Tensor>,
+        group_index: Option<&Tensor>,
         h0: &Tensor,
         masks: &Tensor,
         actions: &Tensor,
@@ -193,7 +204,7 @@ impl Policy {
             }
             self.ggp_head(ggp, &Tensor::stack(&outs, 0).flatten(0, 1))
         });
-        let gc = self.gcp_head(group.map(flat).as_ref(), gcp_weight);
+        let gc = self.gcp_head(group.map(flat).as_ref(), group_index.map(flat).as_ref(), gcp_weight);
         let dist = self.combine(gc.as_ref(), gg.as_ref(), gcp_weight);
         let actions = if self.discrete { flat(actions) } else { actions.flatten(0, 1) };
         (dist.log_prob(&actions).view([l, b]), dist.entropy().view([l, b]))
@@ -217,16 +228,26 @@ impl Policy {
         }
     }
 
-    fn gcp_head(&self, group: Option<&Tensor>, gcp_weight: f64) -> Option<Tensor> {
+    fn gcp_head(&self, group: Option<&Tensor>, group_index: Option<&Tensor>, gcp_weight: f64) -> Option<Tensor> {
         let (Some(gcp), true) = (&self.gcp, gcp_weight > 0.0) else { return None };
         let group = group.expect("the GCP needs e^j");
         if group.requires_grad() {
             return Some(gcp.forward(group));
         }
         // A detached e^j takes at most K distinct values: generate the base networks once per
-        // distinct entry, not once per agent and step (the hypernetwork dominates the cost).
-        let (distinct, inverse, _) = group.unique_dim(0, false, true, false);
-        Some(gcp.forward(&distinct).index_select(0, &inverse))
+        // entry, not once per agent and step (the hypernetwork dominates the cost).
+        match (group_index, &self.vq) {
+            (Some(index), Some(vq)) => {
+                // Rows with the same j carry the same e^j, so any of them fills entry j's row.
+                let table = Tensor::zeros([vq.shape.entries, group.size()[1]], (group.kind(), group.device()))
+                    .index_copy(0, index, group);
+                Some(gcp.forward(&table).index_select(0, index))
+            }
+            _ => {
+                let (distinct, inverse, _) = group.unique_dim(0, false, true, false);
+                Some(gcp.forward(&distinct).index_select(0, &inverse))
+            }
+        }
     }
 
     /// The current codebook `[K, D]`, when there is one.
@@ -270,7 +291,10 @@ mod tests {
                 let (l, b) = (4, 3);
                 let obs = Tensor::randn([l, b, 6], (Kind::Float, Device::Cpu));
                 let tokens = Tensor::randn([l * b, 1, token_dim(&info(discrete))], (Kind::Float, Device::Cpu));
-                let group = policy.vq.as_ref().map(|vq| vq.forward(&tokens).entry.detach().view([l, b, -1]));
+                let q = policy.vq.as_ref().map(|vq| vq.forward(&tokens));
+                let group = q.as_ref().map(|q| q.entry.detach().view([l, b, -1]));
+                // Acting finds the distinct entries by value, evaluating by their index: the same.
+                let index = q.as_ref().map(|q| q.index.view([l, b]));
                 let masks =
                     Tensor::from_slice(&[1.0f32, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0]).view([l, b]);
                 let mut h = initial_hidden(b, policy.hidden_dim);
@@ -278,7 +302,7 @@ mod tests {
                 for t in 0..l {
                     h = &h * masks.get(t).unsqueeze(-1);
                     let g = group.as_ref().map(|g| g.get(t));
-                    let (dist, h2) = policy.act(&obs.get(t), g.as_ref(), &h, 0.4);
+                    let (dist, h2) = policy.act(&obs.get(t), g.as_ref(), None, &h, 0.4);
                     h = h2;
                     let a = dist.sample();
                     logps.push(dist.log_prob(&a));
@@ -288,6 +312,7 @@ mod tests {
                 let (logp, entropy) = policy.evaluate_chunk(
                     &obs,
                     group.as_ref(),
+                    index.as_ref(),
                     &initial_hidden(b, policy.hidden_dim),
                     &masks,
                     &actions,
@@ -332,7 +357,7 @@ mod tests {
             let vq = policy.vq.as_ref().unwrap();
             let group = vq.policy_embedding(&vq.forward(&tokens), false);
             let h = initial_hidden(8, policy.hidden_dim);
-            let probs = |w: f64| match policy.act(&obs, Some(&group), &h, w).0 {
+            let probs = |w: f64| match policy.act(&obs, Some(&group), None, &h, w).0 {
                 ActionDist::Categorical { log_probs } => log_probs.exp(),
                 ActionDist::Gaussian { .. } => unreachable!(),
             };

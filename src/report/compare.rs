@@ -7,7 +7,6 @@ use std::fmt::Write as _;
 use serde::Serialize;
 
 use super::{t_quantile_95, Aggregate, Cell, Run};
-use crate::train::EvalRow;
 
 /// Mean difference `a - b` with its 95% interval.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -51,11 +50,8 @@ pub fn welch(a: &[f64], b: &[f64]) -> Option<(f64, f64, Option<f64>)> {
 }
 
 /// The metrics compared, by the name a table shows, read from a run's final evaluation.
-const METRICS: [(&str, fn(&EvalRow) -> f64); 3] = [
-    ("end step", |e| e.end_step_mean),
-    ("return", |e| e.return_mean),
-    ("success rate", |e| e.success_rate),
-];
+const METRICS: [(&str, super::Metric); 3] =
+    [("end step", |e| e.end_step_mean), ("return", |e| e.return_mean), ("success rate", |e| e.success_rate)];
 
 /// CoS against MAPPO in every scenario (and `--vs` value) that has both.
 pub fn cos_against_mappo(aggregate: &Aggregate) -> Vec<Comparison> {
@@ -65,7 +61,7 @@ pub fn cos_against_mappo(aggregate: &Aggregate) -> Vec<Comparison> {
     let mut out = Vec::new();
     for cell in aggregate.cells.iter().filter(|c| c.variant == "cos") {
         let (Some(a), Some(b)) = (find(cell, "cos"), find(cell, "mappo")) else { continue };
-        let finals = |k: usize, f: fn(&EvalRow) -> f64| -> Vec<f64> {
+        let finals = |k: usize, f: super::Metric| -> Vec<f64> {
             aggregate.members[k].iter().filter_map(|r| r.evals.last().map(f)).collect()
         };
         for (metric, f) in METRICS {
@@ -108,7 +104,8 @@ pub fn markdown(comparisons: &[Comparison]) -> String {
         return String::new();
     }
     let mut text = String::from("\n## CoS against MAPPO (difference of the means, 95% Welch interval)\n\n");
-    text += "| scenario | metric | cos | mappo | cos - mappo | 95% interval | verdict |\n|---|---|---|---|---|---|---|\n";
+    text +=
+        "| scenario | metric | cos | mappo | cos - mappo | 95% interval | verdict |\n|---|---|---|---|---|---|---|\n";
     for c in comparisons {
         let _ = writeln!(
             text,

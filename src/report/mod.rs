@@ -39,6 +39,9 @@ use crate::scenario::EnvConfig;
 use crate::train::evaluation::GroupRow;
 use crate::train::{checkpoint, read_csv, write_csv, EvalRow, RunConfig};
 
+/// A number read off an evaluation row (end step, return, success rate).
+pub type Metric = fn(&EvalRow) -> f64;
+
 /// One run folder as read.
 #[derive(Clone, Debug)]
 pub struct Run {
@@ -373,8 +376,7 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
     let mut written = Vec::new();
     let mut scenarios: Vec<&str> = aggregate.cells.iter().map(|c| c.scenario.as_str()).collect();
     scenarios.dedup();
-    type Metric = (&'static str, &'static str, fn(&EvalRow) -> f64);
-    let metrics: [Metric; 3] = [
+    let metrics: [(&str, &str, Metric); 3] = [
         ("end_step", "end step", |e| e.end_step_mean),
         ("return", "return", |e| e.return_mean),
         ("win_rate", "win rate", |e| e.success_rate),

@@ -146,6 +146,7 @@ pub fn update(
     let l = config.chunk_length as i64;
     let c_obs = chunks(&rollout.obs, l);
     let c_group = rollout.group.as_ref().map(|g| chunks(g, l));
+    let c_group_index = rollout.group_index.as_ref().map(|g| chunks(g, l));
     let c_tokens = rollout.tokens.as_ref().map(|g| chunks(g, l));
     let c_hidden = chunks(&rollout.hidden, l).select(0, 0);
     let c_masks = chunks(&rollout.masks, l);
@@ -182,9 +183,11 @@ pub fn update(
                 }
                 _ => c_group.as_ref().map(|g| take(g, ids)),
             };
+            let group_index = c_group_index.as_ref().map(|g| take(g, ids));
             let (log_probs, entropy) = policy.evaluate_chunk(
                 &take(&c_obs, ids),
                 group.as_ref(),
+                group_index.as_ref(),
                 &ids.map_or_else(|| c_hidden.shallow_clone(), |ids| c_hidden.index_select(0, ids)),
                 &take(&c_masks, ids),
                 &take(&c_actions, ids),

@@ -121,7 +121,7 @@ impl<E: VecEnv> Runner<E> {
         };
         let hidden_in = self.hidden.shallow_clone();
         let masked = &self.hidden * self.masks.unsqueeze(-1);
-        let (dist, hidden) = policy.act(obs, group.as_ref(), &masked, gcp_weight);
+        let (dist, hidden) = policy.act(obs, group.as_ref(), group_index.as_ref(), &masked, gcp_weight);
         let actions = if greedy { dist.mode() } else { dist.sample() };
         let log_probs = dist.log_prob(&actions);
         self.hidden = hidden;
