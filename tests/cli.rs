@@ -44,7 +44,7 @@ fn scenarios_lists_shapes() {
     let listing = text(&out.stdout);
     let dcn10 = listing.lines().find(|l| l.starts_with("dcn-10")).expect("dcn-10 listed");
     let fields: Vec<_> = dcn10.split_whitespace().collect();
-    assert_eq!(&fields[1..4], ["10", "32", "320"], "{dcn10}");
+    assert_eq!(&fields[1..4], ["10", "32", "321"], "{dcn10}: the state ends with the time left");
 }
 
 /// The binary finds libtorch, libpython and the venv's packages with an empty environment:
