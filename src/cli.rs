@@ -60,6 +60,10 @@ pub enum Command {
         /// the cells' keys, and the final return is plotted against it.
         #[arg(long)]
         vs: Option<String>,
+        /// Count runs still going (or stopped early) too, with their last evaluation as final:
+        /// for watching a study. The table then says at which step each cell stands.
+        #[arg(long)]
+        include_unfinished: bool,
     },
     /// Benchmarks that print figures and ratios against peers measured in the same run.
     #[command(subcommand)]
@@ -235,8 +239,8 @@ pub fn run(cli: Cli) -> Result<()> {
             let seeds = crate::sweep::parse_seeds(&seeds)?;
             crate::sweep::SweepSpec { scenario, variants, seeds, parallel, steps, sets: set, out }.run()
         }
-        Command::Report { dirs, out, vs } => {
-            for path in crate::report::write(&dirs, &out, vs.as_deref())? {
+        Command::Report { dirs, out, vs, include_unfinished } => {
+            for path in crate::report::write(&dirs, &out, vs.as_deref(), include_unfinished)? {
                 println!("wrote {}", path.display());
             }
             Ok(())

@@ -110,6 +110,23 @@ fn a_run_folder_has_its_config_csvs_and_checkpoint_and_resumes_where_it_stopped(
     for (name, value) in learner.vs.variables() {
         assert!(value.equal(&saved[&format!("param.{name}")]), "{name} differs after loading");
     }
+    // ...and every other saved tensor: Adam's moments and step counts, the value normaliser,
+    // the codebook snapshots.
+    let state: std::collections::HashMap<_, _> = learner.extra_state().into_iter().collect();
+    let mut saved_state: Vec<&String> = saved.keys().filter(|k| !k.starts_with("param.")).collect();
+    let mut loaded: Vec<&String> = state.keys().collect();
+    saved_state.sort();
+    loaded.sort();
+    assert_eq!(loaded, saved_state, "the training state round-trips whole");
+    for (name, value) in &state {
+        assert!(value.equal(&saved[name]), "{name} differs after loading");
+    }
+    for key in ["optim.actor.steps", "optim.critic.steps", "optim.vq.steps", "vq_snapshots"] {
+        assert!(state.contains_key(key), "{key} is saved");
+    }
+    // Two updates of two epochs of two minibatches: every critic parameter took 8 steps.
+    let critic_steps = Vec::<i64>::try_from(&state["optim.critic.steps"]).unwrap();
+    assert!(critic_steps.iter().all(|&s| s == 8), "{critic_steps:?}");
 
     // Starting the same folder afresh is refused; resuming continues the step count.
     let again = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap_err().to_string();

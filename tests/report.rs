@@ -72,7 +72,7 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     let roots = [root.join("runs"), root.join("copy")];
     let (runs, problems) = report::find_runs(&roots, None).unwrap();
     assert_eq!(runs.len(), 8);
-    let aggregate = report::aggregate(runs, problems, None).unwrap();
+    let aggregate = report::aggregate(runs, problems, None, false).unwrap();
     let cell = |variant: &str| aggregate.cells.iter().find(|c| c.variant == variant).unwrap();
     let cos_cell = cell("cos");
     assert_eq!((cos_cell.runs, cos_cell.seeds.as_str(), cos_cell.step), (3, "0 1 2", 200));
@@ -99,7 +99,7 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
 
     // The files: table, Markdown with what was left out, and real PNGs of the right size.
     let out = root.join("report");
-    let written = report::write(&roots, &out, None).unwrap();
+    let written = report::write(&roots, &out, None, false).unwrap();
     let md = std::fs::read_to_string(out.join("end_steps.md")).unwrap();
     assert!(md.contains("| dcn-4 | 22.00 +/- 1.63 (n=3) | 22.00 +/- 1.00 (n=2) |"), "{md}");
     assert!(md.contains("## Left out") && md.contains("unfinished") && md.contains("repeats seed 0"), "{md}");

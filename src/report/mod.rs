@@ -171,10 +171,17 @@ fn read_run(dir: &Path, vs: Option<&str>) -> Result<Run> {
 }
 
 /// Groups runs into cells, leaving out (and reporting) what does not belong.
-pub fn aggregate(runs: Vec<Run>, mut problems: Vec<Problem>, vs: Option<&str>) -> Result<Aggregate> {
+/// Groups `runs` into cells. Unfinished runs are left out unless `include_unfinished` (a study
+/// still going, or stopped early): then their last evaluation counts as their final one.
+pub fn aggregate(
+    runs: Vec<Run>,
+    mut problems: Vec<Problem>,
+    vs: Option<&str>,
+    include_unfinished: bool,
+) -> Result<Aggregate> {
     let mut groups: BTreeMap<(String, String, i64), Vec<Run>> = BTreeMap::new();
     for run in runs {
-        if !run.finished {
+        if !run.finished && !include_unfinished {
             let total = run.config.train.total_steps;
             problems.push(Problem { dir: run.dir.clone(), why: format!("unfinished ({} of {total} steps)", run.step) });
             continue;
@@ -326,6 +333,23 @@ pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
     }
     text += "\nEach cell: the runs' final evaluations (their `eval.csv` last row), averaged across seeds; ";
     text += "`std` is the population standard deviation; `n` the number of seeds.\n";
+    text += "\n| scenario | variant | at step | end step | solved / won | return | seeds |\n|---|---|---|---|---|---|---|\n";
+    for c in &aggregate.cells {
+        let _ = writeln!(
+            text,
+            "| {} | {} | {} | {:.2} +/- {:.2} | {:.0}% +/- {:.0} | {:.1} +/- {:.1} | {} |",
+            row_name(c),
+            c.variant,
+            plot::steps_label(c.step as f64),
+            c.end_step_mean,
+            c.end_step_std,
+            100.0 * c.success_mean,
+            100.0 * c.success_std,
+            c.return_mean,
+            c.return_std,
+            c.seeds
+        );
+    }
     if !aggregate.problems.is_empty() {
         text += "\n## Left out\n\n";
         for p in &aggregate.problems {
@@ -336,7 +360,7 @@ pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
 }
 
 /// Writes the whole report into `out`; returns the files written.
-pub fn write(roots: &[PathBuf], out: &Path, vs: Option<&str>) -> Result<Vec<PathBuf>> {
+pub fn write(roots: &[PathBuf], out: &Path, vs: Option<&str>, include_unfinished: bool) -> Result<Vec<PathBuf>> {
     let (runs, problems) = find_runs(roots, vs)?;
     if runs.is_empty() {
         bail!(
@@ -344,7 +368,7 @@ pub fn write(roots: &[PathBuf], out: &Path, vs: Option<&str>) -> Result<Vec<Path
             roots.iter().map(|r| r.display().to_string()).collect::<Vec<_>>().join(", ")
         );
     }
-    let aggregate = aggregate(runs, problems, vs)?;
+    let aggregate = aggregate(runs, problems, vs, include_unfinished)?;
     let mut written = Vec::new();
     let table = out.join("end_steps.csv");
     write_csv(&table, &aggregate.cells)?;

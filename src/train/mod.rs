@@ -228,7 +228,9 @@ impl Learner {
         Learner { vs, policy, opt, value_norm: config.value_norm.then(gae::ValueNorm::default) }
     }
 
-    fn extra_state(&self) -> Vec<(String, tch::Tensor)> {
+    /// Everything but the parameters that a resumed run needs: the optimisers' moments and
+    /// per-parameter step counts, the value normaliser and the codebook snapshots.
+    pub fn extra_state(&self) -> Vec<(String, tch::Tensor)> {
         let mut extra = self.opt.actor.state();
         extra.extend(self.opt.critic.state());
         if let Some(vq) = &self.opt.vq {
