@@ -15,5 +15,6 @@ pub mod python;
 pub mod report;
 pub mod scenario;
 pub mod seeding;
+pub mod stop;
 pub mod sweep;
 pub mod train;

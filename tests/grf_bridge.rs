@@ -1,9 +1,12 @@
 //! The GRF bridge on the real gfootball engine: shapes, per-player rewards, how episodes end,
 //! seeding, workers that die or hang, and a short training run that `eval` loads.
 
+mod common;
+
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use common::alive;
 use cos_grf::config::TrainConfig;
 use cos_grf::env::grf::{pool::PoolOptions, GrfVecEnv, Placement, STATE_DIM};
 use cos_grf::env::{Actions, EpisodeStats, StepBuffers, VecEnv};
@@ -168,13 +171,6 @@ fn seeded_resets_repeat_and_other_seeds_differ() {
     assert_ne!(a, trajectory(4));
 }
 
-fn alive(pid: u32) -> bool {
-    // A reaped process has no /proc entry; a zombie would still show one with state Z.
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .map(|stat| stat.split_whitespace().nth(2).is_none_or(|state| state != "Z"))
-        .unwrap_or(false)
-}
-
 #[test]
 fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
     let config = grf("3vs1");
@@ -282,4 +278,21 @@ fn a_broken_engine_install_names_the_set_up_command() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("make setup"), "{err}");
+}
+
+#[test]
+fn ctrl_c_to_the_whole_group_stops_a_grf_run_with_its_checkpoint_and_no_stray_workers() {
+    let dir = std::env::temp_dir().join(format!("cos-grf-grf-stop-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let args = ["3vs1", "--steps", "10000000", "--num-envs", "4", "--quiet", "--set", "rollout_length=200"];
+    let args = [&args[..], &["--set", "workers=2", "--set", "eval_interval=100000000"]].concat();
+    // The terminal's SIGINT reaches the workers too: they ignore it, the trainer stops them.
+    let (out, workers) = common::train_then_signal(&args, &dir, 1, libc::SIGINT, Duration::from_secs(300));
+    let step = common::assert_stopped_cleanly(&out, &dir, 130);
+    assert_eq!(workers.len(), 2, "two workers were running: {workers:?}");
+    assert!(workers.iter().all(|&pid| !alive(pid)), "no worker outlives the trainer: {workers:?}");
+    let log = std::fs::read_to_string(dir.join("train.csv")).unwrap();
+    assert!(log.lines().skip(1).all(|row| row.ends_with(",0,0")), "no worker counted as lost:\n{log}");
+    assert_eq!(step % 800, 0);
+    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -1,7 +1,10 @@
 //! Training runs end to end: something is learned, checkpoints resume, seeds reproduce, a
 //! diverging run stops with its last good checkpoint, and evaluation refuses a mismatched scenario.
 
+mod common;
+
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use cos_grf::config::{TrainConfig, Variant};
 use cos_grf::scenario::Scenario;
@@ -270,6 +273,27 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
         let eval = summary.last_eval.unwrap();
         assert_eq!(eval.episodes, 8, "{name}");
         assert!(eval.return_mean.is_finite() && (1.0..=25.0).contains(&eval.end_step_mean), "{name}: {eval:?}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
+
+#[test]
+fn ctrl_c_or_sigterm_stops_a_cn_run_at_its_last_update_and_resume_continues_it() {
+    for (signal, code) in [(libc::SIGINT, 130), (libc::SIGTERM, 143)] {
+        let dir = temp_dir(&format!("stop-{signal}"));
+        let args = ["dcn-2", "--steps", "100000000", "--quiet", "--set", "eval_interval=100000000"];
+        let (out, _) = common::train_then_signal(&args, &dir, 2, signal, Duration::from_secs(120));
+        let step = common::assert_stopped_cleanly(&out, &dir, code);
+        // One more update (16 environments x 100 steps) from where it stopped.
+        let total = (step + 1600).to_string();
+        let resumed = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf"))
+            .args(["train", "--resume", dir.to_str().unwrap(), "--steps", &total, "--quiet"])
+            .output()
+            .unwrap();
+        assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+        let steps: Vec<u64> = common::csv_rows(&dir.join("train.csv")).iter().map(|r| r[0].parse().unwrap()).collect();
+        assert_eq!(steps.last(), Some(&(step + 1600)), "{steps:?}");
+        assert!(steps.windows(2).all(|w| w[1] == w[0] + 1600), "one row per update, none lost or repeated: {steps:?}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 }

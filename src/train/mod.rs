@@ -335,6 +335,8 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         }
     };
     let config = &run.train;
+    // Before any engine exists (see `stop::install`).
+    crate::stop::install();
     tch::set_num_threads(config.threads as i32);
     let segment = resumed.as_ref().map_or(0, |m| m.segments);
     tch::manual_seed(seeding::derive_seed(config.seed, Stream::Torch, segment) as i64);
@@ -373,15 +375,25 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     let wall_before = meta.wall_s;
     let mut next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
     while meta.update < total_updates {
+        if let Some(signal) = crate::stop::requested() {
+            return Err(stop_run(&dir, &learner, &meta, &progress, signal));
+        }
         let update_started = Instant::now();
         let gcp_weight = learner.policy.gcp_weight(meta.step, config);
-        let (rollout, episodes) = runner.collect(
+        let collected = runner.collect(
             &learner.policy,
             config.rollout_length,
             gcp_weight,
             learner.value_norm.as_ref(),
             config.bootstrap_truncated,
-        )?;
+        );
+        let (rollout, episodes) = match collected {
+            Err(e) if e.is::<crate::stop::Interrupted>() => {
+                let signal = crate::stop::requested().unwrap_or(libc::SIGINT);
+                return Err(stop_run(&dir, &learner, &meta, &progress, signal));
+            }
+            other => other?,
+        };
         let collect_s = update_started.elapsed().as_secs_f64();
         // The environments wait during the update (GRF's engines sit idle in their workers), so
         // the update may take the cores they leave.
@@ -438,6 +450,33 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     }
     progress.finish_and_clear();
     Ok(RunSummary { dir, meta, last_eval: eval_rows.last().cloned() })
+}
+
+/// Ends a run on a stop signal: the checkpoint of the last finished update (its CSV rows are
+/// already written), and the command that continues it.
+fn stop_run(
+    dir: &Path,
+    learner: &Learner,
+    meta: &CheckpointMeta,
+    progress: &indicatif::ProgressBar,
+    signal: i32,
+) -> anyhow::Error {
+    progress.finish_and_clear();
+    let name = if signal == libc::SIGTERM { "SIGTERM" } else { "SIGINT" };
+    let meta = CheckpointMeta { finished: false, ..meta.clone() };
+    if let Err(e) = checkpoint::save(dir, &learner.vs, learner.extra_state(), &meta) {
+        return e.context(format!("stopped by {name}, but the checkpoint could not be written"));
+    }
+    crate::stop::Stopped {
+        signal,
+        message: format!(
+            "stopped by {name} at step {} (update {}); checkpoint written. Continue with: cos-grf train --resume {}",
+            meta.step,
+            meta.update,
+            dir.display()
+        ),
+    }
+    .into()
 }
 
 /// The progress bar's message: the last rollout's episodes and the speed.

@@ -190,6 +190,9 @@ impl<E: VecEnv> Runner<E> {
         // A limit that is part of the task (CN) ends the returns like a terminal state.
         let bootstrap_truncated = bootstrap_truncated && !self.info.limit_ends_task;
         for _ in 0..steps {
+            if crate::stop::requested().is_some() {
+                return Err(crate::stop::Interrupted.into());
+            }
             let (obs, state) = self.observe();
             let step = self.policy_step(policy, &obs, gcp_weight, false);
             values_raw.extend(Vec::<f32>::try_from(policy.value(&state))?);

@@ -14,6 +14,8 @@ use crate::scenario::GrfConfig;
 /// Serves requests until the trainer closes stdin. Python and the engine may print whatever
 /// they like: stdout is moved to stderr first, and the protocol keeps the original stdout.
 pub fn serve(config: &GrfConfig, envs: usize) -> Result<()> {
+    // A terminal's Ctrl-C reaches the whole process group: the trainer decides what it means.
+    crate::stop::ignore_interrupts();
     let protocol_out = detach_stdout()?;
     die_with_parent();
     let mut output = BufWriter::new(protocol_out);

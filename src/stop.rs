@@ -1,0 +1,84 @@
+//! Stopping a run from the keyboard or a scheduler: the first SIGINT or SIGTERM asks the trainer
+//! to stop after the step in hand (it then writes its checkpoint and CSV rows, names the
+//! `--resume` command and exits 130 or 143); a second SIGINT exits at once. Engine workers ignore
+//! SIGINT, which a terminal sends to the whole foreground process group: the trainer stops them.
+
+use std::sync::atomic::{AtomicI32, Ordering};
+
+/// The first stop signal received (0: none).
+static SIGNAL: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn on_signal(signal: libc::c_int) {
+    if SIGNAL.compare_exchange(0, signal, Ordering::SeqCst, Ordering::SeqCst).is_err() && signal == libc::SIGINT {
+        // A second Ctrl-C: leave now (only async-signal-safe calls here).
+        unsafe { libc::_exit(130) };
+    }
+}
+
+/// Installs the handlers for SIGINT and SIGTERM. Called by the trainer before any environment
+/// exists, so that the engine's libraries (SDL installs its own handler where it finds the
+/// default one) leave it in place.
+pub fn install() {
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: a plain handler that touches one atomic (and `_exit`), installed with
+        // sigaction, SA_RESTART so that interrupted reads and writes carry on.
+        unsafe {
+            let mut action: libc::sigaction = std::mem::zeroed();
+            action.sa_sigaction = on_signal as *const () as libc::sighandler_t;
+            action.sa_flags = libc::SA_RESTART;
+            libc::sigemptyset(&mut action.sa_mask);
+            libc::sigaction(signal, &action, std::ptr::null_mut());
+        }
+    }
+}
+
+/// For engine workers: SIGINT is the trainer's to act on.
+pub fn ignore_interrupts() {
+    // SAFETY: setting a signal's disposition to ignored.
+    unsafe {
+        libc::signal(libc::SIGINT, libc::SIG_IGN);
+    }
+}
+
+/// The stop signal received so far, if any.
+pub fn requested() -> Option<i32> {
+    match SIGNAL.load(Ordering::SeqCst) {
+        0 => None,
+        signal => Some(signal),
+    }
+}
+
+/// What collecting returns when a stop was asked for midway (the partial rollout is dropped: the
+/// learner is as the last finished update left it).
+#[derive(Debug)]
+pub struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("interrupted by a stop signal")
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
+/// A run that stopped on a signal, with the exit status the process should end with.
+#[derive(Debug)]
+pub struct Stopped {
+    pub signal: i32,
+    pub message: String,
+}
+
+impl Stopped {
+    /// 128 + the signal number: 130 for SIGINT, 143 for SIGTERM.
+    pub fn exit_code(&self) -> u8 {
+        (128 + self.signal) as u8
+    }
+}
+
+impl std::fmt::Display for Stopped {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+
+impl std::error::Error for Stopped {}
