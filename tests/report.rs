@@ -103,6 +103,24 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     let md = std::fs::read_to_string(out.join("end_steps.md")).unwrap();
     assert!(md.contains("| dcn-4 | 22.00 +/- 1.63 (n=3) | 22.00 +/- 1.00 (n=2) |"), "{md}");
     assert!(md.contains("## Left out") && md.contains("unfinished") && md.contains("repeats seed 0"), "{md}");
+    // CoS against MAPPO: end steps 20, 22, 24 against 21, 23. Welch: se^2 = 4/3 + 2/2 = 7/3,
+    // df = (7/3)^2 / ((4/3)^2 / 2 + 1) = 2.88, so t(2) = 4.303; the difference is 0.
+    let comparisons = report::compare::cos_against_mappo(&aggregate);
+    let end = comparisons.iter().find(|c| c.metric == "end step").expect("an end-step comparison");
+    let df = (7.0f64 / 3.0).powi(2) / ((4.0f64 / 3.0).powi(2) / 2.0 + 1.0);
+    assert!(end.difference.abs() < 1e-12 && (end.df.unwrap() - df).abs() < 1e-9, "{end:?}");
+    assert!((end.high - 4.303 * (7.0f64 / 3.0).sqrt()).abs() < 1e-9, "{end:?}");
+    assert!(
+        md.contains("| dcn-4 | end step | 22.000 (n=3) | 22.000 (n=2) | +0.000 |")
+            && md.contains("no difference shown"),
+        "{md}"
+    );
+    assert_eq!(header(&out.join("comparison.csv")), documented_columns("comparison.csv"));
+    // With --include-unfinished the unfinished seed 3 counts too (its end step 10).
+    let (runs, problems) = report::find_runs(&roots, None).unwrap();
+    let with_unfinished = report::aggregate(runs, problems, None, true).unwrap();
+    let cos_cell = with_unfinished.cells.iter().find(|c| c.variant == "cos").unwrap();
+    assert_eq!((cos_cell.runs, cos_cell.seeds.as_str()), (4, "0 1 2 3"));
     let pngs: Vec<&PathBuf> = written.iter().filter(|p| p.extension().is_some_and(|e| e == "png")).collect();
     assert_eq!(pngs.len(), 2, "{written:?}");
     for png in pngs {
