@@ -67,6 +67,16 @@ fn learns(variant: Variant, steps: u64) {
         trained.return_mean,
         random.return_mean
     );
+    // A return above random is met by one agent parked on the landmark; learning the task is
+    // bringing both there and finishing (measured: mappo 100% solved, end step 11.8; cos 60%,
+    // 19.7, on this machine).
+    assert!(
+        trained.success_rate >= 0.2 && trained.end_step_mean < 24.0,
+        "{}: solved {:.0}%, end step {:.2}: the task is not learned",
+        variant.name(),
+        100.0 * trained.success_rate,
+        trained.end_step_mean
+    );
     std::fs::remove_dir_all(dir).unwrap();
 }
 
