@@ -264,6 +264,24 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
     .unwrap();
     let variants = [Variant::Cos, Variant::Mappo, Variant::CosNoGcp, Variant::CosNoGgp];
     let mut cases: Vec<(String, RunConfig)> = Vec::new();
+    // What each variant's training log must show: its networks took part.
+    let check_log = |name: &str, variant: Variant, dir: &Path| {
+        let mut reader = csv::Reader::from_path(dir.join("train.csv")).unwrap();
+        let rows: Vec<train::TrainRow> = reader.deserialize().map(|r| r.unwrap()).collect();
+        let last = rows.last().expect("rows");
+        let gcp = variant.uses_gcp();
+        assert_eq!(
+            last.gcp_weight,
+            if gcp { 1.0 } else { 0.0 },
+            "{name}: the GCP acts exactly when it exists (jump 0)"
+        );
+        if variant.uses_vq() {
+            assert!(last.vq_loss > 0.0 && last.recon_loss > 0.0 && last.codebook_usage > 0.0, "{name}: {last:?}");
+        } else {
+            assert!(last.vq_loss == 0.0 && last.codebook_usage == 0.0, "{name}: MAPPO has no VQ module: {last:?}");
+        }
+        assert!(last.entropy > 0.0 && last.grad_norm_actor > 0.0 && last.grad_norm_critic > 0.0, "{name}: {last:?}");
+    };
     for variant in variants {
         for scenario in [Scenario::load("dcn-2").unwrap(), continuous.clone()] {
             let mut run = tiny(variant, 2);
@@ -274,15 +292,18 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
     for (name, assignment) in [("joint codebook", "rl_grad_to_codebook=true"), ("product", "combine=product")] {
         let mut run = tiny(Variant::Cos, 2);
         run.train = run.train.with_assignment(assignment).unwrap().with_assignment("context_length=3").unwrap();
+        run.train.jump = 0.0;
         cases.push((format!("cos, {name}, context 3"), run));
     }
     for (k, (name, run)) in cases.into_iter().enumerate() {
         let dir = temp_dir(&format!("variant-{k}"));
+        let run_variant = run.train.variant;
         let summary = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true)
             .unwrap_or_else(|e| panic!("{name}: {e:#}"));
         let eval = summary.last_eval.unwrap();
         assert_eq!(eval.episodes, 8, "{name}");
         assert!(eval.return_mean.is_finite() && (1.0..=25.0).contains(&eval.end_step_mean), "{name}: {eval:?}");
+        check_log(&name, run_variant, &dir);
         std::fs::remove_dir_all(dir).unwrap();
     }
 }
