@@ -399,6 +399,59 @@ mod tests {
     }
 
     #[test]
+    fn every_validation_rule_names_its_field() {
+        // One bad value per rule; the message must name the field it is about.
+        let cases = [
+            ("total_steps", "0"),
+            ("num_envs", "0"),
+            ("chunk_length", "0"),
+            ("rollout_length", "15"),
+            ("minibatches", "0"),
+            ("minibatches", "100000"),
+            ("threads", "0"),
+            ("threads", "65"),
+            ("epochs", "0"),
+            ("update_threads", "65"),
+            ("workers", "257"),
+            ("worker_timeout_s", "0.5"),
+            ("worker_timeout_s", "nan"),
+            ("gamma", "1.5"),
+            ("gae_lambda", "-0.1"),
+            ("jump", "2.0"),
+            ("jump_ramp", "-1.0"),
+            ("clip", "0.0"),
+            ("actor_lr", "0.0"),
+            ("critic_lr", "-1e-3"),
+            ("vq_lr", "inf"),
+            ("adam_eps", "0.0"),
+            ("max_grad_norm", "0.0"),
+            ("huber_delta", "0.0"),
+            ("value_clip", "-0.2"),
+            ("entropy_coef", "-0.01"),
+            ("value_coef", "nan"),
+            ("vq_beta", "-1.0"),
+            ("poincare_coef", "-1.0"),
+            ("vq_weight_decay", "-0.1"),
+            ("context_length", "0"),
+            ("embedding_dim", "30"),
+            ("attention_heads", "0"),
+            ("snapshot_buffer", "0"),
+            ("eval_interval", "0"),
+            ("checkpoint_interval", "0"),
+            ("gcp_hidden", "0"),
+            ("critic_hidden", "0"),
+        ];
+        for (field, value) in cases {
+            let config = TrainConfig::default().with_assignment(&format!("{field}={value}")).unwrap();
+            let message = config.validate().expect_err(&format!("{field} = {value} passed")).to_string();
+            let named = message.contains(&format!("train.{field}"))
+                || (field.ends_with("_hidden") && message.contains("train.*_hidden"));
+            assert!(named, "{field} = {value}: {message}");
+        }
+        assert!(TrainConfig::default().validate().is_ok());
+    }
+
+    #[test]
     fn validation_names_the_field() {
         let bad = TrainConfig { rollout_length: 25, ..Default::default() };
         assert!(bad.validate().unwrap_err().to_string().contains("train.rollout_length = 25"));
