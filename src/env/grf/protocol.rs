@@ -249,6 +249,28 @@ mod tests {
     }
 
     #[test]
+    fn trailing_bytes_and_counts_past_the_frame_are_errors() {
+        // A reset with one seed, then two stray bytes inside the same frame.
+        let mut trailing = Frame::default();
+        trailing.u8(RESET);
+        trailing.u64s(&[7]);
+        trailing.0.extend_from_slice(&[1, 2]);
+        let mut wire = Vec::new();
+        trailing.send(&mut wire).unwrap();
+        let err = read_request(&mut wire.as_slice()).unwrap_err().to_string();
+        assert!(err.contains("2 unexpected bytes"), "{err}");
+        // A batch whose observation count claims more floats than the frame holds.
+        let mut lying = Frame::default();
+        lying.u8(BATCH);
+        lying.len(1000);
+        lying.0.extend_from_slice(&1.0f32.to_le_bytes());
+        let mut wire = Vec::new();
+        lying.send(&mut wire).unwrap();
+        let err = read_reply(&mut wire.as_slice()).unwrap_err().to_string();
+        assert!(err.contains("frame ends early") && err.contains("4000 more bytes"), "{err}");
+    }
+
+    #[test]
     fn a_stream_that_ends_inside_a_frame_length_is_a_torn_frame_not_a_clean_end() {
         let mut wire = Vec::new();
         write_request(&mut wire, &Request::Reset { seeds: vec![1, 2] }).unwrap();
