@@ -17,7 +17,10 @@ build: setup
 test: build
 	$(CARGO) fmt --check
 	$(CARGO) clippy --release --all-targets --locked -- -D warnings
-	$(CARGO) test --release --locked
+	# The unit tests one at a time: libtorch's random generator is process-wide, and seeded tests
+	# must not share it with others. The integration tests start their runs in processes of their own.
+	$(CARGO) test --release --locked --lib -- --test-threads=1
+	$(CARGO) test --release --locked --test '*'
 
 train: build
 	$(BIN) train 3vs1

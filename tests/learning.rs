@@ -43,13 +43,25 @@ fn tiny(variant: Variant, updates: u64) -> RunConfig {
     run
 }
 
+/// Trains `variant` on dcn-2 in a process of its own (libtorch's generator is process-wide: a
+/// run sharing the test process with others would draw from their stream too, and its result
+/// would vary from run to run), then compares its final evaluation with random actions on the
+/// same 100 evaluation episodes.
 fn learns(variant: Variant, steps: u64) {
     let run = smoke(variant, steps);
     let random = train::random_episodes(&run.scenario, 100, run.train.seed, &train::Hosting::default()).unwrap();
     let random = train::summarise(0, &train::evaluation::stats(&random), false);
     let dir = temp_dir(&format!("learns-{}", variant.name()));
-    let summary = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap();
-    let trained = summary.last_eval.expect("a final evaluation");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf"))
+        .args(["train", "dcn-2", "--variant", variant.name(), "--steps", &steps.to_string(), "--quiet"])
+        .args(["--set", &format!("eval_interval={steps}"), "--run-dir", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut reader = csv::Reader::from_path(dir.join("eval.csv")).unwrap();
+    let evals: Vec<train::EvalRow> = reader.deserialize().map(|r| r.unwrap()).collect();
+    let trained = evals.last().expect("a final evaluation").clone();
+    assert_eq!((trained.step, trained.episodes), (steps.div_ceil(1600) * 1600, 100));
     eprintln!(
         "{}: random return {:.2}, end step {:.2}; trained return {:.2}, end step {:.2}, solved {:.0}%",
         variant.name(),

@@ -173,7 +173,15 @@ fn an_interrupted_sweep_runs_only_what_is_missing() {
         .spawn()
         .unwrap();
     let meta = seed1.join("checkpoints/latest.toml");
+    let started = std::time::Instant::now();
     while !meta.exists() {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the run ended ({status}) before its first checkpoint");
+        }
+        if started.elapsed() > std::time::Duration::from_secs(120) {
+            child.kill().unwrap();
+            panic!("no checkpoint in {} after 120 s", meta.display());
+        }
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
     child.kill().unwrap();
