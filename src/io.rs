@@ -49,4 +49,19 @@ mod tests {
         assert_eq!(names, vec![std::ffi::OsString::from("out.csv")]);
         fs::remove_dir_all(dir).unwrap();
     }
+
+    #[test]
+    fn a_failed_rename_keeps_the_old_file_and_leaves_no_temporary() {
+        let dir = std::env::temp_dir().join(format!("cos-grf-io-fail-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        // The target is a non-empty folder: the temporary is written, then the rename fails.
+        let path = dir.join("out.csv");
+        fs::create_dir_all(path.join("inside")).unwrap();
+        let err = write_atomic(&path, b"new").unwrap_err();
+        assert!(format!("{err:#}").contains("cannot write"), "{err:#}");
+        assert!(path.join("inside").is_dir(), "what was there is untouched");
+        let names: Vec<_> = fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names, vec![std::ffi::OsString::from("out.csv")], "no temporary is left");
+        fs::remove_dir_all(dir).unwrap();
+    }
 }

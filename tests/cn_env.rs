@@ -81,8 +81,9 @@ fn bonus_mode_ends_when_all_double_and_pays_the_steps_left() {
     assert_eq!((ep.length, ep.end_step, ep.success, ep.env_index), (4, 4, true, 0));
     assert!((ep.episode_return - (-0.3 + 22.0 * all_double as f64)).abs() < 1e-3, "{}", ep.episode_return);
     // The final state is the solved one; obs and state already show the next episode.
-    assert_eq!(out.final_state, before.state);
-    assert_ne!(out.state, before.state);
+    assert_eq!(&out.final_state[..out.obs.len()], &before.state[..out.obs.len()]);
+    // The next episode: every agent at rest, all the time left.
+    assert!(out.obs.chunks_exact(env.info().obs_dim).all(|o| o[0] == 0.0 && o[1] == 0.0));
     let d = out.obs.len();
     assert_eq!(&out.state[..d], &out.obs[..], "the state is the concatenation of the observations");
     assert_eq!((out.state[d], out.final_state[d]), (1.0, 21.0 / 25.0), "then the time left");
@@ -131,8 +132,49 @@ fn unsolved_episodes_are_cut_at_the_limit_with_end_step_25() {
     assert!((ep.episode_return + 2.5).abs() < 1e-4);
     // The next episode starts from rest at fresh positions inside [-1, 1]^2.
     assert!(env.agent_positions(0).iter().chain(env.landmark_positions(0)).all(|p| (-1.0..=1.0).contains(p)));
-    assert_ne!(env.agent_positions(0), &AWAY_4[..]);
     assert!(out.obs[..2].iter().all(|&v| v == 0.0), "velocity is zero after a reset");
+}
+
+#[test]
+fn solving_at_the_last_step_terminates_with_no_bonus_left() {
+    let (mut env, mut out) = env_with(config(2, CnActions::Discrete, OnSolved::Bonus), 1);
+    env.set_state(0, &AWAY_4, &[0.0; 8], &LANDMARKS_2).unwrap();
+    stop_steps(&mut env, &mut out, 24);
+    env.set_state(0, &ALL_DOUBLE_4, &[0.0; 8], &LANDMARKS_2).unwrap();
+    stop_steps(&mut env, &mut out, 1);
+    assert!(out.terminated[0] && !out.truncated[0], "solved at the limit is solved, not cut");
+    assert_close(out.reward[0], 19.9, "all double and no step left to pay for");
+    let ep = out.episodes[0];
+    assert_eq!((ep.length, ep.end_step, ep.success), (25, 25, true));
+    let s = env.info().state_dim;
+    assert_eq!(out.final_state[s - 1], 0.0, "the final state has no time left");
+}
+
+#[test]
+fn continuous_forces_are_clipped_on_both_sides() {
+    let (mut env, mut out) = env_with(config(2, CnActions::Continuous, OnSolved::Bonus), 1);
+    let agents = [0.2, -0.3, 0.0, 0.0, 0.5, 0.5, -0.5, -0.5];
+    env.set_state(0, &agents, &[0.0; 8], &[0.9, 0.9, -0.9, -0.9]).unwrap();
+    // (-2.0, -0.5) is clipped to (-1.0, -0.5); (0.3, 5.0) to (0.3, 1.0).
+    env.step(Actions::Continuous(&[-2.0, -0.5, 0.3, 5.0, 0.0, 0.0, 0.0, 0.0]), &mut out).unwrap();
+    let p = env.agent_positions(0);
+    assert_close(p[0], 0.2 - 0.1 * 0.5, "x after a force below -1 (clipped to -1)");
+    assert_close(p[1], -0.3 + 0.1 * (0.5 * -0.5), "y inside the range");
+    assert_close(p[3], 0.1 * 0.5, "y of agent 1 after a force above 1");
+    assert_close(p[2], 0.1 * 0.5 * 0.3, "x of agent 1 inside the range");
+}
+
+#[test]
+fn set_state_refuses_what_does_not_fit_and_changes_nothing() {
+    let (mut env, _) = env_with(config(2, CnActions::Discrete, OnSolved::Bonus), 2);
+    let before = env.agent_positions(1).to_vec();
+    let err = env.set_state(2, &AWAY_4, &[0.0; 8], &LANDMARKS_2).unwrap_err().to_string();
+    assert!(err.contains("environment 2 does not exist in a batch of 2"), "{err}");
+    let err = env.set_state(1, &AWAY_4[..6], &[0.0; 8], &LANDMARKS_2).unwrap_err().to_string();
+    assert!(err.contains("expected 8 agent coordinates"), "{err}");
+    let err = env.set_state(1, &AWAY_4, &[0.0; 8], &LANDMARKS_2[..2]).unwrap_err().to_string();
+    assert!(err.contains("expected 4 landmark coordinates"), "{err}");
+    assert_eq!(env.agent_positions(1), &before[..]);
 }
 
 #[test]

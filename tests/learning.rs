@@ -160,6 +160,20 @@ fn a_run_folder_has_its_config_csvs_and_checkpoint_and_resumes_where_it_stopped(
     assert_eq!((resumed.meta.step, resumed.meta.update, resumed.meta.segments), (4 * per_update, 4, 2));
     let steps: Vec<u64> = read_rows(&dir.join("train.csv")).iter().map(|r| r[0].parse().unwrap()).collect();
     assert_eq!(steps, (1..=4).map(|u| u * per_update).collect::<Vec<_>>());
+
+    // A run killed after logging rows its checkpoint does not hold: they are redone, once.
+    let csv_text = std::fs::read_to_string(dir.join("train.csv")).unwrap();
+    let last = csv_text.lines().last().unwrap().to_string();
+    let ahead = last.replacen(&(4 * per_update).to_string(), &(5 * per_update).to_string(), 1);
+    std::fs::write(dir.join("train.csv"), format!("{csv_text}{ahead}\n")).unwrap();
+    let resumed = train::train(Start::Resume { dir: dir.clone(), total_steps: Some(6 * per_update) }, true).unwrap();
+    assert_eq!(resumed.meta.step, 6 * per_update);
+    let steps: Vec<u64> = read_rows(&dir.join("train.csv")).iter().map(|r| r[0].parse().unwrap()).collect();
+    assert_eq!(
+        steps,
+        (1..=6).map(|u| u * per_update).collect::<Vec<_>>(),
+        "the row past the checkpoint was redone once"
+    );
     std::fs::remove_dir_all(dir).unwrap();
 }
 
@@ -224,6 +238,19 @@ fn a_diverging_run_stops_and_keeps_its_last_good_checkpoint() {
     assert!(err.contains("non-finite") && err.contains("last good checkpoint"), "{err}");
     let meta = checkpoint::load_meta(&dir).expect("the good checkpoint stays");
     assert!(meta.update >= 1 && !meta.finished, "{meta:?}");
+    // It loads, and every tensor in it is finite.
+    let saved = tch::Tensor::read_safetensors(checkpoint::tensors_path(&dir)).unwrap();
+    for (name, t) in &saved {
+        assert!(t.isfinite().all().int64_value(&[]) == 1, "{name} is not finite in the kept checkpoint");
+    }
+    let mut learner = train::Learner::new(&meta.env_info, &tiny(Variant::Mappo, 6).train);
+    learner.load(&dir, true).unwrap();
+    // A checkpoint of non-finite values is refused, and the good one stays in place.
+    let bad = learner.vs.variables().into_iter().next().unwrap().1;
+    tch::no_grad(|| drop(bad.shallow_clone().fill_(f64::NAN)));
+    let err = checkpoint::save(&dir, &learner.vs, vec![], &meta).unwrap_err().to_string();
+    assert!(err.contains("refusing to checkpoint non-finite values"), "{err}");
+    assert_eq!(checkpoint::load_meta(&dir).unwrap(), meta);
     std::fs::remove_dir_all(dir).unwrap();
 }
 
