@@ -4,7 +4,7 @@
 mod common;
 
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use common::alive;
 use cos_grf::config::TrainConfig;
@@ -55,6 +55,8 @@ fn play_until(
     let mut ended = Vec::new();
     while ended.len() < episodes && !enough(&ended) {
         let actions: Vec<i64> = (0..envs * info.n_agents).map(|row| action(t[row / info.n_agents])).collect();
+        // Cleared every step, so a final state seen below was written by this step.
+        out.final_state.fill(0.0);
         env.step(Actions::Discrete(&actions), &mut out).unwrap();
         for (e, t) in t.iter_mut().enumerate() {
             *t = if out.done(e) { 0 } else { *t + 1 };
@@ -174,35 +176,46 @@ fn seeded_resets_repeat_and_other_seeds_differ() {
 #[test]
 fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
     let config = grf("3vs1");
-    let env = GrfVecEnv::new(&config, 4, 0, Stream::Env, workers(2, Duration::from_secs(3))).unwrap();
+    // The hang timeout is generous: a healthy worker on a loaded machine must never reach it.
+    let env = GrfVecEnv::new(&config, 4, 0, Stream::Env, workers(2, Duration::from_secs(10))).unwrap();
     let first = env.worker_pids();
     assert_eq!(first.len(), 2);
 
-    // A rollout of the real learner, with worker 0 killed (SIGKILL) while it runs: 600 steps
-    // take several seconds even on a fast machine, and the kill comes after one.
-    let train = TrainConfig { rollout_length: 600, ..TrainConfig::default() };
-    let learner = cos_grf::train::Learner::new(env.info(), &train);
-    let mut runner = cos_grf::train::rollout::Runner::new(env, &learner.policy, 1).unwrap();
-    let victim = first[0];
-    let started = Instant::now();
-    let killer = std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_millis(1000));
-        // SAFETY: sending a signal to a child process id.
-        unsafe { libc::kill(victim as i32, libc::SIGKILL) };
-        started.elapsed()
-    });
-    let (rollout, _) = runner.collect(&learner.policy, 600, 0.0, None, true).unwrap();
-    let collected_at = started.elapsed();
-    let killed_at = killer.join().unwrap();
-    assert!(killed_at < collected_at, "the kill came during the rollout ({killed_at:?}, {collected_at:?})");
-    assert_eq!(rollout.rewards.len(), 600 * 4, "the rollout completed");
-    let health = runner.env.health();
-    assert_eq!((health.restarts, health.dropped_episodes), (1, 2), "{:?}", runner.env.last_loss());
-    assert!(runner.env.last_loss().unwrap().contains("signal: 9"), "{:?}", runner.env.last_loss());
-    let second = runner.env.worker_pids();
+    // Worker 0 (environments 0 and 1) is killed (SIGKILL) after 5 steps; the next step finds
+    // it gone: its episodes are cut as truncations at their last state and dropped (no episode
+    // reported), the other worker's go on, and a fresh worker takes their place.
+    let mut env = env;
+    let mut out = StepBuffers::new(env.info(), 4);
+    env.reset(&mut out).unwrap();
+    for _ in 0..5 {
+        env.step(Actions::Discrete(&[IDLE; 12]), &mut out).unwrap();
+    }
+    let last_state = out.state.clone();
+    // SAFETY: sending a signal to a child process id.
+    unsafe { libc::kill(first[0] as i32, libc::SIGKILL) };
+    while alive(first[0]) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    env.step(Actions::Discrete(&[IDLE; 12]), &mut out).unwrap();
+    assert!(out.truncated[0] && out.truncated[1] && !out.terminated[0] && !out.terminated[1], "{:?}", out.truncated);
+    assert!(!out.truncated[2] && !out.truncated[3], "the other worker's episodes go on");
+    assert_eq!(out.final_state[..2 * STATE_DIM], last_state[..2 * STATE_DIM], "cut where the last state left them");
+    assert!(out.episodes.iter().all(|ep| ep.env_index >= 2), "no stats of a dropped episode: {:?}", out.episodes);
+    let health = env.health();
+    assert_eq!((health.restarts, health.dropped_episodes), (1, 2), "{:?}", env.last_loss());
+    assert!(env.last_loss().unwrap().contains("signal: 9"), "{:?}", env.last_loss());
+    let second = env.worker_pids();
     assert_ne!(second[0], first[0]);
     assert_eq!(second[1], first[1]);
     assert!(!alive(first[0]), "the killed worker was reaped");
+
+    // The learner's rollout over the replaced worker completes.
+    let train = TrainConfig { rollout_length: 20, ..TrainConfig::default() };
+    let learner = cos_grf::train::Learner::new(env.info(), &train);
+    let mut runner = cos_grf::train::rollout::Runner::new(env, &learner.policy, 1).unwrap();
+    let (rollout, _) = runner.collect(&learner.policy, 20, 0.0, None, true).unwrap();
+    assert_eq!(rollout.rewards.len(), 20 * 4, "the rollout completed");
+    assert_eq!(runner.env.health().restarts, 1, "healthy workers are not restarted");
 
     // A worker that stops answering (SIGSTOP) is killed after the timeout and replaced.
     // SAFETY: as above.
@@ -295,4 +308,35 @@ fn ctrl_c_to_the_whole_group_stops_a_grf_run_with_its_checkpoint_and_no_stray_wo
     assert!(log.lines().skip(1).all(|row| row.ends_with(",0,0")), "no worker counted as lost:\n{log}");
     assert_eq!(step % 800, 0);
     std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn worker_processes_give_the_trajectory_of_in_process_engines() {
+    // The same seed and actions: identical observations, rewards and episode ends whether the
+    // engines run in this process or in two workers (the claim `seeding.rs` makes).
+    let config = grf("3vs1");
+    let trajectory = |placement: Placement| {
+        let mut env = GrfVecEnv::new(&config, 2, 7, Stream::Env, placement).unwrap();
+        let mut out = StepBuffers::new(env.info(), 2);
+        env.reset(&mut out).unwrap();
+        let mut frames = vec![(out.obs.clone(), out.reward.clone(), vec![false; 2])];
+        let mut rng = 11u64;
+        for _ in 0..120 {
+            let actions: Vec<i64> = (0..6)
+                .map(|_| {
+                    rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    ((rng >> 33) % 19) as i64
+                })
+                .collect();
+            env.step(Actions::Discrete(&actions), &mut out).unwrap();
+            frames.push((out.obs.clone(), out.reward.clone(), (0..2).map(|e| out.done(e)).collect()));
+        }
+        frames
+    };
+    let here = trajectory(Placement::InProcess);
+    assert!(here.iter().any(|(_, _, done)| done.iter().any(|&d| d)), "the trajectory crosses an episode end");
+    let there = trajectory(workers(2, Duration::from_secs(30)));
+    for (t, (a, b)) in here.iter().zip(&there).enumerate() {
+        assert!(a == b, "step {t}: in-process and worker engines differ");
+    }
 }
