@@ -125,8 +125,15 @@ fn unsolved_episodes_are_cut_at_the_limit_with_end_step_25() {
     env.set_state(0, &AWAY_4, &[0.0; 8], &LANDMARKS_2).unwrap();
     stop_steps(&mut env, &mut out, 24);
     assert!(out.episodes.is_empty());
+    let before_last = out.state.clone();
+    out.final_state.fill(f32::NAN);
     stop_steps(&mut env, &mut out, 1);
     assert!(out.truncated[0] && !out.terminated[0]);
+    // The final state is the one the episode was cut in (agents at rest did not move), with no
+    // time left; the state already shows the next episode, all its time left.
+    let s = env.info().state_dim;
+    assert_eq!(out.final_state[..s - 1], before_last[..s - 1]);
+    assert_eq!((before_last[s - 1], out.final_state[s - 1], out.state[s - 1]), (1.0 / 25.0, 0.0, 1.0));
     let ep = out.episodes[0];
     assert_eq!((ep.length, ep.end_step, ep.success), (25, 25, false));
     assert!((ep.episode_return + 2.5).abs() < 1e-4);
