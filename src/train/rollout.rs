@@ -66,6 +66,8 @@ pub struct Runner<E: VecEnv> {
     info: EnvInfo,
     /// Seconds spent inside `env.step` so far.
     env_seconds: f64,
+    /// Whether the policy reads history windows (the VQ variants); without, they are not kept.
+    keeps_history: bool,
 }
 
 impl<E: VecEnv> Runner<E> {
@@ -84,6 +86,7 @@ impl<E: VecEnv> Runner<E> {
             info,
             env,
             env_seconds: 0.0,
+            keeps_history: policy.vq.is_some(),
         })
     }
 
@@ -111,7 +114,9 @@ impl<E: VecEnv> Runner<E> {
     /// One policy step: returns the actions tensor, its log-probs, `e^j` and j, and the
     /// recurrent state that entered the step.
     fn policy_step(&mut self, policy: &Policy, obs: &Tensor, gcp_weight: f64, greedy: bool) -> StepOut {
-        self.advance_window(obs);
+        if self.keeps_history {
+            self.advance_window(obs);
+        }
         let (group, group_index) = match &policy.vq {
             Some(vq) => {
                 let q = vq.forward(&self.window);
@@ -142,15 +147,17 @@ impl<E: VecEnv> Runner<E> {
         self.env.step(actions_in, &mut self.out)?;
         self.env_seconds += started.elapsed().as_secs_f64();
         let n = self.info.n_agents;
-        let team = team_rewards(&self.out.reward, n);
-        // Rewards enter the history token as symlog(r): the finishing bonus can be hundreds.
-        let symlog: Vec<f32> = team.iter().map(|r| r.signum() * r.abs().ln_1p()).collect();
-        let rewards = Tensor::from_slice(&symlog).repeat_interleave_self_int(n as i64, 0, None).unsqueeze(-1);
-        let action_repr = match self.info.action_space {
-            crate::env::ActionSpace::Discrete { n } => actions.one_hot(n as i64).to_kind(Kind::Float),
-            crate::env::ActionSpace::Continuous { low, high, .. } => actions.clamp(low as f64, high as f64),
-        };
-        self.previous = Tensor::cat(&[action_repr, rewards], -1);
+        if self.keeps_history {
+            let team = team_rewards(&self.out.reward, n);
+            // Rewards enter the history token as symlog(r): the finishing bonus can be hundreds.
+            let symlog: Vec<f32> = team.iter().map(|r| r.signum() * r.abs().ln_1p()).collect();
+            let rewards = Tensor::from_slice(&symlog).repeat_interleave_self_int(n as i64, 0, None).unsqueeze(-1);
+            let action_repr = match self.info.action_space {
+                crate::env::ActionSpace::Discrete { n } => actions.one_hot(n as i64).to_kind(Kind::Float),
+                crate::env::ActionSpace::Continuous { low, high, .. } => actions.clamp(low as f64, high as f64),
+            };
+            self.previous = Tensor::cat(&[action_repr, rewards], -1);
+        }
         let done: Vec<f32> = (0..self.env.num_envs()).map(|e| if self.out.done(e) { 0.0 } else { 1.0 }).collect();
         self.masks = Tensor::from_slice(&done).repeat_interleave_self_int(n as i64, 0, None);
         Ok(())
@@ -197,7 +204,9 @@ impl<E: VecEnv> Runner<E> {
             let step = self.policy_step(policy, &obs, gcp_weight, false);
             values_raw.extend(Vec::<f32>::try_from(policy.value(&state))?);
             masks_s.push(self.masks.shallow_clone());
-            tokens_s.push(self.window.shallow_clone());
+            if self.keeps_history {
+                tokens_s.push(self.window.shallow_clone());
+            }
             self.env_step(&step.actions)?;
             rewards.extend(team_rewards(&self.out.reward, self.info.n_agents));
             let final_values = if bootstrap_truncated && self.out.truncated.iter().any(|&t| t) {
