@@ -165,8 +165,7 @@ impl Policy {
     }
 
     fn combine(&self, gc: Option<&Tensor>, gg: Option<&Tensor>, gcp_weight: f64) -> ActionDist {
-        let weight = if gg.is_some() { gcp_weight } else { 1.0 };
-        ActionDist::combine(gc, gg, self.log_std.as_ref(), self.combine, weight)
+        ActionDist::combine(gc, gg, self.log_std.as_ref(), self.combine, gcp_weight)
     }
 
     fn ggp_head(&self, ggp: &Ggp, h: &Tensor) -> Tensor {
