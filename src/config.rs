@@ -151,6 +151,8 @@ pub struct TrainConfig {
     pub rl_grad_to_codebook: bool,
 
     // Policies (`method.md`, "Which network is which").
+    /// `product` by default: measured on dcn-4, the mixture's group-only half made CoS worse
+    /// once the GCP joined (README, "Learning results (CN)").
     pub combine: Combine,
     /// Fraction of `total_steps` during which only the GGP acts (jump-start).
     pub jump: f64,
@@ -223,7 +225,7 @@ impl Default for TrainConfig {
             poincare_form: PoincareForm::Softplus,
             snapshot_buffer: 10,
             rl_grad_to_codebook: false,
-            combine: Combine::Mixture,
+            combine: Combine::Product,
             jump: 0.3,
             jump_ramp: 0.1,
             gcp_hidden: 32,
