@@ -80,8 +80,8 @@ fn learns(variant: Variant, steps: u64) {
         random.return_mean
     );
     // A return above random is met by one agent parked on the landmark; learning the task is
-    // bringing both there and finishing (measured: mappo 100% solved, end step 11.8; cos 60%,
-    // 19.7, on this machine).
+    // bringing both there and finishing (measured: mappo 100% solved, end step 11.8; cos 100%,
+    // 11.7 with the product, 60% and 19.7 with the mixture).
     assert!(
         trained.success_rate >= 0.2 && trained.end_step_mean < 24.0,
         "{}: solved {:.0}%, end step {:.2}: the task is not learned",
