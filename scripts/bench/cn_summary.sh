@@ -16,7 +16,7 @@ mkdir -p "$out"
 cp "$tmp"/end_steps.md "$tmp"/end_steps.csv "$tmp"/curves_*.png "$out/"
 if [ -f "$tmp/comparison.csv" ]; then cp "$tmp/comparison.csv" "$out/"; fi
 for picture in "$tmp"/groups/*_cos_seed0_*.png; do
-  [ -e "$picture" ] && { mkdir -p "$out/groups"; cp "$picture" "$out/groups/"; }
+  if [ -e "$picture" ]; then mkdir -p "$out/groups" && cp "$picture" "$out/groups/"; fi
 done
 rm -rf "$tmp"
 find "$out" -type f | sort
