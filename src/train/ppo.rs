@@ -91,13 +91,19 @@ fn chunks(t: &Tensor, length: i64) -> Tensor {
     t.view(shape.as_slice()).permute(order.as_slice()).contiguous().view(out_shape.as_slice())
 }
 
-/// The minibatch's chunks `ids` of chunked data, `[L, M, ...]`; with one minibatch, all of them
-/// as they lie (the order of a whole batch does not change its gradient).
-fn take(chunked: &Tensor, ids: Option<&Tensor>) -> Tensor {
+/// The minibatch's entries `ids` of `t` along `dim` (chunks of chunked data are along 1, giving
+/// `[L, M, ...]`); with one minibatch, all of them as they lie (the order of a whole batch does
+/// not change its gradient).
+fn pick(t: &Tensor, dim: i64, ids: Option<&Tensor>) -> Tensor {
     match ids {
-        Some(ids) => chunked.index_select(1, ids),
-        None => chunked.shallow_clone(),
+        Some(ids) => t.index_select(dim, ids),
+        None => t.shallow_clone(),
     }
+}
+
+/// The minibatch's chunks of chunked data.
+fn take(chunked: &Tensor, ids: Option<&Tensor>) -> Tensor {
+    pick(chunked, 1, ids)
 }
 
 /// A fresh order of `n` rows to split into `minibatches`; none for one minibatch, which takes
@@ -169,7 +175,7 @@ pub fn update(
             let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
             let ids = ids.as_ref();
             let env_ids = env_order.as_ref().map(|o| o.narrow(0, m * per_env_minibatch, per_env_minibatch));
-            let rows = |t: &Tensor| env_ids.as_ref().map_or_else(|| t.shallow_clone(), |i| t.index_select(0, i));
+            let rows = |t: &Tensor| pick(t, 0, env_ids.as_ref());
             let mut vq_total = None;
             let group = match (&policy.vq, joint_vq) {
                 (Some(vq), true) => {
@@ -188,15 +194,15 @@ pub fn update(
                 &take(&c_obs, ids),
                 group.as_ref(),
                 group_index.as_ref(),
-                &ids.map_or_else(|| c_hidden.shallow_clone(), |ids| c_hidden.index_select(0, ids)),
+                &pick(&c_hidden, 0, ids),
                 &take(&c_masks, ids),
                 &take(&c_actions, ids),
                 rollout.gcp_weight,
             );
             let (policy_loss, approx_kl, clip_fraction) =
                 clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.clip);
-            // The critic sees one state per environment: its minibatch is a share of the
-            // rollout's env steps, drawn in the same order (no row repeated per agent).
+            // The critic sees one state per environment: its minibatch is its own shuffled
+            // share of the rollout's env steps (no row repeated per agent).
             let values = policy.value(&rows(&flat_state));
             let value_loss = clipped_value_loss(
                 &values,
@@ -276,9 +282,8 @@ fn train_vq(
     for _ in 0..config.epochs {
         let order = shuffled(rows, config.minibatches);
         for m in 0..config.minibatches as i64 {
-            let batch = order
-                .as_ref()
-                .map_or_else(|| tokens.shallow_clone(), |o| tokens.index_select(0, &o.narrow(0, m * per, per)));
+            let ids = order.as_ref().map(|o| o.narrow(0, m * per, per));
+            let batch = pick(tokens, 0, ids.as_ref());
             let losses = vq.losses(&batch, config.vq_beta, config.poincare_coef, config.poincare_form);
             opt.zero_grad();
             losses.total.backward();
