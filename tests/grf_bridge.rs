@@ -340,3 +340,34 @@ fn worker_processes_give_the_trajectory_of_in_process_engines() {
         assert!(a == b, "step {t}: in-process and worker engines differ");
     }
 }
+
+#[test]
+fn asynchronous_workers_collect_the_rollout_of_lockstep_engines() {
+    // Three workers of one engine each answer in whatever order the machine makes; the runner
+    // acts on each as it answers. The rollout must be the one in-process engines stepped
+    // together give: every step stored at its place, every action drawn from its own noise.
+    use cos_grf::config::Variant;
+    use cos_grf::model::policy::Policy;
+    use cos_grf::train::rollout::Runner;
+    let config = grf("3vs1");
+    let info = cos_grf::env::grf::info(&config);
+    let train = TrainConfig { variant: Variant::Mappo, ..TrainConfig::default() };
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let policy = Policy::new(&vs.root(), &info, &train);
+    let rollout = |placement: Placement| {
+        let env = GrfVecEnv::new(&config, 3, 5, Stream::Env, placement).unwrap();
+        let mut runner = Runner::new(env, &policy, 1).unwrap();
+        tch::manual_seed(3);
+        let (rollout, episodes) = runner.collect(&policy, 80, 0.0, None, true).unwrap();
+        (rollout, episodes.len())
+    };
+    let (here, ended) = rollout(Placement::InProcess);
+    assert!(ended > 0, "the rollout crosses an episode end");
+    let (there, ended_there) = rollout(workers(3, Duration::from_secs(30)));
+    assert_eq!(ended, ended_there, "the same episodes end");
+    assert_eq!(here.actions, there.actions, "actions");
+    assert!(here.obs.allclose(&there.obs, 1e-6, 1e-6, false), "observations");
+    assert_eq!(here.rewards, there.rewards, "rewards");
+    assert_eq!(here.dones, there.dones, "episode ends");
+    assert!(here.log_probs.allclose(&there.log_probs, 1e-5, 1e-5, false), "log-probs");
+}

@@ -9,6 +9,8 @@ pub mod cn;
 pub mod grf;
 pub mod scene;
 
+use std::ops::Range;
+
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
@@ -152,6 +154,25 @@ pub trait VecEnv {
     fn health(&self) -> Health {
         Health::default()
     }
+    /// The parts of the batch that can step on their own (one per worker process), as ranges of
+    /// environments; by default the whole batch is one part.
+    fn parts(&self) -> Vec<Range<usize>> {
+        vec![0..self.num_envs()]
+    }
+    /// Starts a step of part `part`: `actions` holds its environments' only. What it produces is
+    /// written by [`receive`](Self::receive). By default (one part) the batch steps at once.
+    fn send(&mut self, part: usize, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
+        if part != 0 {
+            bail!("no part {part}: this batch steps as one");
+        }
+        self.step(actions, out)
+    }
+    /// Waits until at least one sent part has finished its step; writes the rows of the parts
+    /// that have into `out` (`episodes`: the episodes that ended in them) and returns those
+    /// parts. Only after [`send`](Self::send); by default the one part sent is done.
+    fn receive(&mut self, _out: &mut StepBuffers) -> Result<Vec<usize>> {
+        Ok(vec![0])
+    }
 }
 
 /// Checks that an action buffer has the shape `info` and `num_envs` call for.
@@ -212,5 +233,14 @@ impl<T: VecEnv + ?Sized> VecEnv for Box<T> {
     }
     fn health(&self) -> Health {
         (**self).health()
+    }
+    fn parts(&self) -> Vec<Range<usize>> {
+        (**self).parts()
+    }
+    fn send(&mut self, part: usize, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
+        (**self).send(part, actions, out)
+    }
+    fn receive(&mut self, out: &mut StepBuffers) -> Result<Vec<usize>> {
+        (**self).receive(out)
     }
 }

@@ -66,9 +66,33 @@ impl ActionDist {
 
     /// One sample per row: `[B]` indices (Int64) or `[B, A]` reals.
     pub fn sample(&self) -> Tensor {
+        self.sample_from(&self.noise(&[]))
+    }
+
+    /// The noise [`sample_from`](Self::sample_from) turns into one sample per row, for `lead`
+    /// leading dimensions before the rows (e.g. `[T]` for a whole rollout drawn at once):
+    /// uniform `[.., B]` (categorical) or standard normal `[.., B, A]` (Gaussian).
+    pub fn noise(&self, lead: &[i64]) -> Tensor {
         match self {
-            ActionDist::Categorical { log_probs } => log_probs.exp().multinomial(1, true).squeeze_dim(-1),
-            ActionDist::Gaussian { mean, log_std } => mean + mean.randn_like() * log_std.exp(),
+            ActionDist::Categorical { log_probs } => action_noise(None, lead, log_probs.size()[0], log_probs.device()),
+            ActionDist::Gaussian { mean, .. } => {
+                let (rows, dim) = (mean.size()[0], mean.size()[1]);
+                action_noise(Some(dim), lead, rows, mean.device())
+            }
+        }
+    }
+
+    /// The sample that `noise` (see [`noise`](Self::noise)) selects: the inverse CDF at a uniform
+    /// number, or the mean plus the scaled normal. Drawing the noise first and the sample from it
+    /// makes a row's action depend only on its own noise, not on which rows are sampled together.
+    pub fn sample_from(&self, noise: &Tensor) -> Tensor {
+        match self {
+            ActionDist::Categorical { log_probs } => {
+                let below = log_probs.exp().cumsum(-1, Kind::Float).lt_tensor(&noise.unsqueeze(-1));
+                let last = log_probs.size()[1] - 1;
+                below.sum_dim_intlist(-1i64, false, Kind::Int64).clamp_max(last)
+            }
+            ActionDist::Gaussian { mean, log_std } => mean + noise * log_std.exp(),
         }
     }
 
@@ -108,6 +132,16 @@ impl ActionDist {
                 per_dim.sum(Kind::Float).expand([mean.size()[0]], false)
             }
         }
+    }
+}
+
+/// The noise of [`ActionDist::sample_from`] for `rows` rows behind the `lead` dimensions:
+/// uniform for categorical actions (`dim` none), standard normal `[.., rows, dim]` for Gaussian.
+pub fn action_noise(dim: Option<i64>, lead: &[i64], rows: i64, device: tch::Device) -> Tensor {
+    let options = (Kind::Float, device);
+    match dim {
+        None => Tensor::rand([lead, &[rows]].concat(), options),
+        Some(dim) => Tensor::randn([lead, &[rows, dim]].concat(), options),
     }
 }
 
@@ -176,5 +210,29 @@ mod tests {
         let counts = dist.sample().bincount::<Tensor>(None, 3).to_kind(Kind::Float) / 20000.0;
         assert!(counts.allclose(&Tensor::from_slice(&[0.7f32, 0.2, 0.1]), 0.0, 0.02, false), "{counts}");
         let _ = Device::Cpu;
+        let gaussian =
+            ActionDist::Gaussian { mean: logits(&[1.0, -2.0]).repeat([20000, 1]), log_std: logits(&[0.0, 0.5]) };
+        let x = gaussian.sample();
+        let (mean, std) = (x.mean_dim(0, false, Kind::Float), x.std_dim(0, true, false));
+        assert!(mean.allclose(&Tensor::from_slice(&[1.0f32, -2.0]), 0.0, 0.05, false), "{mean}");
+        assert!(std.allclose(&Tensor::from_slice(&[1.0f32, 0.5f32.exp()]), 0.0, 0.05, false), "{std}");
+    }
+
+    #[test]
+    fn a_sample_is_the_inverse_cdf_at_its_own_noise() {
+        let dist =
+            ActionDist::Categorical { log_probs: logits(&[0.7f32.ln(), 0.2f32.ln(), 0.1f32.ln()]).repeat([5, 1]) };
+        let u = Tensor::from_slice(&[0.0f32, 0.69, 0.71, 0.95, 1.0]);
+        assert_eq!(Vec::<i64>::try_from(dist.sample_from(&u)).unwrap(), vec![0, 0, 1, 2, 2]);
+        // Rows sampled alone take the same actions as sampled together.
+        let alone =
+            ActionDist::Categorical { log_probs: logits(&[0.7f32.ln(), 0.2f32.ln(), 0.1f32.ln()]).repeat([2, 1]) };
+        let two = Tensor::from_slice(&[0.71f32, 0.95]);
+        assert_eq!(Vec::<i64>::try_from(alone.sample_from(&two)).unwrap(), vec![1, 2]);
+        assert_eq!(dist.noise(&[4]).size(), vec![4, 5]);
+        let gaussian = ActionDist::Gaussian { mean: logits(&[1.0, -2.0]), log_std: logits(&[0.0, 2f32.ln()]) };
+        let z = logits(&[0.5, -1.0]);
+        assert!(gaussian.sample_from(&z).allclose(&logits(&[1.5, -4.0]), 1e-6, 1e-6, false));
+        assert_eq!(gaussian.noise(&[3]).size(), vec![3, 1, 2]);
     }
 }

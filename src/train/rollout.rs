@@ -2,6 +2,8 @@
 //! needs, `[T, E, N, ...]`. It owns the per-agent recurrent state and history window across
 //! rollouts, and evaluates a policy on environments of its own.
 
+use std::ops::Range;
+
 use anyhow::Result;
 use tch::{Kind, Tensor};
 
@@ -9,6 +11,7 @@ use crate::env::{
     scene::{Scene, SceneOf},
     Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv,
 };
+use crate::model::dist::action_noise;
 use crate::model::policy::{initial_hidden, token_dim, Policy};
 use crate::train::gae::ValueNorm;
 
@@ -64,10 +67,12 @@ pub struct Runner<E: VecEnv> {
     /// `[B, token - obs]` previous action (one-hot if discrete) and previous reward
     previous: Tensor,
     info: EnvInfo,
-    /// Seconds spent inside `env.step` so far.
+    /// Seconds spent stepping the environments (sending and waiting for them) so far.
     env_seconds: f64,
     /// Whether the policy reads history windows (the VQ variants); without, they are not kept.
     keeps_history: bool,
+    /// `[B]` or `[B, A]`: the actions last sent (they enter the next history token).
+    last_actions: Tensor,
 }
 
 impl<E: VecEnv> Runner<E> {
@@ -77,7 +82,14 @@ impl<E: VecEnv> Runner<E> {
         env.reset(&mut out)?;
         let b = (env.num_envs() * info.n_agents) as i64;
         let token = token_dim(&info);
+        let last_actions = match info.action_space {
+            crate::env::ActionSpace::Discrete { .. } => Tensor::zeros([b], (Kind::Int64, tch::Device::Cpu)),
+            crate::env::ActionSpace::Continuous { dim, .. } => {
+                Tensor::zeros([b, dim as i64], (Kind::Float, tch::Device::Cpu))
+            }
+        };
         Ok(Runner {
+            last_actions,
             out,
             hidden: initial_hidden(b, policy.hidden_dim),
             masks: Tensor::zeros([b], (Kind::Float, tch::Device::Cpu)),
@@ -88,6 +100,15 @@ impl<E: VecEnv> Runner<E> {
             env_seconds: 0.0,
             keeps_history: policy.vq.is_some(),
         })
+    }
+
+    /// Noise for sampling one action per agent row behind the `lead` dimensions.
+    fn action_noise(&self, lead: &[i64]) -> Tensor {
+        let dim = match self.info.action_space {
+            crate::env::ActionSpace::Discrete { .. } => None,
+            crate::env::ActionSpace::Continuous { dim, .. } => Some(dim as i64),
+        };
+        action_noise(dim, lead, self.rows(), tch::Device::Cpu)
     }
 
     fn rows(&self) -> i64 {
@@ -101,65 +122,120 @@ impl<E: VecEnv> Runner<E> {
         (obs, state)
     }
 
-    /// Shifts this step's token into every agent's window (cleared where an episode starts).
-    fn advance_window(&mut self, obs: &Tensor) {
+    /// Shifts this step's token into the windows of the agents in `rows` (cleared where an
+    /// episode starts).
+    fn advance_window(&mut self, obs: &Tensor, rows: &Rows) {
         let c = self.window.size()[1];
-        let keep = self.masks.view([-1, 1, 1]);
-        let previous = &self.previous * self.masks.unsqueeze(-1);
+        let masks = rows.take(&self.masks);
+        let previous = rows.take(&self.previous) * masks.unsqueeze(-1);
         let token = Tensor::cat(&[obs, &previous], -1).unsqueeze(1);
-        let old = &self.window * keep;
-        self.window = if c == 1 { token } else { Tensor::cat(&[old.narrow(1, 1, c - 1), token], 1) };
+        let old = rows.take(&self.window) * masks.view([-1, 1, 1]);
+        let window = if c == 1 { token } else { Tensor::cat(&[old.narrow(1, 1, c - 1), token], 1) };
+        rows.put(&mut self.window, window);
     }
 
-    /// One policy step: returns the actions tensor, its log-probs, `e^j` and j, and the
-    /// recurrent state that entered the step.
-    fn policy_step(&mut self, policy: &Policy, obs: &Tensor, gcp_weight: f64, greedy: bool) -> StepOut {
+    /// One policy step of the agents in `rows` (their observations `obs`): the actions, their
+    /// log-probs, `e^j` and j, and the state that entered the step (window and recurrent state,
+    /// before `masks`). `noise` draws the actions (see `ActionDist::sample_from`); none: the
+    /// most likely actions.
+    fn policy_step(
+        &mut self,
+        policy: &Policy,
+        obs: &Tensor,
+        rows: &Rows,
+        gcp_weight: f64,
+        noise: Option<&Tensor>,
+    ) -> StepOut {
         if self.keeps_history {
-            self.advance_window(obs);
+            self.advance_window(obs, rows);
         }
+        let window = rows.take(&self.window);
         let (group, group_index) = match &policy.vq {
             Some(vq) => {
-                let q = vq.forward(&self.window);
+                let q = vq.forward(&window);
                 (Some(vq.policy_embedding(&q, false)), Some(q.index))
             }
             None => (None, None),
         };
-        let hidden_in = self.hidden.shallow_clone();
-        let masked = &self.hidden * self.masks.unsqueeze(-1);
+        let hidden_in = rows.take(&self.hidden);
+        let masks = rows.take(&self.masks);
+        let masked = &hidden_in * masks.unsqueeze(-1);
         let (dist, hidden) = policy.act(obs, group.as_ref(), group_index.as_ref(), &masked, gcp_weight);
-        let actions = if greedy { dist.mode() } else { dist.sample() };
+        let actions = match noise {
+            Some(noise) => dist.sample_from(noise),
+            None => dist.mode(),
+        };
         let log_probs = dist.log_prob(&actions);
-        self.hidden = hidden;
-        StepOut { actions, log_probs, group, group_index, hidden_in }
+        rows.put(&mut self.hidden, hidden);
+        rows.put(&mut self.last_actions, actions.shallow_clone());
+        StepOut { actions, log_probs, group, group_index, hidden_in, masks, window }
     }
 
-    /// Sends `actions` to the environments and updates the per-agent state from the outcome.
-    fn env_step(&mut self, actions: &Tensor) -> Result<()> {
-        let (discrete, continuous);
-        let actions_in = if actions.kind() == Kind::Int64 {
-            discrete = Vec::<i64>::try_from(actions)?;
-            Actions::Discrete(&discrete)
-        } else {
-            continuous = Vec::<f32>::try_from(actions.flatten(0, -1))?;
-            Actions::Continuous(&continuous)
-        };
+    /// Sends each part in `parts` its agents' rows of `actions` (the rows of `parts`, in order).
+    fn send(&mut self, parts: &[(usize, Range<usize>)], actions: &Tensor) -> Result<()> {
         let started = std::time::Instant::now();
-        self.env.step(actions_in, &mut self.out)?;
+        let n = self.info.n_agents as i64;
+        let mut offset = 0;
+        for (p, envs) in parts {
+            let mine = actions.narrow(0, offset, envs.len() as i64 * n);
+            offset += mine.size()[0];
+            let (discrete, continuous);
+            let actions_in = if mine.kind() == Kind::Int64 {
+                discrete = Vec::<i64>::try_from(&mine)?;
+                Actions::Discrete(&discrete)
+            } else {
+                continuous = Vec::<f32>::try_from(mine.flatten(0, -1))?;
+                Actions::Continuous(&continuous)
+            };
+            self.env.send(*p, actions_in, &mut self.out)?;
+        }
         self.env_seconds += started.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Waits for parts to finish their steps and updates their agents' state from the outcome;
+    /// returns the parts.
+    fn receive(&mut self) -> Result<Vec<usize>> {
+        let started = std::time::Instant::now();
+        let done = self.env.receive(&mut self.out)?;
+        self.env_seconds += started.elapsed().as_secs_f64();
+        let parts = self.env.parts();
+        let envs: Vec<Range<usize>> = done.iter().map(|&p| parts[p].clone()).collect();
+        let rows = Rows::of(&envs, self.info.n_agents, self.env.num_envs());
         let n = self.info.n_agents;
+        let team: Vec<f32> =
+            envs.iter().flat_map(|r| team_rewards(&self.out.reward[r.start * n..r.end * n], n)).collect();
         if self.keeps_history {
-            let team = team_rewards(&self.out.reward, n);
             // Rewards enter the history token as symlog(r): the finishing bonus can be hundreds.
             let symlog: Vec<f32> = team.iter().map(|r| r.signum() * r.abs().ln_1p()).collect();
             let rewards = Tensor::from_slice(&symlog).repeat_interleave_self_int(n as i64, 0, None).unsqueeze(-1);
+            let actions = rows.take(&self.last_actions);
             let action_repr = match self.info.action_space {
                 crate::env::ActionSpace::Discrete { n } => actions.one_hot(n as i64).to_kind(Kind::Float),
                 crate::env::ActionSpace::Continuous { low, high, .. } => actions.clamp(low as f64, high as f64),
             };
-            self.previous = Tensor::cat(&[action_repr, rewards], -1);
+            rows.put(&mut self.previous, Tensor::cat(&[action_repr, rewards], -1));
         }
-        let done: Vec<f32> = (0..self.env.num_envs()).map(|e| if self.out.done(e) { 0.0 } else { 1.0 }).collect();
-        self.masks = Tensor::from_slice(&done).repeat_interleave_self_int(n as i64, 0, None);
+        let alive: Vec<f32> =
+            envs.iter().flat_map(|r| r.clone()).map(|e| if self.out.done(e) { 0.0 } else { 1.0 }).collect();
+        rows.put(&mut self.masks, Tensor::from_slice(&alive).repeat_interleave_self_int(n as i64, 0, None));
+        Ok(done)
+    }
+
+    /// One step of the whole batch, every part at once (evaluation).
+    fn env_step(&mut self, actions: &Tensor) -> Result<()> {
+        let parts: Vec<(usize, Range<usize>)> = self.env.parts().into_iter().enumerate().collect();
+        self.send(&parts, actions)?;
+        let mut left = parts.len();
+        let mut episodes = Vec::new();
+        while left > 0 {
+            let done = self.receive()?;
+            anyhow::ensure!(!done.is_empty(), "the environments answered no step");
+            left -= done.len();
+            episodes.extend(self.out.episodes.drain(..));
+        }
+        episodes.sort_by_key(|e| e.env_index);
+        self.out.episodes = episodes;
         Ok(())
     }
 
@@ -175,6 +251,11 @@ impl<E: VecEnv> Runner<E> {
         tch::no_grad(|| self.collect_inner(policy, steps, gcp_weight, value_norm, bootstrap_truncated))
     }
 
+    /// Each part of the batch steps on its own: as soon as it has answered, the policy acts on it
+    /// (with every other part that has answered by then) and it steps again, until every
+    /// environment has taken `steps` steps. Each step is stored at its own place `[t, e]`, so
+    /// the rollout is the same whatever order the parts answer in, and, since the actions come
+    /// from noise drawn for the whole rollout at the start, so are the actions.
     fn collect_inner(
         &mut self,
         policy: &Policy,
@@ -184,56 +265,104 @@ impl<E: VecEnv> Runner<E> {
         bootstrap_truncated: bool,
     ) -> Result<(Rollout, Vec<EpisodeStats>)> {
         let envs = self.env.num_envs();
+        let n = self.info.n_agents;
         let denorm =
             |v: &[f32]| -> Vec<f32> { v.iter().map(|&x| value_norm.map_or(x, |n| n.denormalize(x))).collect() };
-        let (mut obs_s, mut state_s, mut tokens_s, mut group_s, mut index_s) = (vec![], vec![], vec![], vec![], vec![]);
-        let (mut hidden_s, mut masks_s, mut actions_s, mut logp_s) = (vec![], vec![], vec![], vec![]);
-        let (mut values_raw, mut rewards, mut dones) = (vec![], vec![], vec![]);
+        let mut store = Store::new(steps);
+        let (mut values_raw, mut rewards, mut dones) =
+            (vec![0.0; steps * envs], vec![0.0; steps * envs], vec![false; steps * envs]);
         // Where an episode ended: the value to bootstrap from (0 if terminal); else None, filled
         // with the next step's value below.
-        let mut at_end: Vec<Option<f32>> = Vec::with_capacity(steps * envs);
+        let mut at_end: Vec<Option<f32>> = vec![None; steps * envs];
         let mut episodes = Vec::new();
         let env_seconds_before = self.env_seconds;
         // A limit that is part of the task (CN) ends the returns like a terminal state.
         let bootstrap_truncated = bootstrap_truncated && !self.info.limit_ends_task;
-        for _ in 0..steps {
+        let parts = self.env.parts();
+        let mut t = vec![0usize; parts.len()];
+        // Drawn at the first step (not before a stop request can end the collection).
+        let mut noise: Option<Tensor> = None;
+        let mut ready: Vec<usize> = (0..parts.len()).collect();
+        while t.iter().any(|&t| t < steps) {
             if crate::stop::requested().is_some() {
                 return Err(crate::stop::Interrupted.into());
             }
-            let (obs, state) = self.observe();
-            let step = self.policy_step(policy, &obs, gcp_weight, false);
-            values_raw.extend(Vec::<f32>::try_from(policy.value(&state))?);
-            masks_s.push(self.masks.shallow_clone());
-            if self.keeps_history {
-                tokens_s.push(self.window.shallow_clone());
+            let mut acting: Vec<(usize, Range<usize>)> =
+                ready.iter().filter(|&&p| t[p] < steps).map(|&p| (p, parts[p].clone())).collect();
+            acting.sort_by_key(|(p, _)| *p);
+            if !acting.is_empty() {
+                let ranges: Vec<Range<usize>> = acting.iter().map(|(_, r)| r.clone()).collect();
+                let rows = Rows::of(&ranges, n, envs);
+                let env_rows = Rows::of(&ranges, 1, envs);
+                let (obs, state) = self.observe();
+                let (obs, state) = (rows.take(&obs), env_rows.take(&state));
+                let dist_noise = {
+                    let noise = noise.get_or_insert_with(|| self.action_noise(&[steps as i64]));
+                    let pieces: Vec<Tensor> = acting
+                        .iter()
+                        .map(|(p, r)| noise.get(t[*p] as i64).narrow(0, (r.start * n) as i64, (r.len() * n) as i64))
+                        .collect();
+                    Tensor::cat(&pieces, 0)
+                };
+                let step = self.policy_step(policy, &obs, &rows, gcp_weight, Some(&dist_noise));
+                let values = Vec::<f32>::try_from(policy.value(&state))?;
+                let (mut row, mut env_row) = (0i64, 0usize);
+                let agent_rows = (envs * n) as i64;
+                for (p, r) in &acting {
+                    let (at, len) = (t[*p], (r.len() * n) as i64);
+                    let start = (r.start * n) as i64;
+                    store.put(Field::Obs, at, start, &obs.narrow(0, row, len), agent_rows);
+                    store.put(Field::Hidden, at, start, &step.hidden_in.narrow(0, row, len), agent_rows);
+                    store.put(Field::Masks, at, start, &step.masks.narrow(0, row, len), agent_rows);
+                    store.put(Field::Actions, at, start, &step.actions.narrow(0, row, len), agent_rows);
+                    store.put(Field::LogProbs, at, start, &step.log_probs.narrow(0, row, len), agent_rows);
+                    store.put(
+                        Field::State,
+                        at,
+                        r.start as i64,
+                        &state.narrow(0, env_row as i64, r.len() as i64),
+                        envs as i64,
+                    );
+                    if self.keeps_history {
+                        store.put(Field::Tokens, at, start, &step.window.narrow(0, row, len), agent_rows);
+                    }
+                    if let (Some(g), Some(i)) = (&step.group, &step.group_index) {
+                        store.put(Field::Group, at, start, &g.narrow(0, row, len), agent_rows);
+                        store.put(Field::GroupIndex, at, start, &i.narrow(0, row, len), agent_rows);
+                    }
+                    for (k, e) in r.clone().enumerate() {
+                        values_raw[at * envs + e] = values[env_row + k];
+                    }
+                    row += len;
+                    env_row += r.len();
+                }
+                self.send(&acting, &step.actions)?;
             }
-            self.env_step(&step.actions)?;
-            rewards.extend(team_rewards(&self.out.reward, self.info.n_agents));
-            let final_values = if bootstrap_truncated && self.out.truncated.iter().any(|&t| t) {
+            ready = self.receive()?;
+            anyhow::ensure!(!ready.is_empty(), "the environments answered no step");
+            let truncated = ready.iter().any(|&p| parts[p].clone().any(|e| self.out.truncated[e]));
+            let final_values = if bootstrap_truncated && truncated {
                 let finals = Tensor::from_slice(&self.out.final_state).view([envs as i64, -1]);
                 Some(denorm(&Vec::<f32>::try_from(policy.value(&finals))?))
             } else {
                 None
             };
-            for e in 0..envs {
-                dones.push(self.out.done(e));
-                at_end.push(match (self.out.terminated[e], self.out.truncated[e], &final_values) {
-                    (true, _, _) => Some(0.0),
-                    (false, true, Some(v)) => Some(v[e]),
-                    (false, true, None) => Some(0.0),
-                    (false, false, _) => None,
-                });
+            for &p in &ready {
+                let at = t[p];
+                for e in parts[p].clone() {
+                    let k = at * envs + e;
+                    rewards[k] = team_reward(&self.out.reward[e * n..(e + 1) * n]);
+                    dones[k] = self.out.done(e);
+                    at_end[k] = match (self.out.terminated[e], self.out.truncated[e], &final_values) {
+                        (true, _, _) => Some(0.0),
+                        (false, true, Some(v)) => Some(v[e]),
+                        (false, true, None) => Some(0.0),
+                        (false, false, _) => None,
+                    };
+                }
+                t[p] += 1;
             }
             episodes.extend(self.out.episodes.iter().copied());
-            obs_s.push(obs);
-            state_s.push(state);
-            hidden_s.push(step.hidden_in);
-            actions_s.push(step.actions);
-            logp_s.push(step.log_probs);
-            if let (Some(g), Some(i)) = (step.group, step.group_index) {
-                group_s.push(g);
-                index_s.push(i);
-            }
         }
         let (_, last_state) = self.observe();
         let last_values = denorm(&Vec::<f32>::try_from(policy.value(&last_state))?);
@@ -245,22 +374,21 @@ impl<E: VecEnv> Runner<E> {
                 None => last_values[k % envs],
             })
             .collect();
-        let stack = |v: &[Tensor]| Tensor::stack(v, 0);
         let vq = policy.vq.is_some();
         Ok((
             Rollout {
                 steps,
                 envs,
-                agents: self.info.n_agents,
-                obs: stack(&obs_s),
-                state: stack(&state_s),
-                tokens: vq.then(|| stack(&tokens_s)),
-                group: vq.then(|| stack(&group_s)),
-                group_index: vq.then(|| stack(&index_s)),
-                hidden: stack(&hidden_s),
-                masks: stack(&masks_s),
-                actions: stack(&actions_s),
-                log_probs: stack(&logp_s),
+                agents: n,
+                obs: store.take(Field::Obs),
+                state: store.take(Field::State),
+                tokens: vq.then(|| store.take(Field::Tokens)),
+                group: vq.then(|| store.take(Field::Group)),
+                group_index: vq.then(|| store.take(Field::GroupIndex)),
+                hidden: store.take(Field::Hidden),
+                masks: store.take(Field::Masks),
+                actions: store.take(Field::Actions),
+                log_probs: store.take(Field::LogProbs),
                 values_raw,
                 values,
                 rewards,
@@ -293,7 +421,8 @@ impl<E: VecEnv> Runner<E> {
             let mut done = Vec::with_capacity(episodes);
             while !quota.full() {
                 let (obs, _) = self.observe();
-                let step = self.policy_step(policy, &obs, gcp_weight, greedy);
+                let noise = (!greedy).then(|| self.action_noise(&[]));
+                let step = self.policy_step(policy, &obs, &Rows::All, gcp_weight, noise.as_ref());
                 if let Some(scene) = scene {
                     let groups = match &step.group_index {
                         Some(index) => Vec::<i64>::try_from(index)?,
@@ -336,12 +465,99 @@ struct StepOut {
     group: Option<Tensor>,
     group_index: Option<Tensor>,
     hidden_in: Tensor,
+    masks: Tensor,
+    window: Tensor,
+}
+
+/// Which agent rows (or environment rows, with one agent each) a step concerns: all of them,
+/// or those of some parts of the batch.
+enum Rows {
+    All,
+    Some(Tensor),
+}
+
+impl Rows {
+    /// The rows of the environments in `ranges` (in that order), `agents` rows each, out of
+    /// `envs` environments.
+    fn of(ranges: &[Range<usize>], agents: usize, envs: usize) -> Rows {
+        let contiguous = ranges.windows(2).all(|w| w[0].end == w[1].start);
+        if contiguous && ranges.first().map(|r| r.start) == Some(0) && ranges.last().map(|r| r.end) == Some(envs) {
+            return Rows::All;
+        }
+        let rows: Vec<i64> =
+            ranges.iter().flat_map(|r| (r.start * agents..r.end * agents).map(|row| row as i64)).collect();
+        Rows::Some(Tensor::from_slice(&rows))
+    }
+
+    fn take(&self, t: &Tensor) -> Tensor {
+        match self {
+            Rows::All => t.shallow_clone(),
+            Rows::Some(rows) => t.index_select(0, rows),
+        }
+    }
+
+    /// Writes `value` into these rows of `target`, out of place: a tensor handed out before
+    /// (stored in the rollout) keeps what it held.
+    fn put(&self, target: &mut Tensor, value: Tensor) {
+        *target = match self {
+            Rows::All => value,
+            Rows::Some(rows) => target.index_copy(0, rows, &value),
+        };
+    }
+}
+
+/// What the rollout keeps of each step, `[T, rows, ...]`.
+#[derive(Clone, Copy)]
+enum Field {
+    Obs,
+    State,
+    Tokens,
+    Group,
+    GroupIndex,
+    Hidden,
+    Masks,
+    Actions,
+    LogProbs,
+}
+
+const FIELDS: usize = 9;
+
+/// The rollout's tensors, each allocated at its first piece and filled in place by step and row.
+struct Store {
+    steps: i64,
+    /// The total rows of each field (agent rows or environment rows).
+    tensors: [Option<Tensor>; FIELDS],
+}
+
+impl Store {
+    fn new(steps: usize) -> Store {
+        Store { steps: steps as i64, tensors: Default::default() }
+    }
+
+    /// Writes `piece` (`[rows, ...]`) at step `t` from row `start`; the field's total rows are
+    /// given by `rows` the first time.
+    fn put(&mut self, field: Field, t: usize, start: i64, piece: &Tensor, rows: i64) {
+        let target = self.tensors[field as usize].get_or_insert_with(|| {
+            let shape = [&[self.steps, rows], &piece.size()[1..]].concat();
+            Tensor::zeros(shape, (piece.kind(), piece.device()))
+        });
+        target.get(t as i64).narrow(0, start, piece.size()[0]).copy_(piece);
+    }
+
+    fn take(&mut self, field: Field) -> Tensor {
+        self.tensors[field as usize].take().expect("every step stored every field it has")
+    }
 }
 
 /// The team reward of each environment: environments write the shared team reward into every
 /// agent's slot, so the mean over agents is that reward.
 pub fn team_rewards(per_agent: &[f32], agents: usize) -> Vec<f32> {
-    per_agent.chunks_exact(agents).map(|r| r.iter().sum::<f32>() / agents as f32).collect()
+    per_agent.chunks_exact(agents).map(team_reward).collect()
+}
+
+/// The team reward of one environment from its agents' slots.
+fn team_reward(agents: &[f32]) -> f32 {
+    agents.iter().sum::<f32>() / agents.len() as f32
 }
 
 /// One evaluation episode: what it amounted to, which of its environment's episodes it was, and
@@ -525,6 +741,149 @@ mod tests {
         for (k, (&next, &done)) in rollout.next_values.iter().zip(&rollout.dones).enumerate() {
             let want = if done { 0.0 } else { 2.0 };
             assert_eq!(next, want, "next value at step {} of env {}", k / 2, k % 2);
+        }
+    }
+
+    /// CN environments in parts that answer latest-sent-part first, one part at a time: the
+    /// first part waits until the others have taken every step of the rollout.
+    struct Starving {
+        parts: Vec<crate::env::cn::CnVecEnv>,
+        buffers: Vec<StepBuffers>,
+        pending: Vec<Option<Vec<i64>>>,
+        starts: Vec<usize>,
+        info: EnvInfo,
+        envs: usize,
+    }
+
+    impl Starving {
+        fn new(sizes: &[usize]) -> Starving {
+            let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
+            let crate::scenario::EnvConfig::Cn(cn) = scenario.env else { unreachable!("dcn-2 is CN") };
+            let mut starts = vec![0];
+            for size in sizes {
+                starts.push(starts.last().unwrap() + size);
+            }
+            let parts: Vec<_> = sizes
+                .iter()
+                .zip(&starts)
+                .map(|(&size, &start)| {
+                    crate::env::cn::CnVecEnv::with_first_index(
+                        cn.clone(),
+                        size,
+                        3,
+                        start as u64,
+                        crate::seeding::Stream::Env,
+                    )
+                    .unwrap()
+                })
+                .collect();
+            let info = parts[0].info().clone();
+            let buffers = sizes.iter().map(|&size| StepBuffers::new(&info, size)).collect();
+            Starving { pending: vec![None; sizes.len()], buffers, parts, envs: starts.pop().unwrap(), starts, info }
+        }
+
+        /// Copies part `p`'s buffers into its rows of `out`.
+        fn write(&self, p: usize, out: &mut StepBuffers) {
+            let (b, e0) = (&self.buffers[p], self.starts[p]);
+            let (n, o, s) = (self.info.n_agents, self.info.obs_dim, self.info.state_dim);
+            let rows = b.num_envs;
+            out.obs[e0 * n * o..(e0 + rows) * n * o].copy_from_slice(&b.obs);
+            out.state[e0 * s..(e0 + rows) * s].copy_from_slice(&b.state);
+            out.final_state[e0 * s..(e0 + rows) * s].copy_from_slice(&b.final_state);
+            out.reward[e0 * n..(e0 + rows) * n].copy_from_slice(&b.reward);
+            out.terminated[e0..e0 + rows].copy_from_slice(&b.terminated);
+            out.truncated[e0..e0 + rows].copy_from_slice(&b.truncated);
+            out.episodes.extend(b.episodes.iter().map(|ep| EpisodeStats { env_index: ep.env_index + e0, ..*ep }));
+        }
+    }
+
+    impl VecEnv for Starving {
+        fn info(&self) -> &EnvInfo {
+            &self.info
+        }
+        fn num_envs(&self) -> usize {
+            self.envs
+        }
+        fn reset(&mut self, out: &mut StepBuffers) -> Result<()> {
+            out.episodes.clear();
+            for p in 0..self.parts.len() {
+                self.parts[p].reset(&mut self.buffers[p])?;
+                self.write(p, out);
+            }
+            Ok(())
+        }
+        fn step(&mut self, _: Actions<'_>, _: &mut StepBuffers) -> Result<()> {
+            unreachable!("the runner steps parts")
+        }
+        fn parts(&self) -> Vec<Range<usize>> {
+            self.starts.iter().zip(&self.parts).map(|(&s, p)| s..s + p.num_envs()).collect()
+        }
+        fn send(&mut self, part: usize, actions: Actions<'_>, _: &mut StepBuffers) -> Result<()> {
+            let Actions::Discrete(actions) = actions else { unreachable!("dcn is discrete") };
+            assert!(self.pending[part].is_none(), "part {part} was sent twice");
+            self.pending[part] = Some(actions.to_vec());
+            Ok(())
+        }
+        fn receive(&mut self, out: &mut StepBuffers) -> Result<Vec<usize>> {
+            out.episodes.clear();
+            let p = (0..self.parts.len()).rev().find(|&p| self.pending[p].is_some()).expect("a part was sent");
+            let actions = self.pending[p].take().unwrap();
+            self.parts[p].step(Actions::Discrete(&actions), &mut self.buffers[p])?;
+            self.write(p, out);
+            Ok(vec![p])
+        }
+    }
+
+    #[test]
+    fn parts_that_answer_in_any_order_make_the_lockstep_rollout() {
+        for variant in [Variant::Mappo, Variant::Cos] {
+            let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
+            let lockstep = crate::env::cn::CnVecEnv::with_first_index(
+                match scenario.env {
+                    crate::scenario::EnvConfig::Cn(cn) => cn,
+                    _ => unreachable!(),
+                },
+                5,
+                3,
+                0,
+                crate::seeding::Stream::Env,
+            )
+            .unwrap();
+            let config = TrainConfig { variant, context_length: 2, ..Default::default() };
+            let vs = VarStore::new(tch::Device::Cpu);
+            let policy = Policy::new(&vs.root(), lockstep.info(), &config);
+            let mut rollouts = Vec::new();
+            let mut a = Runner::new(lockstep, &policy, 2).unwrap();
+            let mut b = Runner::new(Starving::new(&[2, 1, 2]), &policy, 2).unwrap();
+            for _ in 0..2 {
+                tch::manual_seed(11);
+                let (r, ep_a) = a.collect(&policy, 30, 1.0, None, true).unwrap();
+                tch::manual_seed(11);
+                let (s, ep_b) = b.collect(&policy, 30, 1.0, None, true).unwrap();
+                let (mut ep_a, mut ep_b) = (ep_a, ep_b);
+                ep_a.sort_by_key(|e| (e.env_index, e.length));
+                ep_b.sort_by_key(|e| (e.env_index, e.length));
+                assert_eq!(ep_a, ep_b, "{}: the same episodes", variant.name());
+                rollouts.push((r, s));
+            }
+            for (r, s) in &rollouts {
+                let name = variant.name();
+                assert_eq!(r.actions, s.actions, "{name}: actions");
+                assert!(r.obs.allclose(&s.obs, 1e-6, 1e-6, false), "{name}: observations");
+                assert!(r.state.allclose(&s.state, 1e-6, 1e-6, false), "{name}: states");
+                assert!(r.hidden.allclose(&s.hidden, 1e-5, 1e-5, false), "{name}: recurrent states");
+                assert!(r.log_probs.allclose(&s.log_probs, 1e-5, 1e-5, false), "{name}: log-probs");
+                assert_eq!(r.masks, s.masks, "{name}: masks");
+                assert_eq!(r.rewards, s.rewards, "{name}: rewards");
+                assert_eq!(r.dones, s.dones, "{name}: dones");
+                let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| (a - b).abs() < 1e-4);
+                assert!(close(&r.values, &s.values) && close(&r.next_values, &s.next_values), "{name}: values");
+                if let (Some(x), Some(y)) = (&r.tokens, &s.tokens) {
+                    assert!(x.allclose(y, 1e-6, 1e-6, false), "{name}: history tokens");
+                    assert_eq!(r.group_index, s.group_index, "{name}: groups");
+                }
+            }
+            assert!(rollouts[0].0.dones.iter().any(|&d| d), "some episode ends within the rollouts");
         }
     }
 }

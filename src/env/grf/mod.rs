@@ -98,6 +98,9 @@ pub struct GrfVecEnv {
     health: Health,
     /// The last error a lost worker reported, for the log.
     last_loss: Option<String>,
+    /// Outcomes not yet taken by `receive`: in-process parts run as they are sent, and a worker
+    /// that cannot be written to is lost at once.
+    settled: Vec<(usize, Outcome)>,
 }
 
 impl GrfVecEnv {
@@ -132,6 +135,7 @@ impl GrfVecEnv {
             score: vec![Score::default(); num_envs],
             health: Health::default(),
             last_loss: None,
+            settled: Vec::new(),
         })
     }
 
@@ -175,13 +179,25 @@ impl GrfVecEnv {
             .collect()
     }
 
+    /// The environments of each part of the batch (one per worker; all of them in-process).
+    fn ranges(&self) -> Vec<Range<usize>> {
+        match &self.backend {
+            Backend::InProcess(batch) => std::iter::once(0..batch.len()).collect(),
+            Backend::Workers { ranges, .. } => ranges.clone(),
+        }
+    }
+
+    fn range(&self, p: usize) -> Range<usize> {
+        match &self.backend {
+            Backend::InProcess(batch) => 0..batch.len(),
+            Backend::Workers { ranges, .. } => ranges[p].clone(),
+        }
+    }
+
     /// Runs `request_of(range)` on every part of the batch and returns each part's outcome,
     /// replacing lost workers (their parts come back reset, marked `lost`).
     fn run(&mut self, request_of: &dyn Fn(&GrfVecEnv, Range<usize>) -> Request) -> Result<Vec<Part>> {
-        let ranges: Vec<Range<usize>> = match &self.backend {
-            Backend::InProcess(batch) => std::iter::once(0..batch.len()).collect(),
-            Backend::Workers { ranges, .. } => ranges.clone(),
-        };
+        let ranges = self.ranges();
         let requests: Vec<Option<Request>> = ranges.iter().map(|r| Some(request_of(self, r.clone()))).collect();
         let outcomes: Vec<Option<Outcome>> = match &mut self.backend {
             Backend::InProcess(batch) => {
@@ -197,30 +213,126 @@ impl GrfVecEnv {
             }
         };
         let mut parts = Vec::with_capacity(ranges.len());
-        for (w, (range, outcome)) in ranges.into_iter().zip(outcomes).enumerate() {
-            let (reply, lost) = match outcome {
-                Some(Outcome::Done(reply)) => (reply, false),
-                Some(Outcome::Lost(why)) => {
-                    self.health.restarts += 1;
-                    self.health.dropped_episodes += range.len() as u64;
-                    self.last_loss = Some(why);
-                    let seeds = self.reset_seeds(range.clone());
-                    let Backend::Workers { pool, .. } = &mut self.backend else {
-                        unreachable!("only workers are lost")
-                    };
-                    (pool.restart(w, seeds)?, true)
-                }
-                None => bail!("no outcome for worker {w}"),
-            };
-            match reply {
-                Reply::Batch(step) if step.has_shape(range.len(), self.info.n_agents) => {
-                    parts.push(Part { range, step, lost })
-                }
-                Reply::Batch(_) => bail!("worker {w} answered with arrays of the wrong sizes"),
-                Reply::Failed { message } => bail!("the gfootball engine failed: {message}"),
-            }
+        for (w, outcome) in outcomes.into_iter().enumerate() {
+            let Some(outcome) = outcome else { bail!("no outcome for worker {w}") };
+            parts.push(self.part(w, outcome)?);
         }
         Ok(parts)
+    }
+
+    /// What part `w`'s outcome amounts to; a lost worker is replaced and its environments reset.
+    fn part(&mut self, w: usize, outcome: Outcome) -> Result<Part> {
+        let range = self.range(w);
+        let (reply, lost) = match outcome {
+            Outcome::Done(reply) => (reply, false),
+            Outcome::Lost(why) => {
+                self.health.restarts += 1;
+                self.health.dropped_episodes += range.len() as u64;
+                self.last_loss = Some(why);
+                let seeds = self.reset_seeds(range.clone());
+                let Backend::Workers { pool, .. } = &mut self.backend else { unreachable!("only workers are lost") };
+                (pool.restart(w, seeds)?, true)
+            }
+        };
+        match reply {
+            Reply::Batch(step) if step.has_shape(range.len(), self.info.n_agents) => Ok(Part { range, step, lost }),
+            Reply::Batch(_) => bail!("worker {w} answered with arrays of the wrong sizes"),
+            Reply::Failed { message } => bail!("the gfootball engine failed: {message}"),
+        }
+    }
+
+    /// Writes one part's step into `out` and appends the episodes that ended in it.
+    fn absorb(&mut self, Part { range, step, lost }: Part, out: &mut StepBuffers) {
+        let n = self.info.n_agents;
+        let width = n * OBS_DIM;
+        for (k, e) in range.enumerate() {
+            let obs = &step.obs[k * width..(k + 1) * width];
+            if lost {
+                // A lost worker: the step never happened. The episode is cut where the last
+                // observation left it (bootstrapped as a truncation), and dropped.
+                let state = out.state[e * STATE_DIM..(e + 1) * STATE_DIM].to_vec();
+                out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM].copy_from_slice(&state);
+                out.reward[e * n..(e + 1) * n].fill(0.0);
+                out.terminated[e] = false;
+                out.truncated[e] = true;
+                self.write_obs(e, obs, out);
+                continue;
+            }
+            let team: f32 = step.reward[k * n..(k + 1) * n].iter().sum();
+            out.reward[e * n..(e + 1) * n].fill(team);
+            self.episode_return[e] += f64::from(team);
+            self.episode_length[e] += 1;
+            let score = step.score_reward[k];
+            if score > 0.0 {
+                self.score[e].goals_for += 1;
+            } else if score < 0.0 {
+                self.score[e].goals_against += 1;
+            }
+            let done = step.done[k];
+            let truncated = done && self.episode_length[e] >= self.info.episode_limit && score == 0.0;
+            out.terminated[e] = done && !truncated;
+            out.truncated[e] = truncated;
+            if done {
+                global_state(
+                    &step.final_obs[k * width..(k + 1) * width],
+                    &mut out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM],
+                );
+                out.episodes.push(EpisodeStats {
+                    env_index: e,
+                    episode_return: self.episode_return[e],
+                    length: self.episode_length[e],
+                    end_step: self.episode_length[e],
+                    success: score > 0.0,
+                    score: Some(self.score[e]),
+                });
+                self.begin_episode(e);
+                self.next_seed(e);
+            }
+            self.write_obs(e, obs, out);
+        }
+    }
+
+    /// Takes the parts whose steps are done (waiting for one if none is), writes them into
+    /// `out` and appends their episodes; returns the parts.
+    fn take_done(&mut self, out: &mut StepBuffers) -> Result<Vec<usize>> {
+        let mut outcomes = std::mem::take(&mut self.settled);
+        if let Backend::Workers { pool, .. } = &mut self.backend {
+            if outcomes.is_empty() || pool.in_flight() {
+                outcomes.extend(if outcomes.is_empty() { pool.receive() } else { pool.receive_ready() });
+            }
+        }
+        let mut parts = Vec::with_capacity(outcomes.len());
+        for (w, outcome) in outcomes {
+            let part = self.part(w, outcome)?;
+            self.absorb(part, out);
+            parts.push(w);
+        }
+        out.episodes.sort_by_key(|e| e.env_index);
+        Ok(parts)
+    }
+
+    /// Starts a step of part `p` with its environments' actions.
+    fn send_part(&mut self, p: usize, actions: &[i64]) -> Result<()> {
+        if let Some(a) = actions.iter().find(|&&a| !(0..ACTIONS as i64).contains(&a)) {
+            bail!("action {a} is not one of gfootball's {ACTIONS} actions (0..{ACTIONS})");
+        }
+        let request = Request::Step {
+            actions: actions.iter().map(|&a| a as u8).collect(),
+            next_seeds: self.peek_seeds(self.range(p)),
+        };
+        match &mut self.backend {
+            Backend::InProcess(batch) => {
+                let step = batch.serve(&request)?;
+                self.settled.push((p, Outcome::Done(Reply::Batch(step.clone()))));
+            }
+            Backend::Workers { pool, .. } => {
+                let timeout = pool.step_timeout();
+                if let Some(lost) = pool.send(p, &request, timeout) {
+                    self.settled.push((p, lost));
+                }
+            }
+        }
+        Ok(())
     }
 
     fn write_obs(&self, e: usize, obs: &[f32], out: &mut StepBuffers) {
@@ -284,60 +396,37 @@ impl VecEnv for GrfVecEnv {
             bail!("action {a} is not one of gfootball's {ACTIONS} actions (0..{ACTIONS})");
         }
         let n = self.info.n_agents;
-        let parts = self.run(&|env, range| Request::Step {
-            actions: actions[range.start * n..range.end * n].iter().map(|&a| a as u8).collect(),
-            next_seeds: env.peek_seeds(range),
-        })?;
-        let width = n * OBS_DIM;
-        out.episodes.clear();
-        for Part { range, step, lost } in parts {
-            for (k, e) in range.enumerate() {
-                let obs = &step.obs[k * width..(k + 1) * width];
-                if lost {
-                    // A lost worker: the step never happened. The episode is cut where the
-                    // last observation left it (bootstrapped as a truncation), and dropped.
-                    let state = out.state[e * STATE_DIM..(e + 1) * STATE_DIM].to_vec();
-                    out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM].copy_from_slice(&state);
-                    out.reward[e * n..(e + 1) * n].fill(0.0);
-                    out.terminated[e] = false;
-                    out.truncated[e] = true;
-                    self.write_obs(e, obs, out);
-                    continue;
-                }
-                let team: f32 = step.reward[k * n..(k + 1) * n].iter().sum();
-                out.reward[e * n..(e + 1) * n].fill(team);
-                self.episode_return[e] += f64::from(team);
-                self.episode_length[e] += 1;
-                let score = step.score_reward[k];
-                if score > 0.0 {
-                    self.score[e].goals_for += 1;
-                } else if score < 0.0 {
-                    self.score[e].goals_against += 1;
-                }
-                let done = step.done[k];
-                let truncated = done && self.episode_length[e] >= self.info.episode_limit && score == 0.0;
-                out.terminated[e] = done && !truncated;
-                out.truncated[e] = truncated;
-                if done {
-                    global_state(
-                        &step.final_obs[k * width..(k + 1) * width],
-                        &mut out.final_state[e * STATE_DIM..(e + 1) * STATE_DIM],
-                    );
-                    out.episodes.push(EpisodeStats {
-                        env_index: e,
-                        episode_return: self.episode_return[e],
-                        length: self.episode_length[e],
-                        end_step: self.episode_length[e],
-                        success: score > 0.0,
-                        score: Some(self.score[e]),
-                    });
-                    self.begin_episode(e);
-                    self.next_seed(e);
-                }
-                self.write_obs(e, obs, out);
-            }
+        let ranges = self.ranges();
+        for (p, range) in ranges.iter().enumerate() {
+            self.send_part(p, &actions[range.start * n..range.end * n])?;
         }
+        out.episodes.clear();
+        let mut left = ranges.len();
+        while left > 0 {
+            left -= self.take_done(out)?.len();
+        }
+        out.episodes.sort_by_key(|e| e.env_index);
         Ok(())
+    }
+
+    fn parts(&self) -> Vec<Range<usize>> {
+        self.ranges()
+    }
+
+    fn send(&mut self, part: usize, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
+        check_buffers(&self.info, self.num_envs(), out)?;
+        if part >= self.parts().len() {
+            bail!("no part {part} in this batch of {} parts", self.parts().len());
+        }
+        let range = self.range(part);
+        check_action_shape(&self.info, range.len(), actions)?;
+        let Actions::Discrete(actions) = actions else { unreachable!("checked: GRF actions are discrete") };
+        self.send_part(part, actions)
+    }
+
+    fn receive(&mut self, out: &mut StepBuffers) -> Result<Vec<usize>> {
+        out.episodes.clear();
+        self.take_done(out)
     }
 
     fn health(&self) -> Health {

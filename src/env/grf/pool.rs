@@ -1,5 +1,6 @@
-//! Worker processes: spawning, sending every request before gathering any reply (so all engines
-//! run at once), noticing a worker that died or hangs, and killing them all on drop.
+//! Worker processes: spawning, sending each its request and taking every reply as it comes (so
+//! no engine waits for another), noticing a worker that died or hangs, and killing them all on
+//! drop.
 
 use std::io::{BufReader, BufWriter};
 use std::path::PathBuf;
@@ -51,6 +52,9 @@ struct Worker {
     /// Bumped at every restart, so that a late line from a dead worker's reader is ignored.
     generation: u64,
     envs: usize,
+    /// When the reply to the request in flight is due, and the time it was given; none: nothing
+    /// in flight.
+    due: Option<(Instant, Duration)>,
 }
 
 type Message = (usize, u64, Result<Option<Reply>>);
@@ -61,13 +65,16 @@ pub struct WorkerPool {
     workers: Vec<Worker>,
     replies: Receiver<Message>,
     sender: Sender<Message>,
+    /// Outcomes that came in while one worker was waited for alone (a restart), not yet taken.
+    early: Vec<(usize, Outcome)>,
 }
 
 impl WorkerPool {
     /// Starts one worker per entry of `envs_per_worker`, hosting that many environments.
     pub fn start(config: &GrfConfig, envs_per_worker: &[usize], options: PoolOptions) -> Result<WorkerPool> {
         let (sender, replies) = channel();
-        let mut pool = WorkerPool { config: config.clone(), options, workers: Vec::new(), replies, sender };
+        let mut pool =
+            WorkerPool { config: config.clone(), options, workers: Vec::new(), replies, sender, early: Vec::new() };
         for (w, &envs) in envs_per_worker.iter().enumerate() {
             let worker = pool.spawn(w, envs, 0)?;
             pool.workers.push(worker);
@@ -126,44 +133,123 @@ impl WorkerPool {
                 }
             })
             .context("cannot start a worker reader thread")?;
-        Ok(Worker { child, stdin, generation, envs })
+        Ok(Worker { child, stdin, generation, envs, due: None })
+    }
+
+    /// Sends `request` to worker `w`, which must have none in flight; its reply is owed within
+    /// `timeout`. A worker that cannot be written to is lost at once (the outcome is returned).
+    pub fn send(&mut self, w: usize, request: &Request, timeout: Duration) -> Option<Outcome> {
+        debug_assert!(self.workers[w].due.is_none(), "worker {w} already has a request in flight");
+        match write_request(&mut self.workers[w].stdin, request) {
+            Ok(()) => {
+                self.workers[w].due = Some((Instant::now() + timeout, timeout));
+                None
+            }
+            Err(e) => Some(Outcome::Lost(self.kill(w, &format!("cannot send to it ({e})")))),
+        }
+    }
+
+    /// Whether any worker owes a reply.
+    pub fn in_flight(&self) -> bool {
+        self.workers.iter().any(|w| w.due.is_some())
+    }
+
+    /// The workers whose requests are done, each once: those that came in while one worker was
+    /// waited for alone, or else at least one (waiting for it), and every other answer already
+    /// there.
+    pub fn receive(&mut self) -> Vec<(usize, Outcome)> {
+        if self.early.is_empty() {
+            self.wait()
+        } else {
+            self.receive_ready()
+        }
+    }
+
+    /// The outcomes already there, without waiting.
+    pub fn receive_ready(&mut self) -> Vec<(usize, Outcome)> {
+        let mut done = std::mem::take(&mut self.early);
+        done.extend(self.drain());
+        done
+    }
+
+    /// Waits until a worker in flight answers or is lost, then takes what else is there.
+    fn wait(&mut self) -> Vec<(usize, Outcome)> {
+        let mut done = Vec::new();
+        while done.is_empty() && self.in_flight() {
+            let due = self.workers.iter().filter_map(|w| w.due.map(|(at, _)| at)).min().expect("one in flight");
+            match self.replies.recv_timeout(due.saturating_duration_since(Instant::now())) {
+                Ok(message) => done.extend(self.accept(message)),
+                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => done.extend(self.expire()),
+            }
+        }
+        done.extend(self.drain());
+        done
+    }
+
+    fn drain(&mut self) -> Vec<(usize, Outcome)> {
+        let mut done = Vec::new();
+        while let Ok(message) = self.replies.try_recv() {
+            done.extend(self.accept(message));
+        }
+        done
+    }
+
+    /// Waits for worker `w`'s answer only; the others that answer meanwhile are kept for the
+    /// next [`receive`](Self::receive).
+    fn receive_from(&mut self, w: usize) -> Outcome {
+        loop {
+            if let Some(k) = self.early.iter().position(|(from, _)| *from == w) {
+                return self.early.swap_remove(k).1;
+            }
+            if self.workers[w].due.is_none() {
+                return Outcome::Lost(format!("worker {w} was waited for with no request in flight"));
+            }
+            let done = self.wait();
+            self.early.extend(done);
+        }
+    }
+
+    /// A message from a reader thread: the outcome it means for its worker, unless it is stale
+    /// (a replaced worker's, or an answer nobody waits for).
+    fn accept(&mut self, (w, generation, reply): Message) -> Option<(usize, Outcome)> {
+        if generation != self.workers[w].generation || self.workers[w].due.is_none() {
+            return None;
+        }
+        self.workers[w].due = None;
+        let outcome = match reply {
+            Ok(Some(reply)) => Outcome::Done(reply),
+            Ok(None) => Outcome::Lost(self.kill(w, "it exited")),
+            Err(e) => Outcome::Lost(self.kill(w, &format!("its reply was unreadable ({e:#})"))),
+        };
+        Some((w, outcome))
+    }
+
+    /// Kills every worker whose reply is overdue.
+    fn expire(&mut self) -> Vec<(usize, Outcome)> {
+        let now = Instant::now();
+        let overdue: Vec<(usize, Duration)> = (0..self.workers.len())
+            .filter_map(|w| self.workers[w].due.filter(|&(at, _)| at <= now).map(|(_, given)| (w, given)))
+            .collect();
+        overdue
+            .into_iter()
+            .map(|(w, given)| {
+                let why = format!("it did not answer within {:.0} s", given.as_secs_f64());
+                (w, Outcome::Lost(self.kill(w, &why)))
+            })
+            .collect()
     }
 
     /// Sends `requests[w]` to every worker `w` that has one, then gathers the replies.
     pub fn round(&mut self, requests: &[Option<Request>], timeout: Duration) -> Vec<Option<Outcome>> {
         let mut outcomes: Vec<Option<Outcome>> = (0..self.workers.len()).map(|_| None).collect();
-        let mut waiting = 0;
         for (w, request) in requests.iter().enumerate() {
-            let Some(request) = request else { continue };
-            match write_request(&mut self.workers[w].stdin, request) {
-                Ok(()) => waiting += 1,
-                Err(e) => outcomes[w] = Some(Outcome::Lost(self.kill(w, &format!("cannot send to it ({e})")))),
+            if let Some(request) = request {
+                outcomes[w] = self.send(w, request, timeout);
             }
         }
-        let deadline = Instant::now() + timeout;
-        while waiting > 0 {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match self.replies.recv_timeout(left) {
-                Ok((w, generation, reply)) => {
-                    if generation != self.workers[w].generation || outcomes[w].is_some() {
-                        continue;
-                    }
-                    waiting -= 1;
-                    outcomes[w] = Some(match reply {
-                        Ok(Some(reply)) => Outcome::Done(reply),
-                        Ok(None) => Outcome::Lost(self.kill(w, "it exited")),
-                        Err(e) => Outcome::Lost(self.kill(w, &format!("its reply was unreadable ({e:#})"))),
-                    });
-                }
-                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => {
-                    for (w, request) in requests.iter().enumerate() {
-                        if request.is_some() && outcomes[w].is_none() {
-                            let why = format!("it did not answer within {:.0} s", timeout.as_secs_f64());
-                            outcomes[w] = Some(Outcome::Lost(self.kill(w, &why)));
-                        }
-                    }
-                    break;
-                }
+        for (w, request) in requests.iter().enumerate() {
+            if request.is_some() && outcomes[w].is_none() {
+                outcomes[w] = Some(self.receive_from(w));
             }
         }
         outcomes
@@ -173,6 +259,7 @@ impl WorkerPool {
     fn kill(&mut self, w: usize, why: &str) -> String {
         let worker = &mut self.workers[w];
         let _ = worker.child.kill();
+        worker.due = None;
         let status = worker.child.wait().map(|s| s.to_string()).unwrap_or_else(|e| e.to_string());
         worker.generation += 1;
         format!("worker {w} (pid {}) was lost: {why}; {status}", worker.child.id())
