@@ -83,23 +83,36 @@ impl GrfBench {
         Ok(Rate { what: "bridge, worker pool".into(), processes: workers, envs, steps_per_s: self.drive(env)? })
     }
 
-    /// Steps `env` with random actions: a warm-up, then the measured window.
+    /// Steps `env` with random actions as the trainer does, each worker stepping again as soon
+    /// as it answers: a warm-up, then the measured window.
     fn drive(&self, mut env: GrfVecEnv) -> Result<f64> {
         let (info, envs) = (env.info().clone(), env.num_envs());
         let mut out = StepBuffers::new(&info, envs);
         env.reset(&mut out)?;
         let mut rng = seeding::rng(0, Stream::Bench, 2);
         let rows = envs * info.n_agents;
-        let pool: Vec<Vec<i64>> =
-            (0..16).map(|_| (0..rows).map(|_| rng.random_range(0..ACTIONS as i64)).collect()).collect();
+        let pool: Vec<i64> = (0..16 * rows).map(|_| rng.random_range(0..ACTIONS as i64)).collect();
+        let parts = env.parts();
+        let mut sent = 0usize;
+        let mut send = |env: &mut GrfVecEnv, out: &mut StepBuffers, p: usize| -> Result<()> {
+            let len = parts[p].len() * info.n_agents;
+            let start = (sent * rows + parts[p].start * info.n_agents) % (pool.len() - len);
+            sent += 1;
+            env.send(p, Actions::Discrete(&pool[start..start + len]), out)
+        };
+        for p in 0..parts.len() {
+            send(&mut env, &mut out, p)?;
+        }
         let mut run_for = |duration: Duration| -> Result<f64> {
             let start = Instant::now();
             let mut steps = 0usize;
             while start.elapsed() < duration {
-                env.step(Actions::Discrete(&pool[steps % pool.len()]), &mut out)?;
-                steps += 1;
+                for p in env.receive(&mut out)? {
+                    steps += parts[p].len();
+                    send(&mut env, &mut out, p)?;
+                }
             }
-            Ok((steps * envs) as f64 / start.elapsed().as_secs_f64())
+            Ok(steps as f64 / start.elapsed().as_secs_f64())
         };
         run_for(Duration::from_secs_f64(self.warmup_s))?;
         run_for(Duration::from_secs_f64(self.seconds))
@@ -207,8 +220,9 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
         }
         .min(run.num_envs);
         let engine = GrfBench { envs_per_worker: run.num_envs.div_ceil(workers), ..bench.clone() };
-        let (mut costs, mut shares) = (Vec::new(), Vec::new());
+        let (mut costs, mut shares, mut of_plain) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..spec.rounds {
+            let plain_w = bench.plain(w)?;
             let alone = engine.pool(workers)?;
             let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, run.threads, workers)?;
             let mut rates: Vec<f64> = rows.iter().map(|r| r.steps_per_s).collect();
@@ -218,20 +232,25 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
             let env: f64 = rows.iter().map(|r| r.env_s).sum();
             let total: f64 = rows.iter().map(|r| r.collect_s + r.update_s).sum();
             shares.push(1.0 - env / total);
+            of_plain.push(whole / plain_w.steps_per_s);
             println!(
-                "train {} {}: {whole:.1} env steps/s; its {} envs on {workers} workers alone: {:.1} ({:+.1}%); \
-                 time outside the engines in the same updates: {:.1}%",
+                "train {} {}: {whole:.1} env steps/s = {:.3} of {w} plain loops ({:.1}); its {} envs on {workers} \
+                 workers alone: {:.1} ({:+.1}%); time outside the engines in the same updates: {:.1}%",
                 spec.scenario,
                 variant.name(),
+                of_plain[of_plain.len() - 1],
+                plain_w.steps_per_s,
                 workers * engine.envs_per_worker,
                 alone.steps_per_s,
-                100.0 * costs[costs.len() - 1],
+                -100.0 * costs[costs.len() - 1],
                 100.0 * shares[shares.len() - 1]
             );
         }
         println!(
-            "median learner cost, {}: {:.1}% of each update outside the engines (goal < 10%); {:.1}% against the pool measured alone",
+            "median {}: the training loop at {:.3} of {w} plain loops (goal >= 0.85); {:.1}% of each update outside \
+             the engines (goal < 10%); {:.1}% slower than the pool alone",
             variant.name(),
+            median(&mut of_plain),
             100.0 * median(&mut shares),
             100.0 * median(&mut costs)
         );

@@ -73,6 +73,12 @@ pub struct Runner<E: VecEnv> {
     keeps_history: bool,
     /// `[B]` or `[B, A]`: the actions last sent (they enter the next history token).
     last_actions: Tensor,
+    /// Parts sent and not yet answered.
+    in_flight: usize,
+    /// How many answered parts the policy waits for before it acts: every call costs the same
+    /// fixed overhead whatever its rows, and the trainer shares the cores with the engines. As
+    /// long as two parts per core are still stepping, the cores stay busy meanwhile.
+    batch_parts: usize,
 }
 
 impl<E: VecEnv> Runner<E> {
@@ -88,8 +94,12 @@ impl<E: VecEnv> Runner<E> {
                 Tensor::zeros([b, dim as i64], (Kind::Float, tch::Device::Cpu))
             }
         };
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let batch_parts = env.parts().len().saturating_sub(2 * cores).max(1);
         Ok(Runner {
             last_actions,
+            in_flight: 0,
+            batch_parts,
             out,
             hidden: initial_hidden(b, policy.hidden_dim),
             masks: Tensor::zeros([b], (Kind::Float, tch::Device::Cpu)),
@@ -188,6 +198,7 @@ impl<E: VecEnv> Runner<E> {
                 Actions::Continuous(&continuous)
             };
             self.env.send(*p, actions_in, &mut self.out)?;
+            self.in_flight += 1;
         }
         self.env_seconds += started.elapsed().as_secs_f64();
         Ok(())
@@ -195,9 +206,21 @@ impl<E: VecEnv> Runner<E> {
 
     /// Waits for parts to finish their steps and updates their agents' state from the outcome;
     /// returns the parts.
-    fn receive(&mut self) -> Result<Vec<usize>> {
+    /// Waits until `at_least` parts (at most those in flight) have answered; their episodes are
+    /// in `out.episodes`.
+    fn receive(&mut self, at_least: usize) -> Result<Vec<usize>> {
         let started = std::time::Instant::now();
-        let done = self.env.receive(&mut self.out)?;
+        let mut done = Vec::new();
+        let mut episodes = Vec::new();
+        while done.len() < at_least.min(self.in_flight) {
+            let answered = self.env.receive(&mut self.out)?;
+            anyhow::ensure!(!answered.is_empty(), "the environments answered no step");
+            self.in_flight -= answered.len();
+            done.extend(answered);
+            episodes.append(&mut self.out.episodes);
+        }
+        episodes.sort_by_key(|e| e.env_index);
+        self.out.episodes = episodes;
         self.env_seconds += started.elapsed().as_secs_f64();
         let parts = self.env.parts();
         let envs: Vec<Range<usize>> = done.iter().map(|&p| parts[p].clone()).collect();
@@ -226,16 +249,7 @@ impl<E: VecEnv> Runner<E> {
     fn env_step(&mut self, actions: &Tensor) -> Result<()> {
         let parts: Vec<(usize, Range<usize>)> = self.env.parts().into_iter().enumerate().collect();
         self.send(&parts, actions)?;
-        let mut left = parts.len();
-        let mut episodes = Vec::new();
-        while left > 0 {
-            let done = self.receive()?;
-            anyhow::ensure!(!done.is_empty(), "the environments answered no step");
-            left -= done.len();
-            episodes.extend(self.out.episodes.drain(..));
-        }
-        episodes.sort_by_key(|e| e.env_index);
-        self.out.episodes = episodes;
+        self.receive(parts.len())?;
         Ok(())
     }
 
@@ -338,8 +352,7 @@ impl<E: VecEnv> Runner<E> {
                 }
                 self.send(&acting, &step.actions)?;
             }
-            ready = self.receive()?;
-            anyhow::ensure!(!ready.is_empty(), "the environments answered no step");
+            ready = self.receive(self.batch_parts)?;
             let truncated = ready.iter().any(|&p| parts[p].clone().any(|e| self.out.truncated[e]));
             let final_values = if bootstrap_truncated && truncated {
                 let finals = Tensor::from_slice(&self.out.final_state).view([envs as i64, -1]);
