@@ -157,7 +157,7 @@ pub trait VecEnv {
     /// The parts of the batch that can step on their own (one per worker process), as ranges of
     /// environments; by default the whole batch is one part.
     fn parts(&self) -> Vec<Range<usize>> {
-        vec![0..self.num_envs()]
+        std::iter::once(0..self.num_envs()).collect()
     }
     /// Starts a step of part `part`: `actions` holds its environments' only. What it produces is
     /// written by [`receive`](Self::receive). By default (one part) the batch steps at once.
