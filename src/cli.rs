@@ -33,7 +33,7 @@ pub enum Command {
         scenario: String,
         #[arg(long, value_delimiter = ',', default_value = "cos,mappo")]
         variants: Vec<Variant>,
-        /// `A..B` (B excluded) or a list, e.g. `0..10` or `0,3,7`.
+        /// `A..B` (B excluded: `0..3` is seeds 0, 1 and 2) or a list, e.g. `0,3,7`.
         #[arg(long, default_value = "0..3")]
         seeds: String,
         /// Runs at a time, each its own process.
@@ -68,6 +68,14 @@ pub enum Command {
     /// Benchmarks that print figures and ratios against peers measured in the same run.
     #[command(subcommand)]
     Bench(Bench),
+    /// Print the training configuration `train` would run (TOML, a scenario's [train] table form),
+    /// with the scenario's defaults and these flags applied.
+    Config {
+        /// A built-in scenario name or a path to a scenario .toml file.
+        scenario: String,
+        #[command(flatten)]
+        overrides: Overrides,
+    },
     /// List the built-in scenarios with their shapes.
     Scenarios,
     /// Check the set-up: libtorch, the embedded Python bound to .venv, the gfootball engine.
@@ -85,7 +93,9 @@ pub enum Command {
 
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
-    scenario: String,
+    /// The scenario to evaluate on (default: the one the checkpoint was trained on).
+    #[arg(required_unless_present = "checkpoint")]
+    scenario: Option<String>,
     /// A run folder, or its checkpoints/latest.safetensors.
     #[arg(long, required_unless_present = "random")]
     checkpoint: Option<PathBuf>,
@@ -111,11 +121,9 @@ pub struct EvalArgs {
     cross_scenario: bool,
 }
 
-#[derive(clap::Args, Debug)]
-pub struct TrainArgs {
-    /// A built-in scenario name (3vs1, dcn-4, ...) or a path to a scenario .toml file.
-    #[arg(required_unless_present = "resume")]
-    pub scenario: Option<String>,
+/// The flags that change a scenario's training configuration (`train`, `config`).
+#[derive(clap::Args, Debug, Default)]
+pub struct Overrides {
     #[arg(long, value_enum)]
     pub variant: Option<Variant>,
     #[arg(long)]
@@ -126,7 +134,8 @@ pub struct TrainArgs {
     /// Environments stepped together.
     #[arg(long)]
     pub num_envs: Option<usize>,
-    /// libtorch intra-op threads (default 1, the safe choice on a shared 2-core machine).
+    /// libtorch intra-op threads for acting (default 1: with one thread a CN run is exactly
+    /// reproducible; the update has its own `update_threads`).
     #[arg(long)]
     pub threads: Option<usize>,
     /// Evaluate every so many steps.
@@ -136,16 +145,53 @@ pub struct TrainArgs {
     #[arg(long)]
     pub eval_episodes: Option<usize>,
     /// Set any training option, e.g. `--set combine=product --set jump=0.5` (repeatable; the
-    /// fields of `TrainConfig`, as in a scenario's [train] table).
+    /// fields of `TrainConfig`, as in a scenario's [train] table; `cos-grf config` lists them).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+}
+
+impl Overrides {
+    /// The training configuration `train` would run: the built-in defaults, then the scenario's
+    /// [train] table, then these flags; validated.
+    pub fn resolve(&self, scenario: &Scenario) -> Result<crate::config::TrainConfig> {
+        let mut config = scenario.train.clone().unwrap_or_default();
+        macro_rules! set {
+            ($($flag:ident => $field:ident),*) => { $(if let Some(v) = self.$flag { config.$field = v; })* };
+        }
+        set!(variant => variant, seed => seed, steps => total_steps, num_envs => num_envs, threads => threads,
+             eval_interval => eval_interval, eval_episodes => eval_episodes);
+        for assignment in &self.set {
+            config = config.with_assignment(assignment)?;
+        }
+        config.validate()?;
+        Ok(config)
+    }
+
+    fn any_but_steps(&self) -> bool {
+        self.variant.is_some()
+            || self.seed.is_some()
+            || self.num_envs.is_some()
+            || self.threads.is_some()
+            || self.eval_interval.is_some()
+            || self.eval_episodes.is_some()
+            || !self.set.is_empty()
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// A built-in scenario name (3vs1, dcn-4, ...) or a path to a scenario .toml file.
+    #[arg(required_unless_present = "resume")]
+    pub scenario: Option<String>,
+    #[command(flatten)]
+    pub overrides: Overrides,
     /// Where the run writes (default results/runs/SCENARIO/VARIANT/seedSEED).
     #[arg(long, conflicts_with = "resume")]
     pub run_dir: Option<PathBuf>,
     /// Continue the run in this folder from its last checkpoint.
     #[arg(long)]
     pub resume: Option<PathBuf>,
-    /// No progress bar.
+    /// No progress bar, and no configuration printed at the start.
     #[arg(long)]
     pub quiet: bool,
 }
@@ -312,6 +358,13 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Config { scenario, overrides } => {
+            let scenario = Scenario::load(&scenario)?;
+            let config = overrides.resolve(&scenario)?;
+            println!("# {}: the training configuration `cos-grf train` would run", scenario.name);
+            print!("{}", config_toml(&config)?);
+            Ok(())
+        }
         Command::Doctor => doctor(),
         Command::GrfWorker { envs, config } => {
             let config: crate::scenario::GrfConfig = toml::from_str(&config)?;
@@ -323,24 +376,25 @@ pub fn run(cli: Cli) -> Result<()> {
 fn run_train(args: TrainArgs) -> Result<()> {
     let start = match &args.resume {
         Some(dir) => {
-            if args.variant.is_some() || args.seed.is_some() || args.num_envs.is_some() {
+            if args.overrides.any_but_steps() {
                 bail!("--resume continues a run with its own configuration; only --steps (a new total) may change");
             }
-            Start::Resume { dir: dir.clone(), total_steps: args.steps }
+            Start::Resume { dir: dir.clone(), total_steps: args.overrides.steps }
         }
         None => {
             let scenario = Scenario::load(args.scenario.as_deref().expect("clap requires it"))?;
-            let mut config = scenario.train.clone().unwrap_or_default();
-            macro_rules! set {
-                ($($flag:ident => $field:ident),*) => { $(if let Some(v) = args.$flag { config.$field = v; })* };
-            }
-            set!(variant => variant, seed => seed, steps => total_steps, num_envs => num_envs, threads => threads,
-                 eval_interval => eval_interval, eval_episodes => eval_episodes);
-            for assignment in &args.set {
-                config = config.with_assignment(assignment)?;
-            }
-            config.validate()?;
+            let config = args.overrides.resolve(&scenario)?;
             let dir = args.run_dir.clone().unwrap_or_else(|| train::default_run_dir(&scenario.name, &config));
+            if !args.quiet {
+                println!(
+                    "# {} {} seed {}: the training configuration (also in {}/config.toml)",
+                    scenario.name,
+                    config.variant.name(),
+                    config.seed,
+                    dir.display()
+                );
+                print!("{}", config_toml(&config)?);
+            }
             Start::Fresh { dir, run: Box::new(RunConfig::new(scenario, config)) }
         }
     };
@@ -357,8 +411,20 @@ fn run_train(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// A training configuration as the `[train]` table of a scenario file.
+fn config_toml(config: &crate::config::TrainConfig) -> Result<String> {
+    #[derive(serde::Serialize)]
+    struct Table<'a> {
+        train: &'a crate::config::TrainConfig,
+    }
+    Ok(toml::to_string(&Table { train: config })?)
+}
+
 fn run_random_eval(args: &EvalArgs) -> Result<()> {
-    let scenario = Scenario::load(&args.scenario)?;
+    let Some(name) = &args.scenario else {
+        bail!("eval --random needs a scenario, e.g. `cos-grf eval dcn-4 --random`")
+    };
+    let scenario = Scenario::load(name)?;
     let config = scenario.train.clone().unwrap_or_default();
     let seed = args.eval_seed.unwrap_or(config.eval_seed);
     let results = train::random_episodes(&scenario, args.episodes, seed, &train::Hosting::of(&config, None))?;
@@ -387,9 +453,12 @@ fn report_evaluation(
 }
 
 fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
-    let scenario = Scenario::load(&args.scenario)?;
     let dir = checkpoint::run_dir_of(checkpoint_path);
     let mut run = RunConfig::read(&dir)?;
+    let scenario = match &args.scenario {
+        Some(name) => Scenario::load(name)?,
+        None => run.scenario.clone(),
+    };
     let meta = checkpoint::load_meta(&dir)?;
     if meta.scenario != scenario.name && !args.cross_scenario {
         bail!(

@@ -122,3 +122,51 @@ fn the_benchmark_rejects_bad_input_with_the_fix() {
     assert!(!out.status.success());
     assert!(text(&out.stderr).contains("make bench-venv"), "{}", text(&out.stderr));
 }
+
+#[test]
+fn config_prints_what_train_runs_and_it_parses_back() {
+    let out = cos_grf(&["config", "dcn-4", "--variant", "mappo", "--seed", "3", "--set", "jump=0.5"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let printed: toml::Table = toml::from_str(&text(&out.stdout)).expect("the output is TOML");
+    let parsed: cos_grf::config::TrainConfig = printed["train"].clone().try_into().expect("a [train] table");
+    let scenario = cos_grf::scenario::Scenario::load("dcn-4").unwrap();
+    let want = cos_grf::config::TrainConfig {
+        variant: cos_grf::config::Variant::Mappo,
+        seed: 3,
+        jump: 0.5,
+        ..scenario.train.clone().unwrap()
+    };
+    assert_eq!(parsed, want);
+    assert_eq!(want.actor_lr, 7e-4, "the scenario's [train] table is applied, not only the built-in defaults");
+    let bad = cos_grf(&["config", "dcn-4", "--set", "jumpp=0.5"]);
+    assert!(!bad.status.success());
+    assert!(text(&bad.stderr).contains("--set jumpp: unknown training option"), "{}", text(&bad.stderr));
+}
+
+#[test]
+fn eval_without_a_scenario_uses_the_one_the_checkpoint_records() {
+    let dir = std::env::temp_dir().join(format!("cos-grf-eval-default-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let run_dir = dir.to_str().unwrap();
+    let train = cos_grf(&[
+        "train",
+        "dcn-2",
+        "--variant",
+        "mappo",
+        "--steps",
+        "3200",
+        "--eval-episodes",
+        "4",
+        "--run-dir",
+        run_dir,
+        "--quiet",
+    ]);
+    assert!(train.status.success(), "{}", text(&train.stderr));
+    let eval = cos_grf(&["eval", "--checkpoint", run_dir, "--episodes", "6"]);
+    assert!(eval.status.success(), "{}", text(&eval.stderr));
+    let said = text(&eval.stdout);
+    assert!(said.contains("mappo on dcn-2 after 3200 steps, 6 episodes"), "{said}");
+    let random = cos_grf(&["eval", "--random"]);
+    assert!(!random.status.success(), "--random without a scenario is refused");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

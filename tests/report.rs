@@ -101,7 +101,14 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     let out = root.join("report");
     let written = report::write(&roots, &out, None, false).unwrap();
     let md = std::fs::read_to_string(out.join("end_steps.md")).unwrap();
-    assert!(md.contains("| dcn-4 | 22.00 +/- 1.63 (n=3) | 22.00 +/- 1.00 (n=2) |"), "{md}");
+    // The first table: end step with its 95% interval across seeds (t(2) = 4.303 times the sample
+    // std 2 over sqrt 3; t(1) = 12.706 times sqrt 2 over sqrt 2), the success rate and the return.
+    let first = md.lines().find(|l| l.starts_with("| dcn-4 |")).expect("a dcn-4 row");
+    assert!(
+        first.starts_with("| dcn-4 | 22.00 [17.03, 26.97]; ") && first.contains(" solved; return 220.0 (n=3) |"),
+        "{first}"
+    );
+    assert!(first.contains("| 22.00 [9.29, 34.71]; "), "{first}");
     assert!(md.contains("## Left out") && md.contains("unfinished") && md.contains("repeats seed 0"), "{md}");
     // CoS against MAPPO: end steps 20, 22, 24 against 21, 23. Welch: se^2 = 4/3 + 2/2 = 7/3,
     // df = (7/3)^2 / ((4/3)^2 / 2 + 1) = 2.88, so t(2) = 4.303; the difference is 0.
@@ -123,6 +130,17 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     assert_eq!((cos_cell.runs, cos_cell.seeds.as_str()), (4, "0 1 2 3"));
     let pngs: Vec<&PathBuf> = written.iter().filter(|p| p.extension().is_some_and(|e| e == "png")).collect();
     assert_eq!(pngs.len(), 2, "{written:?}");
+    // A run still going, alone: left out by default, drawn with --include-unfinished.
+    let going = temp_dir("going");
+    fake_run(&going.join("dcn-4/cos/seed0"), Variant::Cos, 0, [25.0, 18.0], false, 7e-4);
+    let left_out = report::write(&[going.clone()], &going.join("report"), None, false).unwrap();
+    assert!(!left_out.iter().any(|p| p.extension().is_some_and(|e| e == "png")), "{left_out:?}");
+    let md = std::fs::read_to_string(going.join("report/end_steps.md")).unwrap();
+    assert!(md.contains("## Left out") && md.contains("unfinished"), "{md}");
+    let drawn = report::write(&[going.clone()], &going.join("report"), None, true).unwrap();
+    assert!(drawn.iter().any(|p| p.ends_with("curves_dcn-4_end_step.png")), "{drawn:?}");
+    let md = std::fs::read_to_string(going.join("report/end_steps.md")).unwrap();
+    assert!(md.contains("| dcn-4 | 18.00; "), "{md}");
     for png in pngs {
         let bytes = std::fs::read(png).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");

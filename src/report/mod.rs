@@ -293,6 +293,25 @@ pub fn curve(runs: &[Run], metric: &dyn Fn(&EvalRow) -> f64) -> Vec<(f64, f64, f
         .collect()
 }
 
+/// `mean [low, high]`: the 95% interval of the mean of `n` seeds whose population standard
+/// deviation is `std` (Student t); the mean alone for one seed.
+fn with_interval(mean: f64, std: f64, n: usize, decimals: usize) -> String {
+    if n < 2 {
+        return format!("{mean:.decimals$}");
+    }
+    let half = t_quantile_95(n - 1) * std / ((n - 1) as f64).sqrt();
+    format!("{mean:.decimals$} [{:.decimals$}, {:.decimals$}]", mean - half, mean + half)
+}
+
+/// [`with_interval`] of a rate, in percent, clamped to 0..100.
+fn with_interval_pct(rate: f64, std: f64, n: usize) -> String {
+    if n < 2 {
+        return format!("{:.0}%", 100.0 * rate);
+    }
+    let half = t_quantile_95(n - 1) * std / ((n - 1) as f64).sqrt();
+    format!("{:.0}% [{:.0}, {:.0}]", 100.0 * rate, (100.0 * (rate - half)).max(0.0), (100.0 * (rate + half)).min(100.0))
+}
+
 /// The Markdown table: scenarios down, variants across.
 pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
     let mut variants: Vec<String> = Vec::new();
@@ -311,7 +330,8 @@ pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
             rows.push(row_name(c));
         }
     }
-    let mut text = String::from("# End steps (final evaluation, mean +/- std across seeds)\n\n");
+    let mut text =
+        String::from("# End steps (final evaluation, mean and 95% interval across seeds), success and return\n\n");
     let _ = writeln!(text, "| scenario | {} |", variants.join(" | "));
     let _ = writeln!(text, "|---|{}", "---|".repeat(variants.len()));
     for row in &rows {
@@ -319,10 +339,14 @@ pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
         for v in &variants {
             match aggregate.cells.iter().find(|c| row_name(c) == *row && c.variant == *v) {
                 Some(c) => {
-                    let mut cell = format!(" {:.2} +/- {:.2} (n={})", c.end_step_mean, c.end_step_std, c.runs);
-                    if c.goals_for_mean.is_some() {
-                        cell += &format!(", win {:.0}% +/- {:.0}", 100.0 * c.success_mean, 100.0 * c.success_std);
-                    }
+                    let outcome = if c.goals_for_mean.is_some() { "won" } else { "solved" };
+                    let cell = format!(
+                        " {}; {} {outcome}; return {:.1} (n={})",
+                        with_interval(c.end_step_mean, c.end_step_std, c.runs, 2),
+                        with_interval_pct(c.success_mean, c.success_std, c.runs),
+                        c.return_mean,
+                        c.runs
+                    );
                     line += &format!("{cell} |");
                 }
                 None => line += " - |",
@@ -331,8 +355,10 @@ pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
         text += &line;
         text.push('\n');
     }
-    text += "\nEach cell: the runs' final evaluations (their `eval.csv` last row), averaged across seeds; ";
-    text += "`std` is the population standard deviation; `n` the number of seeds.\n";
+    text += "\nEach cell: the runs' final evaluations (their `eval.csv` last row), averaged across seeds: the end ";
+    text += "step and the solved (CN) or won (GRF) share of the episodes, each with its 95% interval across seeds ";
+    text += "(Student t, as the curves' bands; none for one seed), and the mean return; `n` the number of seeds. ";
+    text += "Below, `+/-` is the population standard deviation.\n";
     text += "\n| scenario | variant | at step | end step | solved / won | return | seeds |\n|---|---|---|---|---|---|---|\n";
     for c in &aggregate.cells {
         let _ = writeln!(
