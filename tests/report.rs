@@ -133,11 +133,11 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     // A run still going, alone: left out by default, drawn with --include-unfinished.
     let going = temp_dir("going");
     fake_run(&going.join("dcn-4/cos/seed0"), Variant::Cos, 0, [25.0, 18.0], false, 7e-4);
-    let left_out = report::write(&[going.clone()], &going.join("report"), None, false).unwrap();
+    let left_out = report::write(std::slice::from_ref(&going), &going.join("report"), None, false).unwrap();
     assert!(!left_out.iter().any(|p| p.extension().is_some_and(|e| e == "png")), "{left_out:?}");
     let md = std::fs::read_to_string(going.join("report/end_steps.md")).unwrap();
     assert!(md.contains("## Left out") && md.contains("unfinished"), "{md}");
-    let drawn = report::write(&[going.clone()], &going.join("report"), None, true).unwrap();
+    let drawn = report::write(std::slice::from_ref(&going), &going.join("report"), None, true).unwrap();
     assert!(drawn.iter().any(|p| p.ends_with("curves_dcn-4_end_step.png")), "{drawn:?}");
     let md = std::fs::read_to_string(going.join("report/end_steps.md")).unwrap();
     assert!(md.contains("| dcn-4 | 18.00; "), "{md}");
