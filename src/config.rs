@@ -6,7 +6,7 @@ use anyhow::{ensure, Result};
 use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
-/// The learners, all from one code path (`method.md`, "Variants").
+/// The learners, all from one code path (`docs/method.md`, "Variants").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Variant {
@@ -90,7 +90,8 @@ pub struct TrainConfig {
     pub num_envs: usize,
     /// Steps per environment per rollout; a multiple of `chunk_length`.
     pub rollout_length: usize,
-    /// libtorch intra-op threads. One is the safe default on a shared 2-core machine.
+    /// libtorch intra-op threads while acting and evaluating. With one a CN run is exactly
+    /// repeatable, and the engines keep the other cores.
     pub threads: usize,
     /// libtorch threads for the PPO and VQ epochs, while the environments wait (0: one per
     /// core). More than one makes runs no longer bit-for-bit repeatable.
@@ -150,9 +151,9 @@ pub struct TrainConfig {
     /// Let the policy loss reach the VQ module through `e^j` (default: `e^j` is detached).
     pub rl_grad_to_codebook: bool,
 
-    // Policies (`method.md`, "Which network is which").
+    // Policies (`docs/method.md`, "Which network is which").
     /// `product` by default: measured on dcn-4, the mixture's group-only half made CoS worse
-    /// once the GCP joined (README, "Learning results (CN)").
+    /// once the GCP joined (README, "Learning results").
     pub combine: Combine,
     /// Fraction of `total_steps` during which only the GGP acts (jump-start).
     pub jump: f64,

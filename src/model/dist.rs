@@ -1,4 +1,4 @@
-//! Action distributions and how the GCP's and the GGP's are combined (`method.md`, "Combining
+//! Action distributions and how the GCP's and the GGP's are combined (`docs/method.md`, "Combining
 //! the two policies").
 
 use tch::{Kind, Tensor};

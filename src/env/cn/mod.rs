@@ -19,7 +19,7 @@ pub enum CnActions {
     Continuous,
 }
 
-/// What happens once every landmark is double (see `method.md`, "The incentive to finish").
+/// What happens once every landmark is double (see `docs/method.md`, "The incentive to finish").
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum OnSolved {

@@ -1,5 +1,5 @@
 //! The rules of cooperative navigation as pure functions: physics, occupancy, reward and the
-//! observation layout. `method.md` (shared notes) is the specification; the multi-agent
+//! observation layout. `docs/method.md` is the specification; the multi-agent
 //! particle world is the source of the physics.
 
 /// Integration time step.
