@@ -209,7 +209,7 @@ fn the_same_seed_on_one_thread_reproduces_the_run() {
     };
     let columns_without_timing = |dir: &Path| {
         let header = read_header(&dir.join("train.csv"));
-        const TIMING: [&str; 5] = ["steps_per_s", "collect_s", "env_s", "update_s", "wall_s"];
+        const TIMING: [&str; 6] = ["steps_per_s", "collect_s", "env_s", "update_s", "vq_update_s", "wall_s"];
         let keep: Vec<usize> = (0..header.len()).filter(|&k| !TIMING.contains(&header[k].as_str())).collect();
         read_rows(&dir.join("train.csv"))
             .into_iter()

@@ -91,6 +91,8 @@ pub struct TrainRow {
     pub collect_s: f64,
     pub env_s: f64,
     pub update_s: f64,
+    /// The part of `update_s` spent in the VQ module's own epochs.
+    pub vq_update_s: f64,
     pub wall_s: f64,
     /// GRF: engine workers replaced so far, and the episodes they held (dropped, not counted).
     pub worker_restarts: u64,
@@ -542,6 +544,7 @@ fn train_row(
         collect_s: timing.collect_s,
         env_s: timing.env_s,
         update_s: timing.update_s,
+        vq_update_s: stats.vq_update_s,
         wall_s: meta.wall_s,
         worker_restarts: health.restarts,
         dropped_episodes: health.dropped_episodes,

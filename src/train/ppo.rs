@@ -32,6 +32,8 @@ pub struct UpdateStats {
     pub poincare_loss: f64,
     pub codebook_usage: f64,
     pub codebook_perplexity: f64,
+    /// Seconds of the update spent in the VQ module's own epochs (0 without them).
+    pub vq_update_s: f64,
 }
 
 impl UpdateStats {
@@ -248,7 +250,9 @@ pub fn update(
     }
     if let (Some(vq), Some(tokens)) = (policy.vq.as_mut(), rollout.tokens.as_ref()) {
         if !joint_vq {
+            let started = std::time::Instant::now();
             train_vq(vq, opt.vq.as_mut().expect("a VQ optimiser"), &tokens.flatten(0, 1), config, &mut stats);
+            stats.vq_update_s = started.elapsed().as_secs_f64();
         } else {
             for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
                 *v /= count;
