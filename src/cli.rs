@@ -122,7 +122,7 @@ pub struct EvalArgs {
 }
 
 /// The flags that change a scenario's training configuration (`train`, `config`).
-#[derive(clap::Args, Debug, Default)]
+#[derive(clap::Args, Clone, Debug, Default, PartialEq)]
 pub struct Overrides {
     #[arg(long, value_enum)]
     pub variant: Option<Variant>,
@@ -167,14 +167,9 @@ impl Overrides {
         Ok(config)
     }
 
+    /// Whether any flag but `--steps` is given.
     fn any_but_steps(&self) -> bool {
-        self.variant.is_some()
-            || self.seed.is_some()
-            || self.num_envs.is_some()
-            || self.threads.is_some()
-            || self.eval_interval.is_some()
-            || self.eval_episodes.is_some()
-            || !self.set.is_empty()
+        Overrides { steps: None, set: self.set.clone(), ..*self } != Overrides::default()
     }
 }
 

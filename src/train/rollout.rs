@@ -79,6 +79,8 @@ pub struct Runner<E: VecEnv> {
     /// fixed overhead whatever its rows, and the trainer shares the cores with the engines. As
     /// long as two parts per core are still stepping, the cores stay busy meanwhile.
     batch_parts: usize,
+    /// The environments of each part of the batch (`VecEnv::parts`, fixed for its lifetime).
+    parts: Vec<Range<usize>>,
 }
 
 impl<E: VecEnv> Runner<E> {
@@ -95,11 +97,13 @@ impl<E: VecEnv> Runner<E> {
             }
         };
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let batch_parts = env.parts().len().saturating_sub(2 * cores).max(1);
+        let parts = env.parts();
+        let batch_parts = parts.len().saturating_sub(2 * cores).max(1);
         Ok(Runner {
             last_actions,
             in_flight: 0,
             batch_parts,
+            parts,
             out,
             hidden: initial_hidden(b, policy.hidden_dim),
             masks: Tensor::zeros([b], (Kind::Float, tch::Device::Cpu)),
@@ -222,13 +226,12 @@ impl<E: VecEnv> Runner<E> {
         episodes.sort_by_key(|e| e.env_index);
         self.out.episodes = episodes;
         self.env_seconds += started.elapsed().as_secs_f64();
-        let parts = self.env.parts();
-        let envs: Vec<Range<usize>> = done.iter().map(|&p| parts[p].clone()).collect();
+        let envs: Vec<Range<usize>> = done.iter().map(|&p| self.parts[p].clone()).collect();
         let rows = Rows::of(&envs, self.info.n_agents, self.env.num_envs());
         let n = self.info.n_agents;
-        let team: Vec<f32> =
-            envs.iter().flat_map(|r| team_rewards(&self.out.reward[r.start * n..r.end * n], n)).collect();
         if self.keeps_history {
+            let team: Vec<f32> =
+                envs.iter().flat_map(|r| team_rewards(&self.out.reward[r.start * n..r.end * n], n)).collect();
             // Rewards enter the history token as symlog(r): the finishing bonus can be hundreds.
             let symlog: Vec<f32> = team.iter().map(|r| r.signum() * r.abs().ln_1p()).collect();
             let rewards = Tensor::from_slice(&symlog).repeat_interleave_self_int(n as i64, 0, None).unsqueeze(-1);
@@ -247,7 +250,7 @@ impl<E: VecEnv> Runner<E> {
 
     /// One step of the whole batch, every part at once (evaluation).
     fn env_step(&mut self, actions: &Tensor) -> Result<()> {
-        let parts: Vec<(usize, Range<usize>)> = self.env.parts().into_iter().enumerate().collect();
+        let parts: Vec<(usize, Range<usize>)> = self.parts.iter().cloned().enumerate().collect();
         self.send(&parts, actions)?;
         self.receive(parts.len())?;
         Ok(())
@@ -282,7 +285,7 @@ impl<E: VecEnv> Runner<E> {
         let n = self.info.n_agents;
         let denorm =
             |v: &[f32]| -> Vec<f32> { v.iter().map(|&x| value_norm.map_or(x, |n| n.denormalize(x))).collect() };
-        let mut store = Store::new(steps);
+        let mut store = Store::new(steps, envs, n);
         let (mut values_raw, mut rewards, mut dones) =
             (vec![0.0; steps * envs], vec![0.0; steps * envs], vec![false; steps * envs]);
         // Where an episode ended: the value to bootstrap from (0 if terminal); else None, filled
@@ -292,7 +295,7 @@ impl<E: VecEnv> Runner<E> {
         let env_seconds_before = self.env_seconds;
         // A limit that is part of the task (CN) ends the returns like a terminal state.
         let bootstrap_truncated = bootstrap_truncated && !self.info.limit_ends_task;
-        let parts = self.env.parts();
+        let parts = self.parts.clone();
         let mut t = vec![0usize; parts.len()];
         // Drawn at the first step (not before a stop request can end the collection).
         let mut noise: Option<Tensor> = None;
@@ -321,28 +324,21 @@ impl<E: VecEnv> Runner<E> {
                 let step = self.policy_step(policy, &obs, &rows, gcp_weight, Some(&dist_noise));
                 let values = Vec::<f32>::try_from(policy.value(&state))?;
                 let (mut row, mut env_row) = (0i64, 0usize);
-                let agent_rows = (envs * n) as i64;
                 for (p, r) in &acting {
                     let (at, len) = (t[*p], (r.len() * n) as i64);
                     let start = (r.start * n) as i64;
-                    store.put(Field::Obs, at, start, &obs.narrow(0, row, len), agent_rows);
-                    store.put(Field::Hidden, at, start, &step.hidden_in.narrow(0, row, len), agent_rows);
-                    store.put(Field::Masks, at, start, &step.masks.narrow(0, row, len), agent_rows);
-                    store.put(Field::Actions, at, start, &step.actions.narrow(0, row, len), agent_rows);
-                    store.put(Field::LogProbs, at, start, &step.log_probs.narrow(0, row, len), agent_rows);
-                    store.put(
-                        Field::State,
-                        at,
-                        r.start as i64,
-                        &state.narrow(0, env_row as i64, r.len() as i64),
-                        envs as i64,
-                    );
+                    store.put(Field::Obs, at, start, &obs.narrow(0, row, len));
+                    store.put(Field::Hidden, at, start, &step.hidden_in.narrow(0, row, len));
+                    store.put(Field::Masks, at, start, &step.masks.narrow(0, row, len));
+                    store.put(Field::Actions, at, start, &step.actions.narrow(0, row, len));
+                    store.put(Field::LogProbs, at, start, &step.log_probs.narrow(0, row, len));
+                    store.put(Field::State, at, r.start as i64, &state.narrow(0, env_row as i64, r.len() as i64));
                     if self.keeps_history {
-                        store.put(Field::Tokens, at, start, &step.window.narrow(0, row, len), agent_rows);
+                        store.put(Field::Tokens, at, start, &step.window.narrow(0, row, len));
                     }
                     if let (Some(g), Some(i)) = (&step.group, &step.group_index) {
-                        store.put(Field::Group, at, start, &g.narrow(0, row, len), agent_rows);
-                        store.put(Field::GroupIndex, at, start, &i.narrow(0, row, len), agent_rows);
+                        store.put(Field::Group, at, start, &g.narrow(0, row, len));
+                        store.put(Field::GroupIndex, at, start, &i.narrow(0, row, len));
                     }
                     for (k, e) in r.clone().enumerate() {
                         values_raw[at * envs + e] = values[env_row + k];
@@ -538,18 +534,24 @@ const FIELDS: usize = 9;
 /// The rollout's tensors, each allocated at its first piece and filled in place by step and row.
 struct Store {
     steps: i64,
-    /// The total rows of each field (agent rows or environment rows).
+    /// Rows of the agent fields (`B`) and of the state (`E`).
+    agent_rows: i64,
+    env_rows: i64,
     tensors: [Option<Tensor>; FIELDS],
 }
 
 impl Store {
-    fn new(steps: usize) -> Store {
-        Store { steps: steps as i64, tensors: Default::default() }
+    fn new(steps: usize, envs: usize, agents: usize) -> Store {
+        let (steps, env_rows) = (steps as i64, envs as i64);
+        Store { steps, agent_rows: env_rows * agents as i64, env_rows, tensors: Default::default() }
     }
 
-    /// Writes `piece` (`[rows, ...]`) at step `t` from row `start`; the field's total rows are
-    /// given by `rows` the first time.
-    fn put(&mut self, field: Field, t: usize, start: i64, piece: &Tensor, rows: i64) {
+    /// Writes `piece` (`[rows, ...]`) at step `t` from row `start`.
+    fn put(&mut self, field: Field, t: usize, start: i64, piece: &Tensor) {
+        let rows = match field {
+            Field::State => self.env_rows,
+            _ => self.agent_rows,
+        };
         let target = self.tensors[field as usize].get_or_insert_with(|| {
             let shape = [&[self.steps, rows], &piece.size()[1..]].concat();
             Tensor::zeros(shape, (piece.kind(), piece.device()))

@@ -297,9 +297,7 @@ impl GrfVecEnv {
     fn take_done(&mut self, out: &mut StepBuffers) -> Result<Vec<usize>> {
         let mut outcomes = std::mem::take(&mut self.settled);
         if let Backend::Workers { pool, .. } = &mut self.backend {
-            if outcomes.is_empty() || pool.in_flight() {
-                outcomes.extend(if outcomes.is_empty() { pool.receive() } else { pool.receive_ready() });
-            }
+            outcomes.extend(if outcomes.is_empty() { pool.receive() } else { pool.receive_ready() });
         }
         let mut parts = Vec::with_capacity(outcomes.len());
         for (w, outcome) in outcomes {
@@ -311,11 +309,18 @@ impl GrfVecEnv {
         Ok(parts)
     }
 
-    /// Starts a step of part `p` with its environments' actions.
-    fn send_part(&mut self, p: usize, actions: &[i64]) -> Result<()> {
+    /// `actions` for `envs` environments, checked: their shape, and each one of gfootball's.
+    fn checked_actions<'a>(&self, envs: usize, actions: Actions<'a>) -> Result<&'a [i64]> {
+        check_action_shape(&self.info, envs, actions)?;
+        let Actions::Discrete(actions) = actions else { unreachable!("checked: GRF actions are discrete") };
         if let Some(a) = actions.iter().find(|&&a| !(0..ACTIONS as i64).contains(&a)) {
             bail!("action {a} is not one of gfootball's {ACTIONS} actions (0..{ACTIONS})");
         }
+        Ok(actions)
+    }
+
+    /// Starts a step of part `p` with its environments' actions (already checked).
+    fn send_part(&mut self, p: usize, actions: &[i64]) -> Result<()> {
         let request = Request::Step {
             actions: actions.iter().map(|&a| a as u8).collect(),
             next_seeds: self.peek_seeds(self.range(p)),
@@ -390,11 +395,8 @@ impl VecEnv for GrfVecEnv {
 
     fn step(&mut self, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
         check_buffers(&self.info, self.num_envs(), out)?;
-        check_action_shape(&self.info, self.num_envs(), actions)?;
-        let Actions::Discrete(actions) = actions else { unreachable!("checked: GRF actions are discrete") };
-        if let Some(a) = actions.iter().find(|&&a| !(0..ACTIONS as i64).contains(&a)) {
-            bail!("action {a} is not one of gfootball's {ACTIONS} actions (0..{ACTIONS})");
-        }
+        // Every action is checked before any part is sent: an invalid one changes nothing.
+        let actions = self.checked_actions(self.num_envs(), actions)?;
         let n = self.info.n_agents;
         let ranges = self.ranges();
         for (p, range) in ranges.iter().enumerate() {
@@ -405,7 +407,6 @@ impl VecEnv for GrfVecEnv {
         while left > 0 {
             left -= self.take_done(out)?.len();
         }
-        out.episodes.sort_by_key(|e| e.env_index);
         Ok(())
     }
 
@@ -415,12 +416,11 @@ impl VecEnv for GrfVecEnv {
 
     fn send(&mut self, part: usize, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
         check_buffers(&self.info, self.num_envs(), out)?;
-        if part >= self.parts().len() {
-            bail!("no part {part} in this batch of {} parts", self.parts().len());
+        let parts = self.ranges().len();
+        if part >= parts {
+            bail!("no part {part} in this batch of {parts} parts");
         }
-        let range = self.range(part);
-        check_action_shape(&self.info, range.len(), actions)?;
-        let Actions::Discrete(actions) = actions else { unreachable!("checked: GRF actions are discrete") };
+        let actions = self.checked_actions(self.range(part).len(), actions)?;
         self.send_part(part, actions)
     }
 
