@@ -7,6 +7,8 @@ fn main() {
     println!("cargo:rerun-if-env-changed=LIBTORCH");
     if let Some(lib) = env::var_os("DEP_TCH_LIBTORCH_LIB") {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.to_string_lossy());
+        // Where src/device.rs finds libtorch_cuda.so to load when a GPU is asked for.
+        println!("cargo:rustc-env=COS_GRF_LIBTORCH_LIB={}", lib.to_string_lossy());
     }
     // libpython: an rpath, and the interpreter of .venv baked in so that src/python can bind the
     // embedded interpreter to the venv whatever PATH is at run time.

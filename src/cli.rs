@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 use crate::bench::cn::{self as cn_bench, BenchSpec};
 use crate::config::Variant;
+use crate::device::DeviceChoice;
 use crate::env::cn::CnActions;
 use crate::scenario::Scenario;
 use crate::train::{self, checkpoint, RunConfig, Start};
@@ -48,6 +49,9 @@ pub enum Command {
         /// The root of the run folders (OUT/SCENARIO/VARIANT/seedS).
         #[arg(long, default_value = "results/runs")]
         out: PathBuf,
+        /// Where every run's learner runs (as `train --device`; runs side by side share it).
+        #[arg(long)]
+        device: Option<DeviceChoice>,
     },
     /// Aggregate finished runs: end-step tables (CSV, Markdown), learning curves and group pictures (PNG).
     Report {
@@ -119,6 +123,9 @@ pub struct EvalArgs {
     /// Allow a checkpoint trained on another scenario of the same shapes (transfer).
     #[arg(long)]
     cross_scenario: bool,
+    /// Where the policy runs (auto, cpu, cuda, cuda:N), whatever device it was trained on.
+    #[arg(long, default_value = "auto")]
+    device: DeviceChoice,
 }
 
 /// The flags that change a scenario's training configuration (`train`, `config`).
@@ -138,6 +145,10 @@ pub struct Overrides {
     /// reproducible; the update has its own `update_threads`).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Where the learner runs: auto (a CUDA device when libtorch sees one, else the CPU), cpu,
+    /// cuda or cuda:N. Allowed with --resume: a run may move between devices.
+    #[arg(long)]
+    pub device: Option<DeviceChoice>,
     /// Evaluate every so many steps.
     #[arg(long)]
     pub eval_interval: Option<u64>,
@@ -159,7 +170,7 @@ impl Overrides {
             ($($flag:ident => $field:ident),*) => { $(if let Some(v) = self.$flag { config.$field = v; })* };
         }
         set!(variant => variant, seed => seed, steps => total_steps, num_envs => num_envs, threads => threads,
-             eval_interval => eval_interval, eval_episodes => eval_episodes);
+             device => device, eval_interval => eval_interval, eval_episodes => eval_episodes);
         for assignment in &self.set {
             config = config.with_assignment(assignment)?;
         }
@@ -167,9 +178,9 @@ impl Overrides {
         Ok(config)
     }
 
-    /// Whether any flag but `--steps` is given.
-    fn any_but_steps(&self) -> bool {
-        Overrides { steps: None, set: self.set.clone(), ..*self } != Overrides::default()
+    /// Whether any flag but `--steps` and `--device` (what `--resume` may change) is given.
+    fn any_but_steps_and_device(&self) -> bool {
+        Overrides { steps: None, device: None, set: self.set.clone(), ..*self } != Overrides::default()
     }
 }
 
@@ -251,6 +262,12 @@ pub enum Bench {
         updates: u64,
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Environment counts to measure (default: each scenario's own).
+        #[arg(long, value_delimiter = ',')]
+        envs: Vec<usize>,
+        /// Devices to measure, e.g. `cpu,cuda` (each row also gives its ratio to the CPU).
+        #[arg(long, value_delimiter = ',', default_value = "cpu")]
+        devices: Vec<DeviceChoice>,
     },
 }
 
@@ -276,9 +293,9 @@ pub fn run(cli: Cli) -> Result<()> {
             Some(checkpoint) if !args.random => run_eval(&args, checkpoint),
             _ => run_random_eval(&args),
         },
-        Command::Sweep { scenario, variants, seeds, parallel, steps, set, out } => {
+        Command::Sweep { scenario, variants, seeds, parallel, steps, set, out, device } => {
             let seeds = crate::sweep::parse_seeds(&seeds)?;
-            crate::sweep::SweepSpec { scenario, variants, seeds, parallel, steps, sets: set, out }.run()
+            crate::sweep::SweepSpec { scenario, variants, seeds, parallel, steps, sets: set, out, device }.run()
         }
         Command::Report { dirs, out, vs, include_unfinished } => {
             for path in crate::report::write(&dirs, &out, vs.as_deref(), include_unfinished)? {
@@ -318,21 +335,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 updates,
             })
         }
-        Command::Bench(Bench::Train { scenarios, variants, updates, threads }) => {
-            println!("training loop throughput, {updates} updates each (median), {threads} thread(s), GCP acting from the start");
-            println!("{:<12} {:<12} {:>14} {:>10}", "scenario", "variant", "env steps/s", "x mappo");
-            for scenario in &scenarios {
-                let rates: Vec<(Variant, f64)> = variants
-                    .iter()
-                    .map(|&v| crate::bench::train::measure(scenario, v, updates, threads, 0).map(|r| (v, r)))
-                    .collect::<Result<_>>()?;
-                let mappo = rates.iter().find(|(v, _)| *v == Variant::Mappo).map(|(_, r)| *r);
-                for (variant, rate) in &rates {
-                    let ratio = mappo.map_or("-".to_string(), |m| format!("{:.2}", rate / m));
-                    println!("{scenario:<12} {:<12} {rate:>14.0} {ratio:>10}", variant.name());
-                }
-            }
-            Ok(())
+        Command::Bench(Bench::Train { scenarios, variants, updates, threads, envs, devices }) => {
+            crate::bench::train::TrainBench { scenarios, variants, envs, devices, updates, threads }.run()
         }
         Command::Scenarios => {
             println!(
@@ -371,10 +375,12 @@ pub fn run(cli: Cli) -> Result<()> {
 fn run_train(args: TrainArgs) -> Result<()> {
     let start = match &args.resume {
         Some(dir) => {
-            if args.overrides.any_but_steps() {
-                bail!("--resume continues a run with its own configuration; only --steps (a new total) may change");
+            if args.overrides.any_but_steps_and_device() {
+                bail!(
+                    "--resume continues a run with its own configuration; only --steps (a new total) and --device may change"
+                );
             }
-            Start::Resume { dir: dir.clone(), total_steps: args.overrides.steps }
+            Start::Resume { dir: dir.clone(), total_steps: args.overrides.steps, device: args.overrides.device }
         }
         None => {
             let scenario = Scenario::load(args.scenario.as_deref().expect("clap requires it"))?;
@@ -483,12 +489,15 @@ fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
             info.action_space
         );
     }
+    // Before libtorch first looks for CUDA (see `device`).
+    let device = args.device.resolve()?;
     tch::set_num_threads(run.train.threads as i32);
-    let mut learner = train::Learner::new(&meta.env_info, &run.train);
+    let mut learner = train::Learner::new(&meta.env_info, &run.train, device);
     learner.load(&dir, false)?;
     if let Some(seed) = args.eval_seed {
         run.train.eval_seed = seed;
     }
+    tch::manual_seed(crate::seeding::derive_seed(run.train.eval_seed, crate::seeding::Stream::EvalActions, 0) as i64);
     let greedy = args.greedy;
     let results =
         train::run_episodes(&scenario, &learner.policy, &run.train, args.episodes, greedy, meta.step, args.trace)?;
@@ -503,11 +512,8 @@ fn doctor() -> Result<()> {
     if sum != 64.0 * 64.0 * 64.0 {
         bail!("libtorch computed a wrong matmul ({sum})");
     }
-    println!(
-        "libtorch: ok (cuda available: {}, intra-op threads: {})",
-        tch::Cuda::is_available(),
-        tch::get_num_threads()
-    );
+    println!("libtorch: ok (intra-op threads: {})", tch::get_num_threads());
+    println!("devices: {}", crate::device::describe());
     let facts = crate::python::describe()?;
     for (key, value) in &facts {
         println!("python.{key}: {value}");

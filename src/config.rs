@@ -6,6 +6,8 @@ use anyhow::{ensure, Result};
 use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
+use crate::device::DeviceChoice;
+
 /// The learners, all from one code path (`docs/method.md`, "Variants").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -96,6 +98,10 @@ pub struct TrainConfig {
     /// libtorch threads for the PPO and VQ epochs, while the environments wait (0: one per
     /// core). More than one makes runs no longer bit-for-bit repeatable.
     pub update_threads: usize,
+    /// Where the networks, the optimisers and the rollout live: `auto` (the first CUDA device
+    /// when libtorch sees one, else the CPU), `cpu`, `cuda` or `cuda:N`. Where a run goes
+    /// says nothing about what it learns: a checkpoint loads on any device.
+    pub device: DeviceChoice,
     /// GRF: engine worker processes (0: four per core, at most one per environment). The
     /// environments are split among them.
     pub workers: usize,
@@ -197,6 +203,7 @@ impl Default for TrainConfig {
             rollout_length: 100,
             threads: 1,
             update_threads: 1,
+            device: DeviceChoice::Auto,
             workers: 0,
             worker_timeout_s: 60.0,
             gamma: 0.99,
@@ -290,10 +297,10 @@ impl TrainConfig {
     }
 
     /// The settings that decide what a run learns, as a table: everything but how it is run
-    /// (threads, workers, timeouts, checkpoint spacing). Runs that agree here are comparable.
+    /// (threads, device, workers, timeouts, checkpoint spacing). Runs that agree here are comparable.
     pub fn learning_settings(&self) -> Result<toml::Table> {
         let mut table = toml::Table::try_from(self)?;
-        for key in ["threads", "update_threads", "workers", "worker_timeout_s", "checkpoint_interval"] {
+        for key in ["threads", "update_threads", "device", "workers", "worker_timeout_s", "checkpoint_interval"] {
             table.remove(key);
         }
         Ok(table)

@@ -3,11 +3,12 @@
 //!
 //! Layout: `env` (the batched environment interface and its implementations), `scenario`
 //! (scenario files), `python` (the one crossing into the embedded gfootball engine), `bench`
-//! (benchmarks against peers), `seeding` (every random stream), `io` (atomic files), `cli`.
+//! (benchmarks against peers), `device` (CPU or CUDA for the learner), `seeding` (every random stream), `io` (atomic files), `cli`.
 
 pub mod bench;
 pub mod cli;
 pub mod config;
+pub mod device;
 pub mod env;
 pub mod io;
 pub mod model;

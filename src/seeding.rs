@@ -22,6 +22,9 @@ pub enum Stream {
     Torch,
     /// Training environments of a resumed run segment.
     Resume,
+    /// libtorch's generator in `cos-grf eval` (sampled actions), from the evaluation seed: the
+    /// same command evaluates the same episodes with the same actions.
+    EvalActions,
 }
 
 impl Stream {
@@ -32,6 +35,7 @@ impl Stream {
             Stream::Bench => 0x6265_6e63,
             Stream::Torch => 0x746f_7263,
             Stream::Resume => 0x7265_7375,
+            Stream::EvalActions => 0x6576_6163,
         }
     }
 }
@@ -71,7 +75,9 @@ mod tests {
         assert_eq!(draw(7, Stream::Env, 3), draw(7, Stream::Env, 3));
         let mut seen = std::collections::HashSet::new();
         for seed in 0..4 {
-            for purpose in [Stream::Env, Stream::EvalEnv, Stream::Bench, Stream::Torch, Stream::Resume] {
+            for purpose in
+                [Stream::Env, Stream::EvalEnv, Stream::Bench, Stream::Torch, Stream::Resume, Stream::EvalActions]
+            {
                 for index in 0..64 {
                     assert!(seen.insert(draw(seed, purpose, index)), "stream collision");
                 }

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 
 use crate::config::{TrainConfig, Variant};
+use crate::device::DeviceChoice;
 use crate::scenario::Scenario;
 use crate::train::{checkpoint, RunConfig};
 
@@ -26,6 +27,8 @@ pub struct SweepSpec {
     pub sets: Vec<String>,
     /// The root of the run folders.
     pub out: PathBuf,
+    /// Where every run's learner runs (`train --device`); none: each run's own setting.
+    pub device: Option<DeviceChoice>,
 }
 
 /// What a sweep has to do for one run folder.
@@ -159,6 +162,9 @@ impl SweepSpec {
                 command.arg("--resume").arg(&cell.dir).args(["--steps", &cell.config.total_steps.to_string()]);
             }
             Todo::Skip => unreachable!("skipped cells are not started"),
+        }
+        if let Some(device) = self.device {
+            command.args(["--device", &device.to_string()]);
         }
         command
             .stdin(Stdio::null())

@@ -55,6 +55,8 @@ fn doctor_passes_with_an_empty_environment() {
     let stdout = text(&out.stdout);
     assert!(out.status.success(), "doctor failed:\n{stdout}\n{}", text(&out.stderr));
     assert!(stdout.contains("libtorch: ok"), "{stdout}");
+    let devices = stdout.lines().find_map(|l| l.strip_prefix("devices: ")).expect("devices reported");
+    assert!(devices.contains("CUDA device(s)") || devices.starts_with("CPU only ("), "{devices}");
     let exe = stdout.lines().find_map(|l| l.strip_prefix("python.executable: ")).expect("executable reported");
     assert!(exe.ends_with(".venv/bin/python"), "embedded Python is not the venv's: {exe}");
     assert!(stdout.contains("python.engine: ok") && stdout.contains("python.gfootball: 2.10.2"), "{stdout}");
@@ -100,6 +102,47 @@ fn the_cn_benchmark_prints_and_writes_its_figures() {
         assert!(env_rate > 0.0 && (agent_rate - 4.0 * env_rate).abs() < 1e-6 * agent_rate, "{line}");
     }
     std::fs::remove_file(csv).unwrap();
+}
+
+/// One row per scenario x environments x device x variant, with the ratios to MAPPO on the
+/// same device and to the CPU.
+#[test]
+fn the_training_benchmark_measures_each_device_against_the_cpu() {
+    let out = cos_grf(&[
+        "bench",
+        "train",
+        "--scenarios",
+        "dcn-2",
+        "--variants",
+        "cos,mappo",
+        "--updates",
+        "1",
+        "--envs",
+        "2,4",
+        "--devices",
+        "cpu,auto",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let table = text(&out.stdout);
+    assert!(table.contains("devices: cpu = Cpu, auto = "), "{table}");
+    let rows: Vec<Vec<&str>> =
+        table.lines().filter(|l| l.starts_with("dcn-2")).map(|l| l.split_whitespace().collect()).collect();
+    assert_eq!(rows.len(), 8, "{table}");
+    for row in &rows {
+        let [_, envs, device, variant, rate, x_mappo, x_cpu] = row[..] else { panic!("{row:?}") };
+        assert!(["2", "4"].contains(&envs) && ["cpu", "auto"].contains(&device), "{row:?}");
+        assert!(rate.parse::<f64>().unwrap() > 0.0, "{row:?}");
+        let ratio = |r: &str| r.parse::<f64>().unwrap();
+        if variant == "mappo" {
+            assert_eq!(ratio(x_mappo), 1.0, "{row:?}");
+        }
+        if device == "cpu" {
+            assert_eq!(ratio(x_cpu), 1.0, "{row:?}");
+        }
+        assert!(ratio(x_mappo) > 0.0 && ratio(x_cpu) > 0.0, "{row:?}");
+    }
+    let bad = cos_grf(&["bench", "train", "--devices", "tpu"]);
+    assert!(!bad.status.success() && text(&bad.stderr).contains("expected auto, cpu, cuda or cuda:N"));
 }
 
 #[test]

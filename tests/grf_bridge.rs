@@ -211,7 +211,7 @@ fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
 
     // The learner's rollout over the replaced worker completes.
     let train = TrainConfig { rollout_length: 20, ..TrainConfig::default() };
-    let learner = cos_grf::train::Learner::new(env.info(), &train);
+    let learner = cos_grf::train::Learner::new(env.info(), &train, tch::Device::Cpu);
     let mut runner = cos_grf::train::rollout::Runner::new(env, &learner.policy, 1).unwrap();
     let (rollout, _) = runner.collect(&learner.policy, 20, 0.0, None, true).unwrap();
     assert_eq!(rollout.rewards.len(), 20 * 4, "the rollout completed");

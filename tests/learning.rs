@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use cos_grf::config::{TrainConfig, Variant};
+use cos_grf::device::DeviceChoice;
 use cos_grf::scenario::Scenario;
 use cos_grf::train::{self, checkpoint, RunConfig, Start};
 
@@ -130,7 +131,7 @@ fn a_run_folder_has_its_config_csvs_and_checkpoint_and_resumes_where_it_stopped(
     // A fresh learner loaded from the checkpoint has exactly the saved parameters.
     let saved: std::collections::HashMap<_, _> =
         tch::Tensor::read_safetensors(checkpoint::tensors_path(&dir)).unwrap().into_iter().collect();
-    let mut learner = train::Learner::new(&first.meta.env_info, &run.train);
+    let mut learner = train::Learner::new(&first.meta.env_info, &run.train, tch::Device::Cpu);
     learner.load(&dir, true).unwrap();
     for (name, value) in learner.vs.variables() {
         assert!(value.equal(&saved[&format!("param.{name}")]), "{name} differs after loading");
@@ -156,7 +157,9 @@ fn a_run_folder_has_its_config_csvs_and_checkpoint_and_resumes_where_it_stopped(
     // Starting the same folder afresh is refused; resuming continues the step count.
     let again = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap_err().to_string();
     assert!(again.contains("already exists") && again.contains("--resume"), "{again}");
-    let resumed = train::train(Start::Resume { dir: dir.clone(), total_steps: Some(4 * per_update) }, true).unwrap();
+    let resumed =
+        train::train(Start::Resume { dir: dir.clone(), total_steps: Some(4 * per_update), device: None }, true)
+            .unwrap();
     assert_eq!((resumed.meta.step, resumed.meta.update, resumed.meta.segments), (4 * per_update, 4, 2));
     let steps: Vec<u64> = read_rows(&dir.join("train.csv")).iter().map(|r| r[0].parse().unwrap()).collect();
     assert_eq!(steps, (1..=4).map(|u| u * per_update).collect::<Vec<_>>());
@@ -166,7 +169,9 @@ fn a_run_folder_has_its_config_csvs_and_checkpoint_and_resumes_where_it_stopped(
     let last = csv_text.lines().last().unwrap().to_string();
     let ahead = last.replacen(&(4 * per_update).to_string(), &(5 * per_update).to_string(), 1);
     std::fs::write(dir.join("train.csv"), format!("{csv_text}{ahead}\n")).unwrap();
-    let resumed = train::train(Start::Resume { dir: dir.clone(), total_steps: Some(6 * per_update) }, true).unwrap();
+    let resumed =
+        train::train(Start::Resume { dir: dir.clone(), total_steps: Some(6 * per_update), device: None }, true)
+            .unwrap();
     assert_eq!(resumed.meta.step, 6 * per_update);
     let steps: Vec<u64> = read_rows(&dir.join("train.csv")).iter().map(|r| r[0].parse().unwrap()).collect();
     assert_eq!(
@@ -243,7 +248,7 @@ fn a_diverging_run_stops_and_keeps_its_last_good_checkpoint() {
     for (name, t) in &saved {
         assert!(t.isfinite().all().int64_value(&[]) == 1, "{name} is not finite in the kept checkpoint");
     }
-    let mut learner = train::Learner::new(&meta.env_info, &tiny(Variant::Mappo, 6).train);
+    let mut learner = train::Learner::new(&meta.env_info, &tiny(Variant::Mappo, 6).train, tch::Device::Cpu);
     learner.load(&dir, true).unwrap();
     // A checkpoint of non-finite values is refused, and the good one stays in place.
     let bad = learner.vs.variables().into_iter().next().unwrap().1;
@@ -366,4 +371,59 @@ fn ctrl_c_or_sigterm_stops_a_cn_run_at_its_last_update_and_resume_continues_it()
         assert!(steps.windows(2).all(|w| w[1] == w[0] + 1600), "one row per update, none lost or repeated: {steps:?}");
         std::fs::remove_dir_all(dir).unwrap();
     }
+}
+
+/// Checkpoints are device-independent: a run is evaluated and resumed on another device than
+/// the one its folder records. Without a GPU the other device is the CPU under another name
+/// (`auto`), and a folder that records `cuda:0`, as one trained on a GPU host does.
+#[test]
+fn a_run_moves_between_devices_through_its_checkpoint() {
+    let dir = temp_dir("device");
+    std::fs::create_dir_all(&dir).unwrap();
+    let scenario = dir.join("tiny.toml");
+    std::fs::write(
+        &scenario,
+        "description = \"tiny\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"discrete\"\n\
+         [train]\nvariant = \"cos\"\nnum_envs = 4\nrollout_length = 20\nepochs = 1\nminibatches = 2\neval_episodes = 4\neval_interval = 80\n",
+    )
+    .unwrap();
+    let run_dir = dir.join("run");
+    let cli = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf")).args(args).output().unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (run_s, scenario_s) = (run_dir.to_str().unwrap(), scenario.to_str().unwrap());
+    let (ok, _, err) = cli(&["train", scenario_s, "--quiet", "--device", "cpu", "--steps", "80", "--run-dir", run_s]);
+    assert!(ok, "{err}");
+    assert_eq!(RunConfig::read(&run_dir).unwrap().train.device, DeviceChoice::Cpu, "the device is recorded");
+    let eval = |device: &str| {
+        let (ok, out, err) = cli(&["eval", "--checkpoint", run_s, "--episodes", "8", "--device", device]);
+        assert!(ok, "{err}");
+        out
+    };
+    let on_cpu = eval("cpu");
+    assert!(on_cpu.contains("8 episodes"), "{on_cpu}");
+    assert_eq!(eval("auto"), on_cpu, "the same episodes whatever device evaluates");
+
+    // A folder from a GPU host: evaluated here by default, resumed here with --device cpu.
+    let config = run_dir.join("config.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    assert!(text.contains("device = \"cpu\""), "{text}");
+    std::fs::write(&config, text.replace("device = \"cpu\"", "device = \"cuda:0\"")).unwrap();
+    let (ok, by_default, err) = cli(&["eval", "--checkpoint", run_s, "--episodes", "8"]);
+    assert!(ok, "{err}");
+    if matches!(cos_grf::device::cuda(), cos_grf::device::Cuda::Unavailable(_)) {
+        assert_eq!(by_default, on_cpu);
+        let (ok, _, err) = cli(&["train", "--resume", run_s, "--quiet", "--steps", "160"]);
+        assert!(!ok && err.contains("--device cuda:0") && err.contains("--device cpu"), "{err}");
+    }
+    let (ok, _, err) = cli(&["train", "--resume", run_s, "--quiet", "--steps", "160", "--device", "cpu"]);
+    assert!(ok, "{err}");
+    assert_eq!(checkpoint::load_meta(&run_dir).unwrap().step, 160);
+    assert_eq!(RunConfig::read(&run_dir).unwrap().train.device, DeviceChoice::Cpu, "it records where it went on");
+    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use rand::RngExt;
 
+use crate::bench::train::LoopSetting;
 use crate::env::grf::{pool::PoolOptions, GrfVecEnv, Placement};
 use crate::env::{Actions, StepBuffers, VecEnv};
 use crate::python::engine::ACTIONS;
@@ -224,7 +225,8 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
         for _ in 0..spec.rounds {
             let plain_w = bench.plain(w)?;
             let alone = engine.pool(workers)?;
-            let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, run.threads, workers)?;
+            let setting = LoopSetting { threads: run.threads, workers, device: run.device, num_envs: None };
+            let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, setting)?;
             let mut rates: Vec<f64> = rows.iter().map(|r| r.steps_per_s).collect();
             let whole = median(&mut rates);
             costs.push(1.0 - whole / alone.steps_per_s);

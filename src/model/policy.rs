@@ -3,7 +3,7 @@
 //! and the centralised critic on the global state. `act` is what the runner calls at each step,
 //! `evaluate_chunk` what the trainer calls on stored sequences.
 
-use tch::{nn, nn::Module, Kind, Tensor};
+use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 use super::{
     dist::ActionDist,
@@ -40,6 +40,8 @@ pub struct Policy {
     /// Numbers per agent in an action: 1 (an index) or the continuous dimension.
     pub action_width: i64,
     pub discrete: bool,
+    /// Where the parameters live; whatever the networks are given must be there too.
+    pub device: Device,
 }
 
 /// One history token: the observation, the previous action (one-hot when discrete) and the
@@ -114,6 +116,7 @@ impl Policy {
             layers,
             action_width: if discrete { 1 } else { head_dim },
             discrete,
+            device: root.device(),
         }
     }
 
@@ -249,21 +252,20 @@ impl Policy {
         }
     }
 
+    /// Zeros `[B, H]` on the policy's device: the recurrent state at an episode's start.
+    pub fn initial_hidden(&self, batch: i64) -> Tensor {
+        Tensor::zeros([batch, self.hidden_dim], (Kind::Float, self.device))
+    }
+
     /// The current codebook `[K, D]`, when there is one.
     pub fn codebook(&self) -> Option<Tensor> {
         self.vq.as_ref().map(|vq| vq.codebook.detach().copy())
     }
 }
 
-/// Zeros `[B, H]`: the recurrent state at an episode's start.
-pub fn initial_hidden(batch: i64, hidden_dim: i64) -> Tensor {
-    Tensor::zeros([batch, hidden_dim], (Kind::Float, tch::Device::Cpu))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::Device;
 
     fn info(discrete: bool) -> EnvInfo {
         EnvInfo {
@@ -296,7 +298,7 @@ mod tests {
                 let index = q.as_ref().map(|q| q.index.view([l, b]));
                 let masks =
                     Tensor::from_slice(&[1.0f32, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0]).view([l, b]);
-                let mut h = initial_hidden(b, policy.hidden_dim);
+                let mut h = policy.initial_hidden(b);
                 let (mut logps, mut actions) = (vec![], vec![]);
                 for t in 0..l {
                     h = &h * masks.get(t).unsqueeze(-1);
@@ -312,7 +314,7 @@ mod tests {
                     &obs,
                     group.as_ref(),
                     index.as_ref(),
-                    &initial_hidden(b, policy.hidden_dim),
+                    &policy.initial_hidden(b),
                     &masks,
                     &actions,
                     0.4,
@@ -355,7 +357,7 @@ mod tests {
             let tokens = Tensor::randn([8, 1, token_dim(&info(true))], (Kind::Float, Device::Cpu));
             let vq = policy.vq.as_ref().unwrap();
             let group = vq.policy_embedding(&vq.forward(&tokens), false);
-            let h = initial_hidden(8, policy.hidden_dim);
+            let h = policy.initial_hidden(8);
             let probs = |w: f64| match policy.act(&obs, Some(&group), None, &h, w).0 {
                 ActionDist::Categorical { log_probs } => log_probs.exp(),
                 ActionDist::Gaussian { .. } => unreachable!(),

@@ -205,7 +205,8 @@ impl Vqgc {
 
     /// Replaces the snapshot buffer (when resuming from a checkpoint).
     pub fn set_snapshots(&mut self, stacked: &Tensor) {
-        self.snapshots = (0..stacked.size()[0]).map(|l| stacked.get(l).copy()).collect();
+        let device = self.codebook.device();
+        self.snapshots = (0..stacked.size()[0]).map(|l| stacked.get(l).to_device(device).copy()).collect();
     }
 }
 

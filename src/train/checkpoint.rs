@@ -41,8 +41,15 @@ pub fn meta_path(dir: &Path) -> PathBuf {
 
 /// Writes the checkpoint of a run folder.
 pub fn save(dir: &Path, vs: &VarStore, extra: Vec<(String, Tensor)>, meta: &CheckpointMeta) -> Result<()> {
-    let mut named: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(k, v)| (format!("param.{k}"), v)).collect();
-    named.extend(extra);
+    // Device-independent: whatever device trained, the file holds host tensors, and `load`
+    // copies them onto the device of the model they are loaded into.
+    let mut named: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .map(|(k, v)| (format!("param.{k}"), v))
+        .chain(extra)
+        .map(|(k, v)| (k, v.to_device(tch::Device::Cpu).contiguous()))
+        .collect();
     named.sort_by(|a, b| a.0.cmp(&b.0));
     for (name, t) in &named {
         if t.isfinite().logical_not().any().int64_value(&[]) != 0 {

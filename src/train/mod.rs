@@ -219,8 +219,9 @@ pub struct Learner {
 }
 
 impl Learner {
-    pub fn new(info: &crate::env::EnvInfo, config: &TrainConfig) -> Learner {
-        let vs = VarStore::new(tch::Device::Cpu);
+    /// The networks on `device` (see `DeviceChoice::resolve`).
+    pub fn new(info: &crate::env::EnvInfo, config: &TrainConfig, device: tch::Device) -> Learner {
+        let vs = VarStore::new(device);
         let policy = Policy::new(&vs.root(), info, config);
         let opt = Optimisers {
             actor: Adam::new(&vs, "actor", config.actor_lr, config.adam_eps, 0.0),
@@ -297,8 +298,16 @@ pub(crate) fn read_csv<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<
 
 /// Where a run starts: fresh, or from a run folder's last checkpoint.
 pub enum Start {
-    Fresh { dir: PathBuf, run: Box<RunConfig> },
-    Resume { dir: PathBuf, total_steps: Option<u64> },
+    Fresh {
+        dir: PathBuf,
+        run: Box<RunConfig>,
+    },
+    /// `total_steps`: a new total; `device`: where to go on (else where the run was).
+    Resume {
+        dir: PathBuf,
+        total_steps: Option<u64>,
+        device: Option<crate::device::DeviceChoice>,
+    },
 }
 
 /// What a finished (or stopped) run reports.
@@ -322,14 +331,17 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
                 );
             }
             run.train.validate()?;
+            // A device that cannot be had leaves no run folder behind.
+            run.train.device.resolve()?;
             crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
             (dir, run, None)
         }
-        Start::Resume { dir, total_steps } => {
+        Start::Resume { dir, total_steps, device } => {
             let mut run = RunConfig::read(&dir)?;
             let meta = checkpoint::load_meta(&dir)?;
-            if let Some(total) = total_steps {
-                run.train.total_steps = total;
+            if total_steps.is_some() || device.is_some() {
+                run.train.total_steps = total_steps.unwrap_or(run.train.total_steps);
+                run.train.device = device.unwrap_or(run.train.device);
                 crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
             }
             run.train.validate()?;
@@ -337,6 +349,8 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         }
     };
     let config = &run.train;
+    // Before libtorch first looks for CUDA, which seeding does (see `device`).
+    let device = config.device.resolve()?;
     // Before any engine exists (see `stop::install`).
     crate::stop::install();
     tch::set_num_threads(config.threads as i32);
@@ -346,7 +360,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     let hosting = Hosting::of(config, Some(dir.join("workers.log")));
     let env = make_env(&run.scenario, config.num_envs, env_seed, Stream::Env, &hosting)?;
     let info = env.info().clone();
-    let mut learner = Learner::new(&info, config);
+    let mut learner = Learner::new(&info, config, device);
     let mut meta = CheckpointMeta {
         scenario: run.scenario.name.clone(),
         variant: config.variant,

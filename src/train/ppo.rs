@@ -108,10 +108,10 @@ fn take(chunked: &Tensor, ids: Option<&Tensor>) -> Tensor {
     pick(chunked, 1, ids)
 }
 
-/// A fresh order of `n` rows to split into `minibatches`; none for one minibatch, which takes
-/// every row as it lies.
-fn shuffled(n: i64, minibatches: usize) -> Option<Tensor> {
-    (minibatches > 1).then(|| Tensor::randperm(n, (Kind::Int64, tch::Device::Cpu)))
+/// A fresh order of `n` rows (on `device`) to split into `minibatches`; none for one
+/// minibatch, which takes every row as it lies.
+fn shuffled(n: i64, minibatches: usize, device: tch::Device) -> Option<Tensor> {
+    (minibatches > 1).then(|| Tensor::randperm(n, (Kind::Int64, device)))
 }
 
 /// One PPO update (and the VQGC update) on a rollout. `value_norm` is updated with the returns.
@@ -133,6 +133,9 @@ pub fn update(
         config.gae_lambda as f32,
     );
     let explained_variance = explained_variance(&rollout.values, &returns);
+    // The rollout lies on the policy's device; what GAE computed on the host goes there once.
+    let device = rollout.obs.device();
+    let tensor = |v: &[f32]| Tensor::from_slice(v).to_device(device);
     let targets: Vec<f32> = match value_norm {
         Some(norm) => {
             norm.update(&returns);
@@ -141,13 +144,13 @@ pub fn update(
         None => returns.clone(),
     };
     // Per-env series broadcast to the env's agents: [T, E] -> [T, E * N].
-    let per_agent = |v: &[f32]| Tensor::from_slice(v).view([t, e]).repeat_interleave_self_int(n, 1, None);
+    let per_agent = |v: &[f32]| tensor(v).view([t, e]).repeat_interleave_self_int(n, 1, None);
     let adv = per_agent(&advantages);
     let adv = (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8);
     // The critic's data, one row per env step: [T * E, ...].
     let flat_state = rollout.state.flatten(0, 1);
-    let flat_targets = Tensor::from_slice(&targets);
-    let flat_old_values = Tensor::from_slice(&rollout.values_raw);
+    let flat_targets = tensor(&targets);
+    let flat_old_values = tensor(&rollout.values_raw);
     let env_rows = t * e;
     let per_env_minibatch = env_rows / config.minibatches as i64;
 
@@ -171,8 +174,8 @@ pub fn update(
     let mut stats = UpdateStats { explained_variance, ..Default::default() };
     let mut count = 0.0;
     for _ in 0..config.epochs {
-        let order = shuffled(total_chunks, config.minibatches);
-        let env_order = shuffled(env_rows, config.minibatches);
+        let order = shuffled(total_chunks, config.minibatches, device);
+        let env_order = shuffled(env_rows, config.minibatches, device);
         for m in 0..config.minibatches as i64 {
             let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
             let ids = ids.as_ref();
@@ -284,7 +287,7 @@ fn train_vq(
     let per = rows / config.minibatches as i64;
     let mut count = 0.0;
     for _ in 0..config.epochs {
-        let order = shuffled(rows, config.minibatches);
+        let order = shuffled(rows, config.minibatches, tokens.device());
         for m in 0..config.minibatches as i64 {
             let ids = order.as_ref().map(|o| o.narrow(0, m * per, per));
             let batch = pick(tokens, 0, ids.as_ref());

@@ -5,14 +5,14 @@
 use std::ops::Range;
 
 use anyhow::Result;
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use crate::env::{
     scene::{Scene, SceneOf},
     Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv,
 };
 use crate::model::dist::action_noise;
-use crate::model::policy::{initial_hidden, token_dim, Policy};
+use crate::model::policy::{token_dim, Policy};
 use crate::train::gae::ValueNorm;
 
 /// One rollout of T steps of E environments of N agents (B = E * N agent rows).
@@ -81,6 +81,9 @@ pub struct Runner<E: VecEnv> {
     batch_parts: usize,
     /// The environments of each part of the batch (`VecEnv::parts`, fixed for its lifetime).
     parts: Vec<Range<usize>>,
+    /// The policy's device: the agents' state lives there, and each step's observations cross
+    /// to it once, as one batch (the actions come back once).
+    device: Device,
 }
 
 impl<E: VecEnv> Runner<E> {
@@ -90,11 +93,10 @@ impl<E: VecEnv> Runner<E> {
         env.reset(&mut out)?;
         let b = (env.num_envs() * info.n_agents) as i64;
         let token = token_dim(&info);
+        let device = policy.device;
         let last_actions = match info.action_space {
-            crate::env::ActionSpace::Discrete { .. } => Tensor::zeros([b], (Kind::Int64, tch::Device::Cpu)),
-            crate::env::ActionSpace::Continuous { dim, .. } => {
-                Tensor::zeros([b, dim as i64], (Kind::Float, tch::Device::Cpu))
-            }
+            crate::env::ActionSpace::Discrete { .. } => Tensor::zeros([b], (Kind::Int64, device)),
+            crate::env::ActionSpace::Continuous { dim, .. } => Tensor::zeros([b, dim as i64], (Kind::Float, device)),
         };
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let parts = env.parts();
@@ -105,10 +107,11 @@ impl<E: VecEnv> Runner<E> {
             batch_parts,
             parts,
             out,
-            hidden: initial_hidden(b, policy.hidden_dim),
-            masks: Tensor::zeros([b], (Kind::Float, tch::Device::Cpu)),
-            window: Tensor::zeros([b, context, token], (Kind::Float, tch::Device::Cpu)),
-            previous: Tensor::zeros([b, token - info.obs_dim as i64], (Kind::Float, tch::Device::Cpu)),
+            hidden: policy.initial_hidden(b),
+            masks: Tensor::zeros([b], (Kind::Float, device)),
+            window: Tensor::zeros([b, context, token], (Kind::Float, device)),
+            previous: Tensor::zeros([b, token - info.obs_dim as i64], (Kind::Float, device)),
+            device,
             info,
             env,
             env_seconds: 0.0,
@@ -122,18 +125,24 @@ impl<E: VecEnv> Runner<E> {
             crate::env::ActionSpace::Discrete { .. } => None,
             crate::env::ActionSpace::Continuous { dim, .. } => Some(dim as i64),
         };
-        action_noise(dim, lead, self.rows(), tch::Device::Cpu)
+        action_noise(dim, lead, self.rows(), self.device)
     }
 
     fn rows(&self) -> i64 {
         (self.env.num_envs() * self.info.n_agents) as i64
     }
 
-    /// The current observations `[B, obs]` and states `[E, state]`.
+    /// The current observations `[B, obs]` and states `[E, state]`, on the policy's device.
     fn observe(&self) -> (Tensor, Tensor) {
         let obs = Tensor::from_slice(&self.out.obs).view([self.rows(), self.info.obs_dim as i64]);
         let state = Tensor::from_slice(&self.out.state).view([self.env.num_envs() as i64, self.info.state_dim as i64]);
-        (obs, state)
+        (obs.to_device(self.device), state.to_device(self.device))
+    }
+
+    /// `values` (one per environment in the answered parts) for each of their agent rows.
+    fn per_agent_rows(&self, values: &[f32]) -> Tensor {
+        let n = self.info.n_agents as i64;
+        Tensor::from_slice(values).to_device(self.device).repeat_interleave_self_int(n, 0, None)
     }
 
     /// Shifts this step's token into the windows of the agents in `rows` (cleared where an
@@ -188,18 +197,24 @@ impl<E: VecEnv> Runner<E> {
     /// Sends each part in `parts` its agents' rows of `actions` (the rows of `parts`, in order).
     fn send(&mut self, parts: &[(usize, Range<usize>)], actions: &Tensor) -> Result<()> {
         let started = std::time::Instant::now();
-        let n = self.info.n_agents as i64;
+        // To the host once for all parts (one copy from a GPU), then split.
+        let width = self.info.n_agents * actions.size().get(1).map_or(1, |&a| a as usize);
+        enum Host {
+            Discrete(Vec<i64>),
+            Continuous(Vec<f32>),
+        }
+        let host = if actions.kind() == Kind::Int64 {
+            Host::Discrete(Vec::<i64>::try_from(actions)?)
+        } else {
+            Host::Continuous(Vec::<f32>::try_from(actions.flatten(0, -1))?)
+        };
         let mut offset = 0;
         for (p, envs) in parts {
-            let mine = actions.narrow(0, offset, envs.len() as i64 * n);
-            offset += mine.size()[0];
-            let (discrete, continuous);
-            let actions_in = if mine.kind() == Kind::Int64 {
-                discrete = Vec::<i64>::try_from(&mine)?;
-                Actions::Discrete(&discrete)
-            } else {
-                continuous = Vec::<f32>::try_from(mine.flatten(0, -1))?;
-                Actions::Continuous(&continuous)
+            let mine = offset..offset + envs.len() * width;
+            offset = mine.end;
+            let actions_in = match &host {
+                Host::Discrete(all) => Actions::Discrete(&all[mine]),
+                Host::Continuous(all) => Actions::Continuous(&all[mine]),
             };
             self.env.send(*p, actions_in, &mut self.out)?;
             self.in_flight += 1;
@@ -208,8 +223,6 @@ impl<E: VecEnv> Runner<E> {
         Ok(())
     }
 
-    /// Waits for parts to finish their steps and updates their agents' state from the outcome;
-    /// returns the parts.
     /// Waits until `at_least` parts (at most those in flight) have answered; their episodes are
     /// in `out.episodes`.
     fn receive(&mut self, at_least: usize) -> Result<Vec<usize>> {
@@ -227,14 +240,14 @@ impl<E: VecEnv> Runner<E> {
         self.out.episodes = episodes;
         self.env_seconds += started.elapsed().as_secs_f64();
         let envs: Vec<Range<usize>> = done.iter().map(|&p| self.parts[p].clone()).collect();
-        let rows = Rows::of(&envs, self.info.n_agents, self.env.num_envs());
+        let rows = Rows::of(&envs, self.info.n_agents, self.env.num_envs(), self.device);
         let n = self.info.n_agents;
         if self.keeps_history {
             let team: Vec<f32> =
                 envs.iter().flat_map(|r| team_rewards(&self.out.reward[r.start * n..r.end * n], n)).collect();
             // Rewards enter the history token as symlog(r): the finishing bonus can be hundreds.
             let symlog: Vec<f32> = team.iter().map(|r| r.signum() * r.abs().ln_1p()).collect();
-            let rewards = Tensor::from_slice(&symlog).repeat_interleave_self_int(n as i64, 0, None).unsqueeze(-1);
+            let rewards = self.per_agent_rows(&symlog).unsqueeze(-1);
             let actions = rows.take(&self.last_actions);
             let action_repr = match self.info.action_space {
                 crate::env::ActionSpace::Discrete { n } => actions.one_hot(n as i64).to_kind(Kind::Float),
@@ -244,7 +257,8 @@ impl<E: VecEnv> Runner<E> {
         }
         let alive: Vec<f32> =
             envs.iter().flat_map(|r| r.clone()).map(|e| if self.out.done(e) { 0.0 } else { 1.0 }).collect();
-        rows.put(&mut self.masks, Tensor::from_slice(&alive).repeat_interleave_self_int(n as i64, 0, None));
+        let masks = self.per_agent_rows(&alive);
+        rows.put(&mut self.masks, masks);
         Ok(done)
     }
 
@@ -309,8 +323,8 @@ impl<E: VecEnv> Runner<E> {
             acting.sort_by_key(|(p, _)| *p);
             if !acting.is_empty() {
                 let ranges: Vec<Range<usize>> = acting.iter().map(|(_, r)| r.clone()).collect();
-                let rows = Rows::of(&ranges, n, envs);
-                let env_rows = Rows::of(&ranges, 1, envs);
+                let rows = Rows::of(&ranges, n, envs, self.device);
+                let env_rows = Rows::of(&ranges, 1, envs, self.device);
                 let (obs, state) = self.observe();
                 let (obs, state) = (rows.take(&obs), env_rows.take(&state));
                 let dist_noise = {
@@ -351,7 +365,7 @@ impl<E: VecEnv> Runner<E> {
             ready = self.receive(self.batch_parts)?;
             let truncated = ready.iter().any(|&p| parts[p].clone().any(|e| self.out.truncated[e]));
             let final_values = if bootstrap_truncated && truncated {
-                let finals = Tensor::from_slice(&self.out.final_state).view([envs as i64, -1]);
+                let finals = Tensor::from_slice(&self.out.final_state).view([envs as i64, -1]).to_device(self.device);
                 Some(denorm(&Vec::<f32>::try_from(policy.value(&finals))?))
             } else {
                 None
@@ -487,15 +501,15 @@ enum Rows {
 
 impl Rows {
     /// The rows of the environments in `ranges` (in that order), `agents` rows each, out of
-    /// `envs` environments.
-    fn of(ranges: &[Range<usize>], agents: usize, envs: usize) -> Rows {
+    /// `envs` environments, as an index on `device`.
+    fn of(ranges: &[Range<usize>], agents: usize, envs: usize, device: Device) -> Rows {
         let contiguous = ranges.windows(2).all(|w| w[0].end == w[1].start);
         if contiguous && ranges.first().map(|r| r.start) == Some(0) && ranges.last().map(|r| r.end) == Some(envs) {
             return Rows::All;
         }
         let rows: Vec<i64> =
             ranges.iter().flat_map(|r| (r.start * agents..r.end * agents).map(|row| row as i64)).collect();
-        Rows::Some(Tensor::from_slice(&rows))
+        Rows::Some(Tensor::from_slice(&rows).to_device(device))
     }
 
     fn take(&self, t: &Tensor) -> Tensor {
