@@ -59,7 +59,7 @@ pub fn nearest_distances(codebook: &Tensor, snapshots: &Tensor) -> (Tensor, Opti
     let past = to_ball(snapshots).unsqueeze(1); // [L, 1, K, D]
     let dist = distance(&anchors, &past); // [L, K (anchor), K (entry)]
     let same = Tensor::eye(k, (Kind::Bool, codebook.device()));
-    let inf = Tensor::from(f32::INFINITY);
+    let inf = Tensor::from(f32::INFINITY).to_device(codebook.device());
     let d_pos = dist.where_self(&same, &inf).amin([0, 2], false);
     let d_neg = (k > 1).then(|| dist.where_self(&same.logical_not(), &inf).amin([0, 2], false));
     (d_pos, d_neg)
