@@ -182,19 +182,26 @@ fn a_run_folder_has_its_config_csvs_and_checkpoint_and_resumes_where_it_stopped(
     std::fs::remove_dir_all(dir).unwrap();
 }
 
+/// A one-landmark d-CN scenario file in `dir` (4 environments, 20-step rollouts, 2 minibatches)
+/// with `train` added to its [train] table, for runs started as users start them.
+fn tiny_scenario_file(dir: &Path, train: &str) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let path = dir.join("tiny.toml");
+    let text = format!(
+        "description = \"tiny\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"discrete\"\n\
+         [train]\nnum_envs = 4\nrollout_length = 20\nminibatches = 2\n{train}\n"
+    );
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
 /// Each run in its own process, as users run them (libtorch's generator is process-wide, so
 /// runs sharing a process would draw from one stream).
 #[test]
 fn the_same_seed_on_one_thread_reproduces_the_run() {
     let dir = temp_dir("repro");
-    std::fs::create_dir_all(&dir).unwrap();
-    let scenario = dir.join("tiny.toml");
-    std::fs::write(
-        &scenario,
-        "description = \"tiny\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"discrete\"\n\
-         [train]\nnum_envs = 4\nrollout_length = 20\nepochs = 2\nminibatches = 2\neval_episodes = 8\ntotal_steps = 240\neval_interval = 240\nthreads = 1\n",
-    )
-    .unwrap();
+    let scenario =
+        tiny_scenario_file(&dir, "epochs = 2\neval_episodes = 8\ntotal_steps = 240\neval_interval = 240\nthreads = 1");
     let run = |name: &str, seed: &str| {
         let out_dir = dir.join(name);
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf"))
@@ -379,14 +386,7 @@ fn ctrl_c_or_sigterm_stops_a_cn_run_at_its_last_update_and_resume_continues_it()
 #[test]
 fn a_run_moves_between_devices_through_its_checkpoint() {
     let dir = temp_dir("device");
-    std::fs::create_dir_all(&dir).unwrap();
-    let scenario = dir.join("tiny.toml");
-    std::fs::write(
-        &scenario,
-        "description = \"tiny\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"discrete\"\n\
-         [train]\nvariant = \"cos\"\nnum_envs = 4\nrollout_length = 20\nepochs = 1\nminibatches = 2\neval_episodes = 4\neval_interval = 80\n",
-    )
-    .unwrap();
+    let scenario = tiny_scenario_file(&dir, "variant = \"cos\"\nepochs = 1\neval_episodes = 4\neval_interval = 80");
     let run_dir = dir.join("run");
     let cli = |args: &[&str]| {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf")).args(args).output().unwrap();
