@@ -62,6 +62,17 @@ impl EnvConfig {
             EnvConfig::Grf(grf) => crate::env::grf::info(grf),
         }
     }
+
+    /// The names of the discrete actions, by index (none for continuous ones).
+    pub fn action_names(&self) -> &'static [&'static str] {
+        match self {
+            EnvConfig::Cn(cn) if cn.actions == crate::env::cn::CnActions::Discrete => {
+                &crate::env::cn::rules::DISCRETE_NAMES
+            }
+            EnvConfig::Cn(_) => &[],
+            EnvConfig::Grf(_) => &crate::python::engine::ACTION_NAMES,
+        }
+    }
 }
 
 /// A scenario file.

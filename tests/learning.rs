@@ -286,13 +286,29 @@ fn eval_loads_a_checkpoint_and_refuses_another_scenario() {
     // Every step of every episode: 2 agents and 1 landmark, each with a position; agents have
     // a group.
     let groups = std::fs::read_to_string(out_dir.join("groups.csv")).unwrap();
-    assert!(groups.starts_with("episode,step,kind,index,group,x,y\n"), "{groups}");
+    assert!(groups.starts_with("episode,step,kind,index,group,action,x,y\n"), "{groups}");
     let length = read_header(&csv).iter().position(|h| h == "length").unwrap();
     let steps: usize = read_rows(&csv).iter().map(|r| r[length].parse::<usize>().unwrap()).sum();
     assert_eq!(groups.lines().count() - 1, steps * 3);
     for line in groups.lines().skip(1) {
         let fields: Vec<&str> = line.split(',').collect();
         assert_eq!(fields[4].is_empty(), fields[2] != "agent", "only agents have a group: {line}");
+        assert_eq!(fields[5].is_empty(), fields[2] != "agent", "only agents have an action: {line}");
+    }
+    // actions.csv: every agent x every named action, counts over all its steps.
+    let actions = read_rows(&out_dir.join("actions.csv"));
+    assert_eq!(read_header(&out_dir.join("actions.csv")), ["agent", "action", "name", "count", "share"]);
+    assert_eq!(actions.len(), 2 * 5);
+    assert_eq!(
+        actions.iter().map(|r| r[2].as_str()).take(5).collect::<Vec<_>>(),
+        ["up", "down", "left", "right", "stop"]
+    );
+    for agent in ["0", "1"] {
+        let mine: Vec<&Vec<String>> = actions.iter().filter(|r| r[0] == agent).collect();
+        let count: usize = mine.iter().map(|r| r[3].parse::<usize>().unwrap()).sum();
+        let share: f64 = mine.iter().map(|r| r[4].parse::<f64>().unwrap()).sum();
+        assert_eq!(count, steps, "agent {agent} acts once a step");
+        assert!((share - 1.0).abs() < 1e-9, "agent {agent}: {share}");
     }
     let out = std::process::Command::new(bin)
         .args(["eval", "dcn-4", "--checkpoint", checkpoint::tensors_path(&dir).to_str().unwrap()])

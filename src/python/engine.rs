@@ -13,6 +13,28 @@ use crate::scenario::GrfConfig;
 pub const OBS_DIM: usize = 115;
 /// gfootball's default action set.
 pub const ACTIONS: usize = 19;
+/// Its actions' names, in order (`gfootball.env.football_action_set.action_set_v1`).
+pub const ACTION_NAMES: [&str; ACTIONS] = [
+    "idle",
+    "left",
+    "top_left",
+    "top",
+    "top_right",
+    "right",
+    "bottom_right",
+    "bottom",
+    "bottom_left",
+    "long_pass",
+    "high_pass",
+    "short_pass",
+    "shot",
+    "sprint",
+    "release_direction",
+    "release_sprint",
+    "sliding",
+    "dribble",
+    "release_dribble",
+];
 
 /// What one engine step reports besides the arrays it wrote.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -6,7 +6,8 @@
 //! returns the training log shows); `greedy` takes the most likely actions instead.
 //!
 //! Files (written atomically): `episodes.csv`, one row per episode; `summary.csv`, one row;
-//! `groups.csv` (optional), one row per agent per step.
+//! `groups.csv` (optional), one row per agent per step, and with it (discrete actions)
+//! `actions.csv`, how often each agent took each action.
 
 use std::path::Path;
 
@@ -120,8 +121,44 @@ pub struct GroupRow {
     /// The codebook entry the agent was assigned (empty for variants without groups, and for
     /// landmarks and the ball).
     pub group: Option<i64>,
+    /// The agent's action at this step (discrete actions; empty otherwise, and in files written
+    /// before the column existed).
+    #[serde(default)]
+    pub action: Option<i64>,
     pub x: f32,
     pub y: f32,
+}
+
+/// One row of `actions.csv`: how often one agent slot took one action over the traced episodes.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct ActionRow {
+    pub agent: usize,
+    pub action: usize,
+    pub name: String,
+    pub count: u64,
+    /// Of that agent's steps.
+    pub share: f64,
+}
+
+/// Every agent's action counts over the traced episodes, named by `names` (all actions listed,
+/// those never taken with 0).
+pub fn action_rows(episodes: &[Evaluated], names: &[&str]) -> Vec<ActionRow> {
+    let mut counts: Vec<Vec<u64>> = Vec::new();
+    for step in episodes.iter().filter_map(|e| e.trace.as_ref()).flat_map(|t| &t.actions) {
+        counts.resize_with(counts.len().max(step.len()), || vec![0; names.len()]);
+        for (agent, &a) in step.iter().enumerate() {
+            counts[agent][a as usize] += 1;
+        }
+    }
+    let mut rows = Vec::new();
+    for (agent, counts) in counts.iter().enumerate() {
+        let total = counts.iter().sum::<u64>().max(1) as f64;
+        for (action, &count) in counts.iter().enumerate() {
+            let name = names[action].to_string();
+            rows.push(ActionRow { agent, action, name, count, share: count as f64 / total });
+        }
+    }
+    rows
 }
 
 pub fn episode_rows(seed: u64, episodes: &[Evaluated]) -> Vec<EpisodeRow> {
@@ -148,20 +185,22 @@ pub fn group_rows(episodes: &[Evaluated], marks: &str) -> Vec<GroupRow> {
     for (k, e) in episodes.iter().enumerate() {
         let Some(trace) = &e.trace else { continue };
         for (t, scene) in trace.scenes.iter().enumerate() {
-            let row = |kind: &str, index: usize, group: Option<i64>, p: &[f32; 2]| GroupRow {
+            let row = |kind: &str, index: usize, group: Option<i64>, action: Option<i64>, p: &[f32; 2]| GroupRow {
                 episode: k,
                 step: t,
                 kind: kind.into(),
                 index,
                 group,
+                action,
                 x: p[0],
                 y: p[1],
             };
             for (agent, p) in scene.agents.iter().enumerate() {
-                rows.push(row("agent", agent, trace.groups.get(t).map(|g| g[agent]), p));
+                let (group, action) = (trace.groups.get(t).map(|g| g[agent]), trace.actions.get(t).map(|a| a[agent]));
+                rows.push(row("agent", agent, group, action, p));
             }
             for (m, p) in scene.marks.iter().enumerate() {
-                rows.push(row(marks, m, None, p));
+                rows.push(row(marks, m, None, None, p));
             }
         }
     }
@@ -185,13 +224,18 @@ pub struct EvaluationFiles<'a> {
     pub greedy: bool,
 }
 
-/// Writes `episodes.csv`, `summary.csv` and, for traced episodes, `groups.csv`.
+/// Writes `episodes.csv`, `summary.csv` and, for traced episodes, `groups.csv` and (discrete
+/// actions) `actions.csv`.
 pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated]) -> Result<EvalRow> {
     super::write_csv(&files.dir.join("episodes.csv"), &episode_rows(files.seed, episodes))?;
     let summary = summarise(files.step, &stats(episodes), files.greedy);
     super::write_csv(&files.dir.join("summary.csv"), std::slice::from_ref(&summary))?;
     if episodes.iter().any(|e| e.trace.is_some()) {
         super::write_csv(&files.dir.join("groups.csv"), &group_rows(episodes, marks_name(files.scenario)))?;
+        let names = files.scenario.env.action_names();
+        if !names.is_empty() {
+            super::write_csv(&files.dir.join("actions.csv"), &action_rows(episodes, names))?;
+        }
     }
     Ok(summary)
 }

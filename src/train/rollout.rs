@@ -447,15 +447,22 @@ impl<E: VecEnv> Runner<E> {
                 let noise = (!greedy).then(|| self.action_noise(&[]));
                 let step = self.policy_step(policy, &obs, &Rows::All, gcp_weight, noise.as_ref());
                 if let Some(scene) = scene {
-                    let groups = match &step.group_index {
-                        Some(index) => Vec::<i64>::try_from(index)?,
-                        None => Vec::new(),
+                    let per_agent = |t: Option<&Tensor>| -> Result<Vec<i64>> {
+                        Ok(match t {
+                            Some(t) if t.kind() == Kind::Int64 => Vec::<i64>::try_from(t)?,
+                            _ => Vec::new(),
+                        })
                     };
+                    let groups = per_agent(step.group_index.as_ref())?;
+                    let actions = per_agent(Some(&step.actions))?;
+                    let n = self.info.n_agents;
                     for (e, trace) in traces.iter_mut().enumerate() {
                         trace.scenes.push(scene(&self.out.obs[e * width..(e + 1) * width]));
                         if !groups.is_empty() {
-                            let n = self.info.n_agents;
                             trace.groups.push(groups[e * n..(e + 1) * n].to_vec());
+                        }
+                        if !actions.is_empty() {
+                            trace.actions.push(actions[e * n..(e + 1) * n].to_vec());
                         }
                     }
                 }
@@ -604,6 +611,8 @@ pub struct Evaluated {
 pub struct Trace {
     /// `[T][N]` the group index of each agent (empty for variants without groups).
     pub groups: Vec<Vec<i64>>,
+    /// `[T][N]` each agent's action (empty for continuous actions).
+    pub actions: Vec<Vec<i64>>,
     /// `[T]`
     pub scenes: Vec<Scene>,
 }

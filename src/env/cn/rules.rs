@@ -20,6 +20,7 @@ pub const DOUBLE_REWARD: f32 = 10.0;
 
 /// Discrete actions as unit forces, in the order up, down, left, right, stop.
 pub const DISCRETE_MOVES: [[f32; 2]; 5] = [[0.0, 1.0], [0.0, -1.0], [-1.0, 0.0], [1.0, 0.0], [0.0, 0.0]];
+pub const DISCRETE_NAMES: [&str; 5] = ["up", "down", "left", "right", "stop"];
 /// Each component of a continuous action is clipped to `[-MAX_FORCE, MAX_FORCE]`.
 pub const MAX_FORCE: f32 = 1.0;
 
