@@ -54,8 +54,10 @@ impl RunConfig {
     }
 }
 
-/// One row of `train.csv`; the field names are the column names.
+/// One row of `train.csv`; the field names are the column names. A column added since a run
+/// began reads as its default in that run's earlier rows, so the run still resumes.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct TrainRow {
     pub step: u64,
     pub update: u64,
@@ -99,8 +101,9 @@ pub struct TrainRow {
     pub dropped_episodes: u64,
 }
 
-/// One row of `eval.csv`.
+/// One row of `eval.csv` (missing columns read as defaults, as in `TrainRow`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct EvalRow {
     pub step: u64,
     pub episodes: u64,
@@ -579,4 +582,29 @@ fn progress_bar(total: u64, position: u64, quiet: bool) -> indicatif::ProgressBa
     );
     bar.set_position(position);
     bar
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A run begun by an earlier version resumes: its `train.csv` lacks the columns added since.
+    #[test]
+    fn rows_written_before_a_column_existed_still_read() {
+        let mut text = String::new();
+        let mut writer = csv::Writer::from_writer(Vec::new());
+        writer.serialize(TrainRow { step: 6400, update: 1, vq_update_s: 2.5, ..TrainRow::default() }).unwrap();
+        let full = String::from_utf8(writer.into_inner().unwrap()).unwrap();
+        // Drop the vq_update_s column, as the version before it wrote the file.
+        let column = full.lines().next().unwrap().split(',').position(|c| c == "vq_update_s").unwrap();
+        for line in full.lines() {
+            let fields: Vec<&str> = line.split(',').enumerate().filter(|(k, _)| *k != column).map(|(_, f)| f).collect();
+            text += &(fields.join(",") + "\n");
+        }
+        let path = std::env::temp_dir().join(format!("cos-grf-old-train-{}.csv", std::process::id()));
+        std::fs::write(&path, text).unwrap();
+        let rows = read_csv::<TrainRow>(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(rows, vec![TrainRow { step: 6400, update: 1, ..TrainRow::default() }]);
+    }
 }
