@@ -297,11 +297,39 @@ impl TrainConfig {
     }
 
     /// The settings that decide what a run learns, as a table: everything but how it is run
-    /// (threads, device, workers, timeouts, checkpoint spacing). Runs that agree here are comparable.
+    /// (threads, device, workers, timeouts, checkpoint spacing) and the options its variant
+    /// never reads (MAPPO has no codebook and no GCP, so their settings, and their defaults of
+    /// other versions, say nothing about it). Runs that agree here are comparable.
     pub fn learning_settings(&self) -> Result<toml::Table> {
+        const HOW_IT_RUNS: [&str; 6] =
+            ["threads", "update_threads", "device", "workers", "worker_timeout_s", "checkpoint_interval"];
+        const VQ_ONLY: [&str; 12] = [
+            "vq_lr",
+            "vq_weight_decay",
+            "codebook_size",
+            "embedding_dim",
+            "context_length",
+            "attention_heads",
+            "vq_beta",
+            "poincare_coef",
+            "poincare_form",
+            "snapshot_buffer",
+            "rl_grad_to_codebook",
+            "group_window",
+        ];
+        // The mixing of the two policies and the jump exist only where both act.
+        const GCP_AND_GGP: [&str; 3] = ["combine", "jump", "jump_ramp"];
+        const GGP_ONLY: [&str; 2] = ["ggp_hidden", "ggp_head_hidden"];
+        let v = self.variant;
+        let unread = HOW_IT_RUNS
+            .iter()
+            .chain(VQ_ONLY.iter().filter(|_| !v.uses_vq()))
+            .chain(GCP_AND_GGP.iter().filter(|_| !(v.uses_gcp() && v.uses_ggp())))
+            .chain(["gcp_hidden"].iter().filter(|_| !v.uses_gcp()))
+            .chain(GGP_ONLY.iter().filter(|_| !v.uses_ggp()));
         let mut table = toml::Table::try_from(self)?;
-        for key in ["threads", "update_threads", "device", "workers", "worker_timeout_s", "checkpoint_interval"] {
-            table.remove(key);
+        for key in unread {
+            table.remove(*key);
         }
         Ok(table)
     }
@@ -393,6 +421,25 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn learning_settings_leave_out_what_the_variant_never_reads() {
+        let with = |variant: Variant, set: &str| {
+            let config = TrainConfig { variant, ..TrainConfig::default() };
+            config.with_assignment(set).unwrap().learning_settings().unwrap()
+        };
+        let same = |variant, set| with(variant, set) == with(variant, "seed=0");
+        // MAPPO reads no codebook and no GCP: their settings do not make MAPPO runs differ.
+        for set in ["combine=mixture", "jump=0.5", "codebook_size=8", "vq_lr=0.1", "gcp_hidden=7", "device=cpu"] {
+            assert!(same(Variant::Mappo, set), "mappo with {set}");
+        }
+        for set in ["combine=mixture", "jump=0.5", "codebook_size=8", "vq_lr=0.1", "gcp_hidden=7", "actor_lr=0.1"] {
+            assert!(!same(Variant::Cos, set), "cos with {set}");
+        }
+        assert!(!same(Variant::Mappo, "actor_lr=0.1") && !same(Variant::Mappo, "ggp_hidden=7"));
+        assert!(same(Variant::CosNoGgp, "ggp_hidden=7") && same(Variant::CosNoGgp, "combine=mixture"));
+        assert!(same(Variant::CosNoGcp, "gcp_hidden=7") && !same(Variant::CosNoGcp, "codebook_size=8"));
+    }
 
     #[test]
     fn assignments_set_fields_and_bad_ones_name_the_problem() {

@@ -188,7 +188,7 @@ fn todo(dir: &Path, scenario: &Scenario, config: &TrainConfig) -> Result<Todo> {
     let mut theirs = existing.train.clone();
     theirs.total_steps = config.total_steps;
     let ours = config.learning_settings()?;
-    if theirs.learning_settings()? != ours || existing.scenario != *scenario {
+    if theirs.learning_settings()? != ours || existing.scenario.env != scenario.env {
         let differing: Vec<String> = theirs
             .learning_settings()?
             .iter()
@@ -198,7 +198,7 @@ fn todo(dir: &Path, scenario: &Scenario, config: &TrainConfig) -> Result<Todo> {
         bail!(
             "{} holds a run with other settings ({}): give the sweep another --out, or move that folder",
             dir.display(),
-            if differing.is_empty() { "the scenario file".to_string() } else { differing.join("; ") }
+            if differing.is_empty() { "the scenario's environment".to_string() } else { differing.join("; ") }
         );
     }
     if !checkpoint::meta_path(dir).exists() {

@@ -65,6 +65,12 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     for (seed, last) in [(0, 21.0), (1, 23.0)] {
         fake_run(&root.join(format!("runs/dcn-4/mappo/seed{seed}")), Variant::Mappo, seed, [25.0, last], true, 7e-4);
     }
+    // A MAPPO run of a version whose default combine was the mixture (in its settings and in its
+    // scenario's defaults): MAPPO never reads it, so the run belongs in the cell.
+    let old = root.join("runs/dcn-4/mappo/seed1/config.toml");
+    let text = std::fs::read_to_string(&old).unwrap();
+    assert_eq!(text.matches("combine = \"product\"").count(), 2, "{text}");
+    std::fs::write(&old, text.replace("combine = \"product\"", "combine = \"mixture\"")).unwrap();
     fake_run(&cos(3), Variant::Cos, 3, [25.0, 10.0], false, 7e-4);
     fake_run(&cos(4), Variant::Cos, 4, [25.0, 10.0], true, 1e-3);
     fake_run(&root.join("copy/seed0"), Variant::Cos, 0, [25.0, 10.0], true, 7e-4);

@@ -201,17 +201,19 @@ pub fn aggregate(
         let keys: Vec<toml::Table> = group.iter().map(|r| comparable(&r.config.train, vs)).collect::<Result<_>>()?;
         let reference =
             keys.iter().max_by_key(|k| keys.iter().filter(|o| o == k).count()).cloned().expect("a cell has runs");
-        let reference_scenario =
-            group[keys.iter().position(|k| *k == reference).expect("present")].config.scenario.clone();
+        // The environment must agree; a scenario file's training defaults and notes are
+        // already in the resolved settings or say nothing about what is learned.
+        let reference_env =
+            group[keys.iter().position(|k| *k == reference).expect("present")].config.scenario.env.clone();
         let mut kept: Vec<Run> = Vec::new();
         for (run, key) in group.into_iter().zip(keys) {
-            if key != reference || run.config.scenario != reference_scenario {
+            if key != reference || run.config.scenario.env != reference_env {
                 let fields: Vec<String> = key
                     .iter()
                     .filter(|(k, v)| reference.get(*k) != Some(v))
                     .map(|(k, v)| format!("{k} = {v}"))
                     .collect();
-                let why = if fields.is_empty() { "its scenario file".to_string() } else { fields.join(", ") };
+                let why = if fields.is_empty() { "its environment".to_string() } else { fields.join(", ") };
                 problems.push(Problem {
                     dir: run.dir.clone(),
                     why: format!("mismatched: other settings than the other {scenario} {variant} runs ({why})"),
