@@ -176,6 +176,9 @@ pub struct TrainConfig {
     pub activation: Activation,
     /// LayerNorm on the GGP's and the critic's inputs.
     pub input_norm: bool,
+    /// LayerNorm after every hidden layer of the GGP and the critic and on the GGP's GRU
+    /// output, as marlbenchmark/on-policy's networks have (off: measured on neither yet).
+    pub layer_norm: bool,
 
     // Evaluation and bookkeeping.
     /// Evaluate every so many environment steps (and at the end).
@@ -243,6 +246,7 @@ impl Default for TrainConfig {
             init: Init::Default,
             activation: Activation::Tanh,
             input_norm: false,
+            layer_norm: false,
             eval_interval: 200_000,
             eval_episodes: 100,
             eval_greedy: false,

@@ -356,7 +356,11 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
             cases.push((format!("{} on {}", variant.name(), scenario.name), RunConfig::new(scenario, run.train)));
         }
     }
-    for (name, assignment) in [("joint codebook", "rl_grad_to_codebook=true"), ("mixture", "combine=mixture")] {
+    for (name, assignment) in [
+        ("joint codebook", "rl_grad_to_codebook=true"),
+        ("mixture", "combine=mixture"),
+        ("hidden LayerNorms", "layer_norm=true"),
+    ] {
         let mut run = tiny(Variant::Cos, 2);
         run.train = run.train.with_assignment(assignment).unwrap().with_assignment("context_length=3").unwrap();
         run.train.jump = 0.0;

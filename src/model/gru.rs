@@ -45,7 +45,7 @@ mod tests {
     fn the_cell_follows_the_gru_equations() {
         for init in [Init::Default, Init::Orthogonal] {
             let vs = nn::VarStore::new(Device::Cpu);
-            let layers = Layers { init, activation: Activation::Tanh, input_norm: false };
+            let layers = Layers { init, activation: Activation::Tanh, input_norm: false, layer_norm: false };
             let cell = GruCell::new(vs.root(), 3, 2, &layers);
             let x = Tensor::randn([4, 3], (Kind::Float, Device::Cpu));
             let h = Tensor::randn([4, 2], (Kind::Float, Device::Cpu));

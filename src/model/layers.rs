@@ -1,8 +1,9 @@
 //! How the policy and critic networks are built: the weight initialisation, the hidden
-//! activation and an optional LayerNorm on the inputs, chosen once in the configuration
-//! (`TrainConfig::{init, activation, input_norm}`) so that every network follows the same rule.
+//! activation, an optional LayerNorm on the inputs and one after every hidden layer, chosen
+//! once in the configuration (`TrainConfig::{init, activation, input_norm, layer_norm}`) so
+//! that every network follows the same rule.
 
-use tch::{nn, Tensor};
+use tch::{nn, nn::Module, Tensor};
 
 use crate::config::{Activation, Init};
 
@@ -12,6 +13,34 @@ pub struct Layers {
     pub init: Init,
     pub activation: Activation,
     pub input_norm: bool,
+    /// LayerNorm after every hidden layer's activation and on the GRU's output
+    /// (marlbenchmark/on-policy's `MLPLayer` and `RNNLayer`).
+    pub layer_norm: bool,
+}
+
+/// A hidden layer: linear, the activation, then LayerNorm when `layer_norm` is on.
+#[derive(Debug)]
+pub struct HiddenLayer {
+    linear: nn::Linear,
+    norm: Option<nn::LayerNorm>,
+    activation: Activation,
+}
+
+impl Module for HiddenLayer {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let y = activate(self.activation, &x.apply(&self.linear));
+        match &self.norm {
+            Some(norm) => y.apply(norm),
+            None => y,
+        }
+    }
+}
+
+fn activate(activation: Activation, x: &Tensor) -> Tensor {
+    match activation {
+        Activation::Tanh => x.tanh(),
+        Activation::Relu => x.relu(),
+    }
 }
 
 /// Gain of a hidden layer under orthogonal initialisation (sqrt(2) for ReLU, 5/3 for tanh).
@@ -23,9 +52,19 @@ fn hidden_gain(activation: Activation) -> f64 {
 }
 
 impl Layers {
-    /// A linear layer feeding a hidden activation.
-    pub fn hidden(&self, p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
-        self.linear(p, in_dim, out_dim, hidden_gain(self.activation))
+    /// A hidden layer (its weights at `p`, its LayerNorm, if any, at `p.norm`).
+    pub fn hidden(&self, p: nn::Path, in_dim: i64, out_dim: i64) -> HiddenLayer {
+        HiddenLayer {
+            norm: self.hidden_norm(&p / "norm", out_dim),
+            linear: self.linear(p, in_dim, out_dim, hidden_gain(self.activation)),
+            activation: self.activation,
+        }
+    }
+
+    /// LayerNorm over the last dimension when `layer_norm` is on (after a hidden layer or a
+    /// recurrent cell).
+    pub fn hidden_norm(&self, p: nn::Path, dim: i64) -> Option<nn::LayerNorm> {
+        self.layer_norm.then(|| nn::layer_norm(p, vec![dim], Default::default()))
     }
 
     /// A linear output layer with orthogonal `gain` (0.01 for an action head, 1 for a value
@@ -87,10 +126,7 @@ impl Layers {
     }
 
     pub fn activate(&self, x: &Tensor) -> Tensor {
-        match self.activation {
-            Activation::Tanh => x.tanh(),
-            Activation::Relu => x.relu(),
-        }
+        activate(self.activation, x)
     }
 }
 
@@ -102,8 +138,9 @@ mod tests {
     #[test]
     fn orthogonal_layers_have_orthonormal_rows_times_the_gain_and_zero_biases() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let layers = Layers { init: Init::Orthogonal, activation: Activation::Relu, input_norm: true };
-        let l = layers.hidden(vs.root() / "h", 16, 8);
+        let layers =
+            Layers { init: Init::Orthogonal, activation: Activation::Relu, input_norm: true, layer_norm: false };
+        let l = layers.hidden(vs.root() / "h", 16, 8).linear;
         // W [8, 16] with orthonormal rows scaled by sqrt(2): W W^T = 2 I.
         let gram = l.ws.matmul(&l.ws.tr());
         assert!(gram.allclose(&(Tensor::eye(8, (Kind::Float, Device::Cpu)) * 2.0), 1e-4, 1e-4, false));
@@ -121,5 +158,30 @@ mod tests {
         assert!(y.mean_dim(-1, false, Kind::Float).abs().max().double_value(&[]) < 1e-5);
         assert!((y.var_dim(-1, false, false) - 1.0).abs().max().double_value(&[]) < 1e-3);
         assert!(layers.activate(&Tensor::from_slice(&[-1.0f32])).double_value(&[0]) == 0.0);
+    }
+
+    #[test]
+    fn a_hidden_layer_is_linear_then_activation_then_layer_norm_when_asked() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let x = Tensor::randn([5, 16], (Kind::Float, Device::Cpu));
+        for layer_norm in [false, true] {
+            let layers = Layers { init: Init::Orthogonal, activation: Activation::Tanh, input_norm: false, layer_norm };
+            let hidden = layers.hidden(vs.root() / format!("h{layer_norm}"), 16, 8);
+            let activated = x.apply(&hidden.linear).tanh();
+            let y = hidden.forward(&x);
+            assert_eq!(hidden.norm.is_some(), layer_norm);
+            if layer_norm {
+                // Each row normalised: zero mean, unit variance (LayerNorm starts as the identity affine).
+                assert!(y.mean_dim(-1, false, Kind::Float).abs().max().double_value(&[]) < 1e-5);
+                assert!((y.var_dim(-1, false, false) - 1.0).abs().max().double_value(&[]) < 1e-3);
+                assert!(!y.allclose(&activated, 1e-3, 1e-3, false));
+            } else {
+                assert!(y.allclose(&activated, 1e-6, 1e-6, false));
+            }
+        }
+        let names: Vec<String> = vs.variables().into_keys().collect();
+        assert!(
+            names.contains(&"htrue.norm.weight".to_string()) && !names.iter().any(|n| n.starts_with("hfalse.norm"))
+        );
     }
 }

@@ -9,7 +9,7 @@ use super::{
     dist::ActionDist,
     gru::GruCell,
     hyper::HyperPolicy,
-    layers::Layers,
+    layers::{HiddenLayer, Layers},
     vq::{VqShape, Vqgc},
 };
 use crate::config::{Combine, TrainConfig, Variant};
@@ -19,9 +19,11 @@ use crate::env::{ActionSpace, EnvInfo};
 struct Ggp {
     /// LayerNorm on `o` (`input_norm`).
     norm: Option<nn::LayerNorm>,
-    input: nn::Linear,
+    input: HiddenLayer,
     gru: GruCell,
-    head_hidden: nn::Linear,
+    /// LayerNorm on the GRU's output (`layer_norm`); the recurrent state itself is carried raw.
+    gru_norm: Option<nn::LayerNorm>,
+    head_hidden: HiddenLayer,
     head: nn::Linear,
 }
 
@@ -34,7 +36,6 @@ pub struct Policy {
     ggp: Option<Ggp>,
     log_std: Option<Tensor>,
     critic: nn::Sequential,
-    layers: Layers,
     /// Width of the GGP's recurrent state (0 without a GGP).
     pub hidden_dim: i64,
     /// Numbers per agent in an action: 1 (an index) or the continuous dimension.
@@ -64,7 +65,12 @@ impl Policy {
             ActionSpace::Continuous { dim, .. } => (false, dim as i64),
         };
         let d = config.embedding_dim as i64;
-        let layers = Layers { init: config.init, activation: config.activation, input_norm: config.input_norm };
+        let layers = Layers {
+            init: config.init,
+            activation: config.activation,
+            input_norm: config.input_norm,
+            layer_norm: config.layer_norm,
+        };
         let vq = variant.uses_vq().then(|| {
             let shape = VqShape {
                 token_dim: token_dim(info),
@@ -86,6 +92,7 @@ impl Policy {
                 norm: layers.input_norm(&p / "norm", info.obs_dim as i64),
                 input: layers.hidden(&p / "input", in_dim, hidden),
                 gru: GruCell::new(&p / "gru", hidden, hidden, &layers),
+                gru_norm: layers.hidden_norm(&p / "gru_norm", hidden),
                 head_hidden: layers.hidden(&p / "head_hidden", hidden, head),
                 head: layers.output(&p / "head", head, head_dim, 0.01),
             }
@@ -97,12 +104,9 @@ impl Policy {
         if let Some(norm) = layers.input_norm(&c / "norm", info.state_dim as i64) {
             critic = critic.add(norm);
         }
-        let activation = move |x: &Tensor| layers.activate(x);
         let critic = critic
             .add(layers.hidden(&c / "l1", info.state_dim as i64, ch))
-            .add_fn(activation)
             .add(layers.hidden(&c / "l2", ch, ch))
-            .add_fn(activation)
             .add(layers.output(&c / "out", ch, 1, 1.0));
         Policy {
             variant,
@@ -113,7 +117,6 @@ impl Policy {
             ggp,
             log_std,
             critic,
-            layers,
             action_width: if discrete { 1 } else { head_dim },
             discrete,
             device: root.device(),
@@ -157,7 +160,7 @@ impl Policy {
     ) -> (ActionDist, Tensor) {
         let (gg, hidden) = match &self.ggp {
             Some(ggp) => {
-                let x = self.layers.activate(&self.ggp_input(ggp, obs, group).apply(&ggp.input));
+                let x = self.ggp_input(ggp, obs, group).apply(&ggp.input);
                 let h = ggp.gru.step(&x, hidden);
                 (Some(self.ggp_head(ggp, &h)), h)
             }
@@ -172,7 +175,11 @@ impl Policy {
     }
 
     fn ggp_head(&self, ggp: &Ggp, h: &Tensor) -> Tensor {
-        self.layers.activate(&h.apply(&ggp.head_hidden)).apply(&ggp.head)
+        let h = match &ggp.gru_norm {
+            Some(norm) => h.apply(norm),
+            None => h.shallow_clone(),
+        };
+        h.apply(&ggp.head_hidden).apply(&ggp.head)
     }
 
     /// Log-probabilities and entropies of stored actions over a chunk of L steps of B sequences:
@@ -195,7 +202,7 @@ impl Policy {
         let gg = self.ggp.as_ref().map(|ggp| {
             let group = group.map(flat);
             // The input layer of every step at once; only the recurrence goes step by step.
-            let x = self.layers.activate(&self.ggp_input(ggp, &flat(obs), group.as_ref()).apply(&ggp.input));
+            let x = self.ggp_input(ggp, &flat(obs), group.as_ref()).apply(&ggp.input);
             let x = x.view([l, b, -1]);
             let mut h = h0.shallow_clone();
             let mut outs = Vec::with_capacity(l as usize);
