@@ -428,16 +428,17 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
     let mut written = Vec::new();
     let mut scenarios: Vec<&str> = aggregate.cells.iter().map(|c| c.scenario.as_str()).collect();
     scenarios.dedup();
-    let metrics: [(&str, &str, Metric); 3] = [
-        ("end_step", "end step", |e| e.end_step_mean),
-        ("return", "return", |e| e.return_mean),
-        ("win_rate", "win rate", |e| e.success_rate),
+    // The win rate on its whole scale, so that a few per cent looks like a few per cent.
+    let metrics: [(&str, &str, Metric, plot::YRange); 3] = [
+        ("end_step", "end step", |e| e.end_step_mean, None),
+        ("return", "return", |e| e.return_mean, None),
+        ("win_rate", "win rate", |e| e.success_rate, Some((0.0, 1.0))),
     ];
     for scenario in scenarios {
         let cells: Vec<(usize, &Cell)> =
             aggregate.cells.iter().enumerate().filter(|(_, c)| c.scenario == scenario).collect();
         let grf = cells.iter().any(|(k, _)| is_grf(&aggregate.members[*k]));
-        for (name, label, metric) in metrics {
+        for (name, label, metric, y_range) in metrics {
             if name == "win_rate" && !grf {
                 continue;
             }
@@ -453,7 +454,7 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
                 .collect();
             let path = out.join(format!("curves_{scenario}_{name}.png"));
             let title = format!("{scenario}: evaluation {label}, mean and 95% CI across seeds");
-            plot::curves(&path, &title, plot::STEPS, label, &series)?;
+            plot::curves(&path, &title, (plot::STEPS, label), &series, y_range)?;
             written.push(path);
         }
         if let Some(key) = vs {
@@ -477,7 +478,7 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
                 .collect();
             let path = out.join(format!("vs_{key}_{scenario}.png"));
             let title = format!("{scenario}: final return against {key}, mean +/- std across seeds");
-            plot::curves(&path, &title, key, "final return", &series)?;
+            plot::curves(&path, &title, (key, "final return"), &series, None)?;
             written.push(path);
         }
     }

@@ -123,14 +123,24 @@ pub fn steps_label(x: f64) -> String {
     }
 }
 
-/// Learning curves: a line per series and its band, shaded; the legend above them.
-pub fn curves(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<()> {
+/// A fixed y axis, low to high; none: the data's span.
+pub type YRange = Option<(f64, f64)>;
+
+/// Learning curves: a line per series and its band, shaded; the legend above them. `y_range`
+/// fixes the y axis (a rate on its whole scale, 0 to 1); none: the data's span.
+pub fn curves(
+    path: &Path,
+    title: &str,
+    (x_label, y_label): (&str, &str),
+    series: &[Series],
+    y_range: YRange,
+) -> Result<()> {
     if series.iter().all(|s| s.points.is_empty()) {
         bail!("no points to draw for {title}");
     }
     let all = || series.iter().flat_map(|s| s.points.iter());
     let (x0, x1) = span(all().map(|p| p.0));
-    let (y0, y1) = span(all().flat_map(|p| [p.2, p.3]));
+    let (y0, y1) = y_range.unwrap_or_else(|| span(all().flat_map(|p| [p.2, p.3])));
     // Headroom above the curves for the legend (about 20 px a line of the ~530 px plot), so
     // that it never covers a curve.
     let legend = (20.0 * series.len() as f64 + 28.0) / 530.0;
