@@ -127,7 +127,7 @@ fn load_cuda_backend() -> std::result::Result<(), String> {
         Some(dir) => format!("{dir}/libtorch_cuda.so"),
         None => "libtorch_cuda.so".to_string(),
     };
-    let c_path = std::ffi::CString::new(path.clone()).map_err(|e| e.to_string())?;
+    let c_path = std::ffi::CString::new(path).map_err(|e| e.to_string())?;
     // SAFETY: dlopen with a valid C string; the handle is kept open for the process's lifetime
     // (libtorch registers its CUDA hooks from the library's static initialisers).
     let handle = unsafe { libc::dlopen(c_path.as_ptr(), libc::RTLD_NOW | libc::RTLD_GLOBAL) };

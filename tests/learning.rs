@@ -445,5 +445,11 @@ fn a_run_moves_between_devices_through_its_checkpoint() {
     assert!(ok, "{err}");
     assert_eq!(checkpoint::load_meta(&run_dir).unwrap().step, 160);
     assert_eq!(RunConfig::read(&run_dir).unwrap().train.device, DeviceChoice::Cpu, "it records where it went on");
+    if matches!(cos_grf::device::cuda(), cos_grf::device::Cuda::Unavailable(_)) {
+        let (ok, _, err) = cli(&["train", "--resume", run_s, "--quiet", "--steps", "240", "--device", "cuda"]);
+        assert!(!ok && err.contains("--device cuda:0"), "{err}");
+        let run = RunConfig::read(&run_dir).unwrap().train;
+        assert_eq!((run.device, run.total_steps), (DeviceChoice::Cpu, 160), "a device it cannot have is not recorded");
+    }
     std::fs::remove_dir_all(dir).unwrap();
 }

@@ -19,12 +19,6 @@ pub struct LoopSetting {
     pub num_envs: Option<usize>,
 }
 
-impl Default for LoopSetting {
-    fn default() -> Self {
-        LoopSetting { threads: 1, workers: 0, device: DeviceChoice::Cpu, num_envs: None }
-    }
-}
-
 /// Median environment steps/s of `updates` updates (the first, warm-up, left out), with the GCP
 /// acting from the start (`jump = 0`) so that CoS is measured at its steady-state cost.
 pub fn measure(scenario: &str, variant: Variant, updates: u64, setting: LoopSetting) -> Result<f64> {

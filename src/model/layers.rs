@@ -64,7 +64,7 @@ impl Layers {
     /// LayerNorm over the last dimension when `layer_norm` is on (after a hidden layer or a
     /// recurrent cell).
     pub fn hidden_norm(&self, p: nn::Path, dim: i64) -> Option<nn::LayerNorm> {
-        self.layer_norm.then(|| nn::layer_norm(p, vec![dim], Default::default()))
+        norm_if(self.layer_norm, p, dim)
     }
 
     /// A linear output layer with orthogonal `gain` (0.01 for an action head, 1 for a value
@@ -122,12 +122,12 @@ impl Layers {
 
     /// LayerNorm over the last dimension when `input_norm` is on.
     pub fn input_norm(&self, p: nn::Path, dim: i64) -> Option<nn::LayerNorm> {
-        self.input_norm.then(|| nn::layer_norm(p, vec![dim], Default::default()))
+        norm_if(self.input_norm, p, dim)
     }
+}
 
-    pub fn activate(&self, x: &Tensor) -> Tensor {
-        activate(self.activation, x)
-    }
+fn norm_if(on: bool, p: nn::Path, dim: i64) -> Option<nn::LayerNorm> {
+    on.then(|| nn::layer_norm(p, vec![dim], Default::default()))
 }
 
 #[cfg(test)]
@@ -157,7 +157,7 @@ mod tests {
         let y = norm.forward(&x);
         assert!(y.mean_dim(-1, false, Kind::Float).abs().max().double_value(&[]) < 1e-5);
         assert!((y.var_dim(-1, false, false) - 1.0).abs().max().double_value(&[]) < 1e-3);
-        assert!(layers.activate(&Tensor::from_slice(&[-1.0f32])).double_value(&[0]) == 0.0);
+        assert!(activate(layers.activation, &Tensor::from_slice(&[-1.0f32])).double_value(&[0]) == 0.0);
     }
 
     #[test]

@@ -323,7 +323,10 @@ pub struct RunSummary {
 
 /// Trains until the run's total, writing the run folder as it goes. `quiet` hides the progress.
 pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
-    let (dir, run, resumed) = match start {
+    // Each branch resolves the device before it writes `config.toml`, so a device that cannot
+    // be had leaves no run folder behind and is never recorded; it resolves before libtorch
+    // first looks for CUDA, which seeding does (see `device`).
+    let (dir, run, resumed, device) = match start {
         Start::Fresh { dir, run } => {
             let run = *run;
             if dir.join("config.toml").exists() {
@@ -334,26 +337,24 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
                 );
             }
             run.train.validate()?;
-            // A device that cannot be had leaves no run folder behind.
-            run.train.device.resolve()?;
+            let device = run.train.device.resolve()?;
             crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
-            (dir, run, None)
+            (dir, run, None, device)
         }
         Start::Resume { dir, total_steps, device } => {
             let mut run = RunConfig::read(&dir)?;
             let meta = checkpoint::load_meta(&dir)?;
+            run.train.total_steps = total_steps.unwrap_or(run.train.total_steps);
+            run.train.device = device.unwrap_or(run.train.device);
+            run.train.validate()?;
+            let resolved = run.train.device.resolve()?;
             if total_steps.is_some() || device.is_some() {
-                run.train.total_steps = total_steps.unwrap_or(run.train.total_steps);
-                run.train.device = device.unwrap_or(run.train.device);
                 crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
             }
-            run.train.validate()?;
-            (dir, run, Some(meta))
+            (dir, run, Some(meta), resolved)
         }
     };
     let config = &run.train;
-    // Before libtorch first looks for CUDA, which seeding does (see `device`).
-    let device = config.device.resolve()?;
     // Before any engine exists (see `stop::install`).
     crate::stop::install();
     tch::set_num_threads(config.threads as i32);
