@@ -27,6 +27,11 @@ fn grf(name: &str) -> GrfConfig {
     }
 }
 
+/// libtorch's random generator is one per process and tests run on parallel threads: a test that
+/// seeds it and relies on what it draws (weights, sampled actions) holds this, and so does any
+/// other test that draws from it meanwhile.
+static LIBTORCH_GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn workers(n: usize, step_timeout: Duration) -> Placement {
     let options =
         PoolOptions { exe: Some(PathBuf::from(env!("CARGO_BIN_EXE_cos-grf"))), step_timeout, ..PoolOptions::default() };
@@ -210,6 +215,7 @@ fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
     assert!(!alive(first[0]), "the killed worker was reaped");
 
     // The learner's rollout over the replaced worker completes.
+    let _generator = LIBTORCH_GENERATOR.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     let train = TrainConfig { rollout_length: 20, ..TrainConfig::default() };
     let learner = cos_grf::train::Learner::new(env.info(), &train, tch::Device::Cpu);
     let mut runner = cos_grf::train::rollout::Runner::new(env, &learner.policy, 1).unwrap();
@@ -352,6 +358,10 @@ fn asynchronous_workers_collect_the_rollout_of_lockstep_engines() {
     let config = grf("3vs1");
     let info = cos_grf::env::grf::info(&config);
     let train = TrainConfig { variant: Variant::Mappo, ..TrainConfig::default() };
+    // The policy's initial weights decide whether an episode ends within the rollout, so they
+    // are seeded too, with libtorch's generator held for the whole test.
+    let _generator = LIBTORCH_GENERATOR.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    tch::manual_seed(3);
     let vs = tch::nn::VarStore::new(tch::Device::Cpu);
     let policy = Policy::new(&vs.root(), &info, &train);
     let rollout = |placement: Placement| {
