@@ -174,7 +174,7 @@ impl Overrides {
         for assignment in &self.set {
             config = config.with_assignment(assignment)?;
         }
-        config.validate()?;
+        crate::train::RunConfig::new(scenario.clone(), config.clone()).validate()?;
         Ok(config)
     }
 

@@ -20,6 +20,10 @@ pub enum Variant {
     CosNoGcp,
     /// Ablation: VQGC and GCP, no GGP.
     CosNoGgp,
+    /// Value decomposition: a recurrent agent Q-network shared by the agents, `Q_tot` their sum.
+    Vdn,
+    /// As VDN, `Q_tot` from a monotonic hypernetwork mixer on the global state.
+    Qmix,
 }
 
 impl Variant {
@@ -29,16 +33,23 @@ impl Variant {
             Variant::Mappo => "mappo",
             Variant::CosNoGcp => "cos-no-gcp",
             Variant::CosNoGgp => "cos-no-ggp",
+            Variant::Vdn => "vdn",
+            Variant::Qmix => "qmix",
         }
     }
+    /// The off-policy value-based family (PyMARL's Q-learner): episodes into a replay buffer,
+    /// epsilon-greedy acting, a mixer of the agents' Q-values, target networks.
+    pub fn is_value_based(self) -> bool {
+        matches!(self, Variant::Vdn | Variant::Qmix)
+    }
     pub fn uses_vq(self) -> bool {
-        self != Variant::Mappo
+        matches!(self, Variant::Cos | Variant::CosNoGcp | Variant::CosNoGgp)
     }
     pub fn uses_gcp(self) -> bool {
         matches!(self, Variant::Cos | Variant::CosNoGgp)
     }
     pub fn uses_ggp(self) -> bool {
-        self != Variant::CosNoGgp
+        matches!(self, Variant::Cos | Variant::Mappo | Variant::CosNoGcp)
     }
 }
 
@@ -180,6 +191,32 @@ pub struct TrainConfig {
     /// output, as marlbenchmark/on-policy's networks have (off: measured on neither yet).
     pub layer_norm: bool,
 
+    // Value-based learners, VDN and QMIX (PyMARL's defaults; `docs/method.md`, "Baselines").
+    /// Adam's learning rate for the agent network and the mixer.
+    pub q_lr: f64,
+    /// Whole episodes the replay buffer holds (the oldest go first).
+    pub buffer_episodes: usize,
+    /// Episodes per gradient step, sampled uniformly from the buffer.
+    pub batch_episodes: usize,
+    /// One gradient step per so many finished training episodes (PyMARL: one per episode).
+    pub train_every_episodes: usize,
+    /// The target networks are copied from the online ones every so many episodes.
+    pub target_update_episodes: usize,
+    /// Epsilon-greedy exploration: from `epsilon_start` to `epsilon_finish`, linearly over
+    /// `epsilon_anneal_steps` environment steps, then constant.
+    pub epsilon_start: f64,
+    pub epsilon_finish: f64,
+    pub epsilon_anneal_steps: u64,
+    /// Double Q-learning: the online network picks the next action, the target network values it.
+    pub double_q: bool,
+    /// TD(lambda) targets (`td_lambda` > 0) instead of one-step ones (0).
+    pub td_lambda: f64,
+    /// The agent network: MLP -> GRU -> Q-values, this wide.
+    pub q_hidden: usize,
+    /// QMIX's mixing embedding and the width of its hypernetworks.
+    pub mixer_embed: usize,
+    pub hypernet_hidden: usize,
+
     // Evaluation and bookkeeping.
     /// Evaluate every so many environment steps (and at the end).
     pub eval_interval: u64,
@@ -247,6 +284,19 @@ impl Default for TrainConfig {
             activation: Activation::Tanh,
             input_norm: false,
             layer_norm: false,
+            q_lr: 5e-4,
+            buffer_episodes: 5000,
+            batch_episodes: 32,
+            train_every_episodes: 1,
+            target_update_episodes: 200,
+            epsilon_start: 1.0,
+            epsilon_finish: 0.05,
+            epsilon_anneal_steps: 50_000,
+            double_q: true,
+            td_lambda: 0.0,
+            q_hidden: 64,
+            mixer_embed: 32,
+            hypernet_hidden: 64,
             eval_interval: 200_000,
             eval_episodes: 100,
             eval_greedy: false,
@@ -324,9 +374,50 @@ impl TrainConfig {
         // The mixing of the two policies and the jump exist only where both act.
         const GCP_AND_GGP: [&str; 3] = ["combine", "jump", "jump_ramp"];
         const GGP_ONLY: [&str; 2] = ["ggp_hidden", "ggp_head_hidden"];
+        // What only the PPO family reads (its critic, clipping, epochs) and only the
+        // value-based one (its buffer, targets, exploration).
+        const PPO_ONLY: [&str; 18] = [
+            "gae_lambda",
+            "clip",
+            "epochs",
+            "minibatches",
+            "chunk_length",
+            "entropy_coef",
+            "value_coef",
+            "huber_delta",
+            "value_clip",
+            "value_norm",
+            "bootstrap_truncated",
+            "actor_lr",
+            "critic_lr",
+            "adam_eps",
+            "critic_hidden",
+            "init",
+            "activation",
+            "layer_norm",
+        ];
+        const Q_ONLY: [&str; 13] = [
+            "q_lr",
+            "buffer_episodes",
+            "batch_episodes",
+            "train_every_episodes",
+            "target_update_episodes",
+            "epsilon_start",
+            "epsilon_finish",
+            "epsilon_anneal_steps",
+            "double_q",
+            "td_lambda",
+            "q_hidden",
+            "mixer_embed",
+            "hypernet_hidden",
+        ];
         let v = self.variant;
         let unread = HOW_IT_RUNS
             .iter()
+            .chain(PPO_ONLY.iter().filter(|_| v.is_value_based()))
+            .chain(Q_ONLY.iter().filter(|_| !v.is_value_based()))
+            .chain(["input_norm"].iter().filter(|_| v.is_value_based()))
+            .chain(["mixer_embed", "hypernet_hidden"].iter().filter(|_| v == Variant::Vdn))
             .chain(VQ_ONLY.iter().filter(|_| !v.uses_vq()))
             .chain(GCP_AND_GGP.iter().filter(|_| !(v.uses_gcp() && v.uses_ggp())))
             .chain(["gcp_hidden"].iter().filter(|_| !v.uses_gcp()))
@@ -336,6 +427,13 @@ impl TrainConfig {
             table.remove(*key);
         }
         Ok(table)
+    }
+
+    /// The value-based family's exploration rate at `step`: linear from `epsilon_start` to
+    /// `epsilon_finish` over `epsilon_anneal_steps`, then constant (PyMARL's schedule).
+    pub fn epsilon(&self, step: u64) -> f64 {
+        let done = (step as f64 / self.epsilon_anneal_steps.max(1) as f64).min(1.0);
+        self.epsilon_start + (self.epsilon_finish - self.epsilon_start) * done
     }
 
     /// The threads the update runs on.
@@ -415,9 +513,37 @@ impl TrainConfig {
         ensure!(self.eval_interval > 0, "train.eval_interval must be positive");
         ensure!(self.checkpoint_interval > 0, "train.checkpoint_interval must be positive");
         ensure!(
-            self.gcp_hidden > 0 && self.ggp_hidden > 0 && self.ggp_head_hidden > 0 && self.critic_hidden > 0,
+            self.gcp_hidden > 0
+                && self.ggp_hidden > 0
+                && self.ggp_head_hidden > 0
+                && self.critic_hidden > 0
+                && self.q_hidden > 0
+                && self.hypernet_hidden > 0,
             "train.*_hidden sizes must be positive"
         );
+        ensure!(self.q_lr > 0.0 && self.q_lr.is_finite(), "train.q_lr = {}: must be a positive number", self.q_lr);
+        for (name, v) in [
+            ("buffer_episodes", self.buffer_episodes),
+            ("batch_episodes", self.batch_episodes),
+            ("train_every_episodes", self.train_every_episodes),
+            ("target_update_episodes", self.target_update_episodes),
+            ("mixer_embed", self.mixer_embed),
+        ] {
+            ensure!(v > 0, "train.{name} must be positive");
+        }
+        ensure!(
+            self.batch_episodes <= self.buffer_episodes,
+            "train.batch_episodes = {}: must be at most train.buffer_episodes = {}",
+            self.batch_episodes,
+            self.buffer_episodes
+        );
+        for (name, v) in [
+            ("epsilon_start", self.epsilon_start),
+            ("epsilon_finish", self.epsilon_finish),
+            ("td_lambda", self.td_lambda),
+        ] {
+            ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
+        }
         Ok(())
     }
 }
@@ -443,6 +569,15 @@ mod tests {
         assert!(!same(Variant::Mappo, "actor_lr=0.1") && !same(Variant::Mappo, "ggp_hidden=7"));
         assert!(same(Variant::CosNoGgp, "ggp_hidden=7") && same(Variant::CosNoGgp, "combine=mixture"));
         assert!(same(Variant::CosNoGcp, "gcp_hidden=7") && !same(Variant::CosNoGcp, "codebook_size=8"));
+        // The two families read each other's options not at all.
+        for set in ["clip=0.1", "epochs=3", "actor_lr=0.1", "critic_hidden=7", "codebook_size=8", "chunk_length=5"] {
+            assert!(same(Variant::Qmix, set), "qmix with {set}");
+        }
+        for set in ["q_lr=0.1", "buffer_episodes=7", "epsilon_anneal_steps=7", "mixer_embed=7"] {
+            assert!(same(Variant::Mappo, set) && same(Variant::Cos, set), "ppo with {set}");
+            assert!(!same(Variant::Qmix, set), "qmix with {set}");
+        }
+        assert!(same(Variant::Vdn, "mixer_embed=7") && !same(Variant::Vdn, "q_hidden=7"));
     }
 
     #[test]
@@ -501,6 +636,17 @@ mod tests {
             ("checkpoint_interval", "0"),
             ("gcp_hidden", "0"),
             ("critic_hidden", "0"),
+            ("q_hidden", "0"),
+            ("q_lr", "0.0"),
+            ("buffer_episodes", "0"),
+            ("batch_episodes", "0"),
+            ("batch_episodes", "6000"),
+            ("train_every_episodes", "0"),
+            ("target_update_episodes", "0"),
+            ("mixer_embed", "0"),
+            ("epsilon_start", "1.5"),
+            ("epsilon_finish", "-0.1"),
+            ("td_lambda", "2.0"),
         ];
         for (field, value) in cases {
             let config = TrainConfig::default().with_assignment(&format!("{field}={value}")).unwrap();
@@ -510,6 +656,15 @@ mod tests {
             assert!(named, "{field} = {value}: {message}");
         }
         assert!(TrainConfig::default().validate().is_ok());
+    }
+
+    #[test]
+    fn epsilon_falls_linearly_then_stays() {
+        let config =
+            TrainConfig { epsilon_start: 1.0, epsilon_finish: 0.05, epsilon_anneal_steps: 1000, ..Default::default() };
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(config.epsilon(0), 1.0) && close(config.epsilon(500), 0.525), "{}", config.epsilon(500));
+        assert!(close(config.epsilon(1000), 0.05) && close(config.epsilon(10_000_000), 0.05));
     }
 
     #[test]

@@ -82,7 +82,7 @@ impl SweepSpec {
                 for assignment in &self.sets {
                     config = config.with_assignment(assignment)?;
                 }
-                config.validate()?;
+                crate::train::RunConfig::new(scenario.clone(), config.clone()).validate()?;
                 let dir = self.out.join(&scenario.name).join(variant.name()).join(format!("seed{seed}"));
                 let todo = todo(&dir, &scenario, &config)?;
                 cells.push(Cell { variant, seed, dir, config, todo });

@@ -64,6 +64,16 @@ impl ActionDist {
         }
     }
 
+    /// Epsilon-greedy over `q [B, A]`: the greedy action with probability `1 - epsilon`, else
+    /// one drawn uniformly (so the greedy one has `1 - epsilon + epsilon / A`). Sampled through
+    /// the same noise as every policy; its mode is the greedy action.
+    pub fn epsilon_greedy(q: &Tensor, epsilon: f64) -> ActionDist {
+        let actions = q.size()[1];
+        let greedy = q.argmax(-1, false).one_hot(actions).to_kind(Kind::Float);
+        let probs = greedy * (1.0 - epsilon) + epsilon / actions as f64;
+        ActionDist::Categorical { log_probs: probs.log() }
+    }
+
     /// One sample per row: `[B]` indices (Int64) or `[B, A]` reals.
     pub fn sample(&self) -> Tensor {
         self.sample_from(&self.noise(&[]))
@@ -152,6 +162,24 @@ mod tests {
 
     fn logits(v: &[f32]) -> Tensor {
         Tensor::from_slice(v).view([1, -1])
+    }
+
+    #[test]
+    fn epsilon_greedy_takes_the_greedy_action_or_a_uniform_one() {
+        let q = Tensor::from_slice(&[0.1f32, 2.0, -1.0, 0.5, 3.0, 0.0, 1.0, 1.5]).view([2, 4]);
+        let dist = ActionDist::epsilon_greedy(&q, 0.2);
+        let ActionDist::Categorical { log_probs } = &dist else { unreachable!() };
+        let want = Tensor::from_slice(&[0.05f32, 0.85, 0.05, 0.05, 0.85, 0.05, 0.05, 0.05]).view([2, 4]);
+        assert!(log_probs.exp().allclose(&want, 1e-6, 1e-6, false), "{}", log_probs.exp());
+        assert_eq!(Vec::<i64>::try_from(dist.mode()).unwrap(), vec![1, 0]);
+        // Without exploration every sample is the greedy action.
+        let greedy = ActionDist::epsilon_greedy(&q, 0.0);
+        for _ in 0..20 {
+            assert_eq!(Vec::<i64>::try_from(greedy.sample()).unwrap(), vec![1, 0]);
+        }
+        // With epsilon = 1 every action is as likely.
+        let ActionDist::Categorical { log_probs } = ActionDist::epsilon_greedy(&q, 1.0) else { unreachable!() };
+        assert!(log_probs.exp().allclose(&Tensor::full([2, 4], 0.25, (Kind::Float, Device::Cpu)), 1e-6, 1e-6, false));
     }
 
     #[test]

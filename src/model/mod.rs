@@ -7,4 +7,5 @@ pub mod layers;
 pub mod optim;
 pub mod poincare;
 pub mod policy;
+pub mod qnet;
 pub mod vq;

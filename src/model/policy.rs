@@ -10,6 +10,7 @@ use super::{
     gru::GruCell,
     hyper::HyperPolicy,
     layers::{HiddenLayer, Layers},
+    qnet::QAgent,
     vq::{VqShape, Vqgc},
 };
 use crate::config::{Combine, TrainConfig, Variant};
@@ -35,14 +36,33 @@ pub struct Policy {
     gcp: Option<HyperPolicy>,
     ggp: Option<Ggp>,
     log_std: Option<Tensor>,
-    critic: nn::Sequential,
-    /// Width of the GGP's recurrent state (0 without a GGP).
+    /// The value-based family's agent network (VDN, QMIX), instead of the GCP and GGP.
+    pub q: Option<QAgent>,
+    /// The PPO family's centralised critic (none in the value-based family).
+    critic: Option<nn::Sequential>,
+    /// Width of the acting network's recurrent state (0 without a GGP or agent Q-network).
     pub hidden_dim: i64,
     /// Numbers per agent in an action: 1 (an index) or the continuous dimension.
     pub action_width: i64,
     pub discrete: bool,
     /// Where the parameters live; whatever the networks are given must be there too.
     pub device: Device,
+}
+
+/// How the policy acts at a stage of training: the GCP's share in the PPO family (see
+/// [`Policy::gcp_weight`]), the exploration rate of the value-based family's epsilon-greedy.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Acting {
+    pub gcp_weight: f64,
+    pub epsilon: f64,
+}
+
+impl Acting {
+    /// Evaluation explores not at all: the greedy Q-action (the PPO family's policies are
+    /// stochastic themselves and unchanged).
+    pub fn for_evaluation(self) -> Acting {
+        Acting { epsilon: 0.0, ..self }
+    }
 }
 
 /// One history token: the observation, the previous action (one-hot when discrete) and the
@@ -97,25 +117,43 @@ impl Policy {
                 head: layers.output(&p / "head", head, head_dim, 0.01),
             }
         });
-        let log_std = (!discrete).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
-        let c = root / "critic";
-        let ch = config.critic_hidden as i64;
-        let mut critic = nn::seq();
-        if let Some(norm) = layers.input_norm(&c / "norm", info.state_dim as i64) {
-            critic = critic.add(norm);
-        }
-        let critic = critic
-            .add(layers.hidden(&c / "l1", info.state_dim as i64, ch))
-            .add(layers.hidden(&c / "l2", ch, ch))
-            .add(layers.output(&c / "out", ch, 1, 1.0));
+        let value_based = variant.is_value_based();
+        let log_std = (!discrete && !value_based).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
+        let q = value_based.then(|| {
+            assert!(
+                discrete,
+                "{} acts on discrete actions only (checked by TrainConfig::check_scenario)",
+                variant.name()
+            );
+            let n_agents = info.n_agents as i64;
+            QAgent::new(root / "q" / "agent", info.obs_dim as i64, head_dim, n_agents, config.q_hidden as i64)
+        });
+        let critic = (!value_based).then(|| {
+            let c = root / "critic";
+            let ch = config.critic_hidden as i64;
+            let mut critic = nn::seq();
+            if let Some(norm) = layers.input_norm(&c / "norm", info.state_dim as i64) {
+                critic = critic.add(norm);
+            }
+            critic
+                .add(layers.hidden(&c / "l1", info.state_dim as i64, ch))
+                .add(layers.hidden(&c / "l2", ch, ch))
+                .add(layers.output(&c / "out", ch, 1, 1.0))
+        });
+        let hidden_dim = match (&ggp, &q) {
+            (Some(_), _) => hidden,
+            (None, Some(q)) => q.hidden_dim,
+            (None, None) => 0,
+        };
         Policy {
             variant,
             combine: config.combine,
             vq,
             gcp,
-            hidden_dim: if ggp.is_some() { hidden } else { 0 },
+            hidden_dim,
             ggp,
             log_std,
+            q,
             critic,
             action_width: if discrete { 1 } else { head_dim },
             discrete,
@@ -143,6 +181,39 @@ impl Policy {
         } else {
             // The first rollout after the jump already acts a little.
             ((since + 1.0) / (config.jump_ramp * total)).min(1.0)
+        }
+    }
+
+    /// How the policy acts at `step` of training.
+    pub fn acting(&self, step: u64, config: &TrainConfig) -> Acting {
+        let epsilon = if self.q.is_some() { config.epsilon(step) } else { 0.0 };
+        Acting { gcp_weight: self.gcp_weight(step, config), epsilon }
+    }
+
+    /// Whether acting reads each agent's previous action (the agent Q-network's input).
+    pub fn reads_previous_action(&self) -> bool {
+        self.q.is_some()
+    }
+
+    /// The acting distribution of either family for a batch of agent rows: [`Policy::act`], or
+    /// epsilon-greedy over the agent Q-network's values. `previous` (the previous actions and 1
+    /// inside an episode, 0 at its start, both `[B]`) is what the Q-network reads besides `obs`.
+    pub fn act_agents(
+        &self,
+        obs: &Tensor,
+        group: Option<&Tensor>,
+        group_index: Option<&Tensor>,
+        hidden: &Tensor,
+        previous: Option<(&Tensor, &Tensor)>,
+        acting: Acting,
+    ) -> (ActionDist, Tensor) {
+        match (&self.q, previous) {
+            (Some(q), Some((previous, started))) => {
+                let (values, hidden) = q.step(&q.inputs(obs, previous, started), hidden);
+                (ActionDist::epsilon_greedy(&values, acting.epsilon), hidden)
+            }
+            (Some(_), None) => panic!("the agent Q-network reads the previous actions"),
+            (None, _) => self.act(obs, group, group_index, hidden, acting.gcp_weight),
         }
     }
 
@@ -219,9 +290,13 @@ impl Policy {
         (dist.log_prob(&actions).view([l, b]), dist.entropy().view([l, b]))
     }
 
-    /// `[B]` value of `state [B, state]` (on the normalised scale when value normalisation is on).
+    /// `[B]` value of `state [B, state]` (on the normalised scale when value normalisation is on);
+    /// zeros in the value-based family, which has no critic.
     pub fn value(&self, state: &Tensor) -> Tensor {
-        self.critic.forward(state).squeeze_dim(-1)
+        match &self.critic {
+            Some(critic) => critic.forward(state).squeeze_dim(-1),
+            None => Tensor::zeros([state.size()[0]], (Kind::Float, state.device())),
+        }
     }
 
     fn ggp_input(&self, ggp: &Ggp, obs: &Tensor, group: Option<&Tensor>) -> Tensor {

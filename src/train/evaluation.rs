@@ -49,7 +49,7 @@ pub fn run_episodes(
     let mut runner = Runner::new(env, policy, config.context_length as i64)?;
     let scene = |obs: &[f32]| scene_of(&scenario.env, &info, obs);
     let scene: Option<crate::env::scene::SceneOf<'_>> = if trace { Some(&scene) } else { None };
-    runner.evaluate(policy, episodes, policy.gcp_weight(step, config), greedy, scene)
+    runner.evaluate(policy, episodes, policy.acting(step, config).for_evaluation(), greedy, scene)
 }
 
 /// `episodes` episodes of uniformly random actions on the evaluation environments of `seed`:

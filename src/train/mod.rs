@@ -9,6 +9,8 @@ pub mod evaluation;
 pub mod gae;
 pub mod groups;
 pub mod ppo;
+pub mod qlearn;
+pub mod replay;
 pub mod rollout;
 
 use std::path::{Path, PathBuf};
@@ -21,7 +23,10 @@ use tch::nn::VarStore;
 use crate::config::TrainConfig;
 use crate::env::grf::{pool::PoolOptions, GrfVecEnv, Placement};
 use crate::env::{cn::CnVecEnv, EpisodeStats, Health, VecEnv};
-use crate::model::{optim::Adam, policy::Policy};
+use crate::model::{
+    optim::Adam,
+    policy::{Acting, Policy},
+};
 use crate::scenario::{EnvConfig, Scenario};
 use crate::seeding::{self, Stream};
 use checkpoint::CheckpointMeta;
@@ -42,6 +47,21 @@ pub struct RunConfig {
 impl RunConfig {
     pub fn new(scenario: Scenario, train: TrainConfig) -> RunConfig {
         RunConfig { scenario_name: scenario.name.clone(), train, scenario }
+    }
+
+    /// Checks the training configuration, and that its variant can act in the scenario.
+    pub fn validate(&self) -> Result<()> {
+        self.train.validate()?;
+        let variant = self.train.variant;
+        if variant.is_value_based() && self.scenario.env.action_names().is_empty() {
+            bail!(
+                "--variant {} acts on discrete actions only, and {} has continuous ones: choose a discrete scenario \
+                 (d-CN, GRF) or a variant that acts on either (cos, mappo)",
+                variant.name(),
+                self.scenario.name
+            );
+        }
+        Ok(())
     }
 
     pub fn read(dir: &Path) -> Result<RunConfig> {
@@ -86,6 +106,19 @@ pub struct TrainRow {
     pub gcp_active: bool,
     /// The GCP's share in the acting policy (0 before the jump, rising to 1 over the ramp).
     pub gcp_weight: f64,
+    /// The value-based family's (empty in the PPO family's rows; the TD columns also while its
+    /// replay buffer holds less than a batch): the exploration rate it acted with, mean
+    /// |Q_tot - target|, mean Q_tot of the actions taken, mean target, the squared-TD loss, the
+    /// gradient norm before clipping, the gradient steps of this update and the buffer's
+    /// episodes. The PPO family's loss columns read 0 in its rows.
+    pub epsilon: Option<f64>,
+    pub td_error: Option<f64>,
+    pub q_taken_mean: Option<f64>,
+    pub target_mean: Option<f64>,
+    pub q_loss: Option<f64>,
+    pub grad_norm_q: Option<f64>,
+    pub gradient_steps: u64,
+    pub buffer_episodes: u64,
     pub steps_per_s: f64,
     /// Seconds of this update spent collecting the rollout, of them inside the environments'
     /// `step` (the engines; the rest of the update is the learner's), and in the PPO and VQ
@@ -213,59 +246,103 @@ pub fn make_env(
     }
 }
 
-/// A policy with its parameters, optimisers and value normaliser.
+/// A policy with its parameters and what updates it.
 pub struct Learner {
     pub vs: VarStore,
     pub policy: Policy,
-    pub opt: Optimisers,
-    pub value_norm: Option<gae::ValueNorm>,
+    pub trainer: Trainer,
+}
+
+/// How a learner family updates its policy from a rollout.
+pub enum Trainer {
+    /// CoS, its ablations and MAPPO: epochs of PPO (and VQGC) on the rollout, then it is dropped.
+    Ppo { opt: Optimisers, value_norm: Option<gae::ValueNorm> },
+    /// VDN and QMIX: the rollout's episodes into a replay buffer, Q-learning on sampled batches.
+    Q(Box<qlearn::QLearner>),
 }
 
 impl Learner {
-    /// The networks on `device` (see `DeviceChoice::resolve`).
+    /// The networks on `device` (see `DeviceChoice::resolve`) for `num_envs` training
+    /// environments. The one place that picks a learner family.
     pub fn new(info: &crate::env::EnvInfo, config: &TrainConfig, device: tch::Device) -> Learner {
         let vs = VarStore::new(device);
         let policy = Policy::new(&vs.root(), info, config);
-        let opt = Optimisers {
-            actor: Adam::new(&vs, "actor", config.actor_lr, config.adam_eps, 0.0),
-            critic: Adam::new(&vs, "critic", config.critic_lr, config.adam_eps, 0.0),
-            vq: policy.vq.is_some().then(|| Adam::new(&vs, "vq", config.vq_lr, 1e-8, config.vq_weight_decay)),
+        let trainer = if config.variant.is_value_based() {
+            Trainer::Q(Box::new(qlearn::QLearner::new(&vs, info, config, config.num_envs)))
+        } else {
+            let opt = Optimisers {
+                actor: Adam::new(&vs, "actor", config.actor_lr, config.adam_eps, 0.0),
+                critic: Adam::new(&vs, "critic", config.critic_lr, config.adam_eps, 0.0),
+                vq: policy.vq.is_some().then(|| Adam::new(&vs, "vq", config.vq_lr, 1e-8, config.vq_weight_decay)),
+            };
+            Trainer::Ppo { opt, value_norm: config.value_norm.then(gae::ValueNorm::default) }
         };
-        Learner { vs, policy, opt, value_norm: config.value_norm.then(gae::ValueNorm::default) }
+        Learner { vs, policy, trainer }
+    }
+
+    /// The PPO family's value normaliser, if it has one (the runner reports values in reward units).
+    pub fn value_norm(&self) -> Option<&gae::ValueNorm> {
+        match &self.trainer {
+            Trainer::Ppo { value_norm, .. } => value_norm.as_ref(),
+            Trainer::Q(_) => None,
+        }
+    }
+
+    /// One update from a rollout.
+    pub fn update(&mut self, rollout: &rollout::Rollout, config: &TrainConfig) -> Result<UpdateStats> {
+        match &mut self.trainer {
+            Trainer::Ppo { opt, value_norm } => {
+                Ok(ppo::update(&mut self.policy, opt, rollout, value_norm.as_mut(), config))
+            }
+            Trainer::Q(q) => q.update(&self.vs, &self.policy, rollout, config),
+        }
     }
 
     /// Everything but the parameters that a resumed run needs: the optimisers' moments and
-    /// per-parameter step counts, the value normaliser and the codebook snapshots.
+    /// per-parameter step counts, the value normaliser and the codebook snapshots (PPO family);
+    /// the target networks, the optimiser and the episode count (value-based family).
     pub fn extra_state(&self) -> Vec<(String, tch::Tensor)> {
-        let mut extra = self.opt.actor.state();
-        extra.extend(self.opt.critic.state());
-        if let Some(vq) = &self.opt.vq {
-            extra.extend(vq.state());
+        match &self.trainer {
+            Trainer::Ppo { opt, value_norm } => {
+                let mut extra = opt.actor.state();
+                extra.extend(opt.critic.state());
+                if let Some(vq) = &opt.vq {
+                    extra.extend(vq.state());
+                }
+                if let Some(norm) = value_norm {
+                    extra.extend(norm.state());
+                }
+                if let Some(snapshots) = self.policy.vq.as_ref().and_then(|vq| vq.snapshot_tensor()) {
+                    extra.push(("vq_snapshots".into(), snapshots));
+                }
+                extra
+            }
+            Trainer::Q(q) => q.state(),
         }
-        if let Some(norm) = &self.value_norm {
-            extra.extend(norm.state());
-        }
-        if let Some(snapshots) = self.policy.vq.as_ref().and_then(|vq| vq.snapshot_tensor()) {
-            extra.push(("vq_snapshots".into(), snapshots));
-        }
-        extra
     }
 
-    /// Loads parameters and, with `with_training_state`, the optimisers, normaliser and snapshots.
+    /// Loads parameters and, with `with_training_state`, what [`Learner::extra_state`] saved
+    /// (the value normaliser always: it belongs to the critic's outputs).
     pub fn load(&mut self, dir: &Path, with_training_state: bool) -> Result<()> {
         let saved = checkpoint::load(dir, &mut self.vs)?;
-        if let Some(norm) = self.value_norm.as_mut() {
-            norm.load_state(&saved)?;
-        }
-        if with_training_state {
-            self.opt.actor.load_state(&saved)?;
-            self.opt.critic.load_state(&saved)?;
-            if let Some(vq) = self.opt.vq.as_mut() {
-                vq.load_state(&saved)?;
+        match &mut self.trainer {
+            Trainer::Ppo { opt, value_norm } => {
+                if let Some(norm) = value_norm.as_mut() {
+                    norm.load_state(&saved)?;
+                }
+                if with_training_state {
+                    opt.actor.load_state(&saved)?;
+                    opt.critic.load_state(&saved)?;
+                    if let Some(vq) = opt.vq.as_mut() {
+                        vq.load_state(&saved)?;
+                    }
+                    if let (Some(vq), Some(snapshots)) = (self.policy.vq.as_mut(), saved.get("vq_snapshots")) {
+                        vq.set_snapshots(snapshots);
+                    }
+                }
             }
-            if let (Some(vq), Some(snapshots)) = (self.policy.vq.as_mut(), saved.get("vq_snapshots")) {
-                vq.set_snapshots(snapshots);
-            }
+            Trainer::Q(q) if with_training_state => q.load_state(&saved)?,
+            Trainer::Q(_) => {}
         }
         Ok(())
     }
@@ -336,7 +413,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
                     dir.display()
                 );
             }
-            run.train.validate()?;
+            run.validate()?;
             let device = run.train.device.resolve()?;
             crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
             (dir, run, None, device)
@@ -346,7 +423,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             let meta = checkpoint::load_meta(&dir)?;
             run.train.total_steps = total_steps.unwrap_or(run.train.total_steps);
             run.train.device = device.unwrap_or(run.train.device);
-            run.train.validate()?;
+            run.validate()?;
             let resolved = run.train.device.resolve()?;
             if total_steps.is_some() || device.is_some() {
                 crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
@@ -399,12 +476,12 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             return Err(stop_run(&dir, &learner, &meta, &progress, signal));
         }
         let update_started = Instant::now();
-        let gcp_weight = learner.policy.gcp_weight(meta.step, config);
+        let acting = learner.policy.acting(meta.step, config);
         let collected = runner.collect(
             &learner.policy,
             config.rollout_length,
-            gcp_weight,
-            learner.value_norm.as_ref(),
+            acting,
+            learner.value_norm(),
             config.bootstrap_truncated,
         );
         let (rollout, episodes) = match collected {
@@ -418,16 +495,17 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         // The environments wait during the update (GRF's engines sit idle in their workers), so
         // the update may take the cores they leave.
         tch::set_num_threads(config.update_thread_count() as i32);
-        let stats = ppo::update(&mut learner.policy, &mut learner.opt, &rollout, learner.value_norm.as_mut(), config);
+        let stats = learner.update(&rollout, config)?;
         tch::set_num_threads(config.threads as i32);
         let update_s = update_started.elapsed().as_secs_f64() - collect_s;
         if !stats.all_finite() {
             bail!(
-                "non-finite loss at update {} (policy {}, value {}, vq {}): training stopped; the last good checkpoint is in {}",
+                "non-finite loss at update {} (policy {}, value {}, vq {}, q {:?}): training stopped; the last good checkpoint is in {}",
                 meta.update + 1,
                 stats.policy_loss,
                 stats.value_loss,
                 stats.vq_loss,
+                stats.q_loss,
                 checkpoint::meta_path(&dir).parent().unwrap().display()
             );
         }
@@ -441,7 +519,8 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             update_s,
             steps_per_s: config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
         };
-        let row = train_row(&meta, &episodes, &stats, gcp_weight, timing, runner.env.health());
+        let value_based = config.variant.is_value_based();
+        let row = train_row(&meta, &episodes, &stats, acting, value_based, timing, runner.env.health());
         progress.set_position(meta.step.min(config.total_steps));
         progress.set_message(progress_message(&row));
         train_rows.push(row);
@@ -525,7 +604,8 @@ fn train_row(
     meta: &CheckpointMeta,
     episodes: &[EpisodeStats],
     stats: &UpdateStats,
-    gcp_weight: f64,
+    acting: Acting,
+    value_based: bool,
     timing: Timing,
     health: Health,
 ) -> TrainRow {
@@ -556,8 +636,16 @@ fn train_row(
         poincare_loss: stats.poincare_loss,
         codebook_usage: stats.codebook_usage,
         codebook_perplexity: stats.codebook_perplexity,
-        gcp_active: gcp_weight > 0.0,
-        gcp_weight,
+        gcp_active: acting.gcp_weight > 0.0,
+        gcp_weight: acting.gcp_weight,
+        epsilon: value_based.then_some(acting.epsilon),
+        td_error: stats.td_error,
+        q_taken_mean: stats.q_taken_mean,
+        target_mean: stats.target_mean,
+        q_loss: stats.q_loss,
+        grad_norm_q: stats.grad_norm_q,
+        gradient_steps: stats.gradient_steps,
+        buffer_episodes: stats.buffer_episodes,
         steps_per_s: timing.steps_per_s,
         collect_s: timing.collect_s,
         env_s: timing.env_s,

@@ -12,7 +12,7 @@ use crate::env::{
     Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv,
 };
 use crate::model::dist::action_noise;
-use crate::model::policy::{token_dim, Policy};
+use crate::model::policy::{token_dim, Acting, Policy};
 use crate::train::gae::ValueNorm;
 
 /// One rollout of T steps of E environments of N agents (B = E * N agent rows).
@@ -48,6 +48,10 @@ pub struct Rollout {
     pub next_values: Vec<f32>,
     /// `[T, E]`
     pub dones: Vec<bool>,
+    /// `[T, E]` the episode ended in a terminal state at this step, or at a limit that is part of
+    /// the task (CN): nothing to bootstrap from. An episode that is `done` but not `terminated`
+    /// was cut (GRF's step limit, a lost worker).
+    pub terminated: Vec<bool>,
     /// The GCP's share in the acting policy during this rollout (0: it did not act).
     pub gcp_weight: f64,
     /// Seconds spent inside the environments' `step` (the rest of collecting is the learner's).
@@ -166,7 +170,7 @@ impl<E: VecEnv> Runner<E> {
         policy: &Policy,
         obs: &Tensor,
         rows: &Rows,
-        gcp_weight: f64,
+        acting: Acting,
         noise: Option<&Tensor>,
     ) -> StepOut {
         if self.keeps_history {
@@ -183,7 +187,9 @@ impl<E: VecEnv> Runner<E> {
         let hidden_in = rows.take(&self.hidden);
         let masks = rows.take(&self.masks);
         let masked = &hidden_in * masks.unsqueeze(-1);
-        let (dist, hidden) = policy.act(obs, group.as_ref(), group_index.as_ref(), &masked, gcp_weight);
+        let previous = policy.reads_previous_action().then(|| rows.take(&self.last_actions));
+        let previous = previous.as_ref().map(|p| (p, &masks));
+        let (dist, hidden) = policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, previous, acting);
         let actions = match noise {
             Some(noise) => dist.sample_from(noise),
             None => dist.mode(),
@@ -275,11 +281,11 @@ impl<E: VecEnv> Runner<E> {
         &mut self,
         policy: &Policy,
         steps: usize,
-        gcp_weight: f64,
+        acting: Acting,
         value_norm: Option<&ValueNorm>,
         bootstrap_truncated: bool,
     ) -> Result<(Rollout, Vec<EpisodeStats>)> {
-        tch::no_grad(|| self.collect_inner(policy, steps, gcp_weight, value_norm, bootstrap_truncated))
+        tch::no_grad(|| self.collect_inner(policy, steps, acting, value_norm, bootstrap_truncated))
     }
 
     /// Each part of the batch steps on its own: as soon as it has answered, the policy acts on it
@@ -291,7 +297,7 @@ impl<E: VecEnv> Runner<E> {
         &mut self,
         policy: &Policy,
         steps: usize,
-        gcp_weight: f64,
+        acting: Acting,
         value_norm: Option<&ValueNorm>,
         bootstrap_truncated: bool,
     ) -> Result<(Rollout, Vec<EpisodeStats>)> {
@@ -302,6 +308,7 @@ impl<E: VecEnv> Runner<E> {
         let mut store = Store::new(steps, envs, n);
         let (mut values_raw, mut rewards, mut dones) =
             (vec![0.0; steps * envs], vec![0.0; steps * envs], vec![false; steps * envs]);
+        let mut terminated = vec![false; steps * envs];
         // Where an episode ended: the value to bootstrap from (0 if terminal); else None, filled
         // with the next step's value below.
         let mut at_end: Vec<Option<f32>> = vec![None; steps * envs];
@@ -318,27 +325,27 @@ impl<E: VecEnv> Runner<E> {
             if crate::stop::requested().is_some() {
                 return Err(crate::stop::Interrupted.into());
             }
-            let mut acting: Vec<(usize, Range<usize>)> =
+            let mut stepping: Vec<(usize, Range<usize>)> =
                 ready.iter().filter(|&&p| t[p] < steps).map(|&p| (p, parts[p].clone())).collect();
-            acting.sort_by_key(|(p, _)| *p);
-            if !acting.is_empty() {
-                let ranges: Vec<Range<usize>> = acting.iter().map(|(_, r)| r.clone()).collect();
+            stepping.sort_by_key(|(p, _)| *p);
+            if !stepping.is_empty() {
+                let ranges: Vec<Range<usize>> = stepping.iter().map(|(_, r)| r.clone()).collect();
                 let rows = Rows::of(&ranges, n, envs, self.device);
                 let env_rows = Rows::of(&ranges, 1, envs, self.device);
                 let (obs, state) = self.observe();
                 let (obs, state) = (rows.take(&obs), env_rows.take(&state));
                 let dist_noise = {
                     let noise = noise.get_or_insert_with(|| self.action_noise(&[steps as i64]));
-                    let pieces: Vec<Tensor> = acting
+                    let pieces: Vec<Tensor> = stepping
                         .iter()
                         .map(|(p, r)| noise.get(t[*p] as i64).narrow(0, (r.start * n) as i64, (r.len() * n) as i64))
                         .collect();
                     Tensor::cat(&pieces, 0)
                 };
-                let step = self.policy_step(policy, &obs, &rows, gcp_weight, Some(&dist_noise));
+                let step = self.policy_step(policy, &obs, &rows, acting, Some(&dist_noise));
                 let values = Vec::<f32>::try_from(policy.value(&state))?;
                 let (mut row, mut env_row) = (0i64, 0usize);
-                for (p, r) in &acting {
+                for (p, r) in &stepping {
                     let (at, len) = (t[*p], (r.len() * n) as i64);
                     let start = (r.start * n) as i64;
                     store.put(Field::Obs, at, start, &obs.narrow(0, row, len));
@@ -360,7 +367,7 @@ impl<E: VecEnv> Runner<E> {
                     row += len;
                     env_row += r.len();
                 }
-                self.send(&acting, &step.actions)?;
+                self.send(&stepping, &step.actions)?;
             }
             ready = self.receive(self.batch_parts)?;
             let truncated = ready.iter().any(|&p| parts[p].clone().any(|e| self.out.truncated[e]));
@@ -376,6 +383,7 @@ impl<E: VecEnv> Runner<E> {
                     let k = at * envs + e;
                     rewards[k] = team_reward(&self.out.reward[e * n..(e + 1) * n]);
                     dones[k] = self.out.done(e);
+                    terminated[k] = self.out.terminated[e] || (self.out.truncated[e] && self.info.limit_ends_task);
                     at_end[k] = match (self.out.terminated[e], self.out.truncated[e], &final_values) {
                         (true, _, _) => Some(0.0),
                         (false, true, Some(v)) => Some(v[e]),
@@ -417,7 +425,8 @@ impl<E: VecEnv> Runner<E> {
                 rewards,
                 next_values,
                 dones,
-                gcp_weight,
+                terminated,
+                gcp_weight: acting.gcp_weight,
                 env_s: self.env_seconds - env_seconds_before,
             },
             episodes,
@@ -432,7 +441,7 @@ impl<E: VecEnv> Runner<E> {
         &mut self,
         policy: &Policy,
         episodes: usize,
-        gcp_weight: f64,
+        acting: Acting,
         greedy: bool,
         scene: Option<SceneOf<'_>>,
     ) -> Result<Vec<Evaluated>> {
@@ -445,7 +454,7 @@ impl<E: VecEnv> Runner<E> {
             while !quota.full() {
                 let (obs, _) = self.observe();
                 let noise = (!greedy).then(|| self.action_noise(&[]));
-                let step = self.policy_step(policy, &obs, &Rows::All, gcp_weight, noise.as_ref());
+                let step = self.policy_step(policy, &obs, &Rows::All, acting, noise.as_ref());
                 if let Some(scene) = scene {
                     let per_agent = |t: Option<&Tensor>| -> Result<Vec<i64>> {
                         Ok(match t {
@@ -741,7 +750,7 @@ mod tests {
         let env = Scripted::new(limit_ends_task);
         let (_vs, policy) = constant_critic(&env.info, 0.5);
         let mut runner = Runner::new(env, &policy, 1).unwrap();
-        let (rollout, _) = runner.collect(&policy, 10, 0.0, None, bootstrap_truncated).unwrap();
+        let (rollout, _) = runner.collect(&policy, 10, Acting::default(), None, bootstrap_truncated).unwrap();
         assert_eq!(rollout.values, vec![0.5; 20]);
         rollout.next_values.chunks_exact(2).map(|v| [v[0], v[1]]).collect()
     }
@@ -773,7 +782,7 @@ mod tests {
         let env = crate::train::make_env(&scenario, 2, 0, crate::seeding::Stream::Env, &Default::default()).unwrap();
         let (_vs, policy) = constant_critic(env.info(), 2.0);
         let mut runner = Runner::new(env, &policy, 1).unwrap();
-        let (rollout, episodes) = runner.collect(&policy, 50, 0.0, None, true).unwrap();
+        let (rollout, episodes) = runner.collect(&policy, 50, Acting::default(), None, true).unwrap();
         let unsolved: Vec<_> = episodes.iter().filter(|e| !e.success).collect();
         assert!(!unsolved.is_empty(), "some episode reaches the limit");
         for (k, (&next, &done)) in rollout.next_values.iter().zip(&rollout.dones).enumerate() {
@@ -895,9 +904,9 @@ mod tests {
             let mut b = Runner::new(Starving::new(&[2, 1, 2]), &policy, 2).unwrap();
             for _ in 0..2 {
                 tch::manual_seed(11);
-                let (r, ep_a) = a.collect(&policy, 30, 1.0, None, true).unwrap();
+                let (r, ep_a) = a.collect(&policy, 30, Acting { gcp_weight: 1.0, epsilon: 0.0 }, None, true).unwrap();
                 tch::manual_seed(11);
-                let (s, ep_b) = b.collect(&policy, 30, 1.0, None, true).unwrap();
+                let (s, ep_b) = b.collect(&policy, 30, Acting { gcp_weight: 1.0, epsilon: 0.0 }, None, true).unwrap();
                 let (mut ep_a, mut ep_b) = (ep_a, ep_b);
                 ep_a.sort_by_key(|e| (e.env_index, e.length));
                 ep_b.sort_by_key(|e| (e.env_index, e.length));

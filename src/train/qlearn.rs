@@ -1,0 +1,304 @@
+//! The value-based family's update (PyMARL's `QLearner`): the rollout's finished episodes go into
+//! the replay buffer; then, one gradient step per `train_every_episodes` new episodes, a batch of
+//! whole episodes is replayed through the agent network and the mixer, and `Q_tot` of the actions
+//! taken is moved towards the targets of the target networks (double Q-learning; one-step or
+//! TD(lambda)). The target networks are copied every `target_update_episodes` episodes.
+
+use std::collections::HashMap;
+
+use anyhow::{Context, Result};
+use tch::{nn::VarStore, Kind, Tensor};
+
+use super::ppo::UpdateStats;
+use super::replay::{Batch, EpisodeAssembler, ReplayBuffer};
+use super::rollout::Rollout;
+use crate::config::TrainConfig;
+use crate::env::EnvInfo;
+use crate::model::optim::Adam;
+use crate::model::policy::Policy;
+use crate::model::qnet::{mixer, Mixer, QAgent};
+
+pub struct QLearner {
+    /// The online mixer (its parameters `q.mixer.*` sit beside the agent's in the learner's store).
+    mixer: Box<dyn Mixer>,
+    /// The target networks: a store of their own with the same names.
+    target_vs: VarStore,
+    target_agent: QAgent,
+    target_mixer: Box<dyn Mixer>,
+    /// Adam over the agent network and the mixer together (`q.*`), clipped together.
+    pub opt: Adam,
+    assembler: EpisodeAssembler,
+    pub buffer: ReplayBuffer,
+    /// Episodes put into the buffer since the run began (the schedules count these).
+    pub episodes_seen: u64,
+}
+
+/// What the update of one rollout measured, averaged over its gradient steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct StepStats {
+    loss: f64,
+    td_error: f64,
+    q_taken: f64,
+    target: f64,
+    grad_norm: f64,
+}
+
+impl QLearner {
+    /// Builds the mixer in `vs` (beside the policy's agent network) and the target networks.
+    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig, num_envs: usize) -> QLearner {
+        let (n, s) = (info.n_agents as i64, info.state_dim as i64);
+        let online_mixer = mixer(vs.root() / "q" / "mixer", config.variant, n, s, config);
+        let mut target_vs = VarStore::new(vs.device());
+        let n_actions = match info.action_space {
+            crate::env::ActionSpace::Discrete { n } => n as i64,
+            crate::env::ActionSpace::Continuous { .. } => panic!("value-based variants act on discrete actions"),
+        };
+        let target_agent =
+            QAgent::new(target_vs.root() / "q" / "agent", info.obs_dim as i64, n_actions, n, config.q_hidden as i64);
+        let target_mixer = mixer(target_vs.root() / "q" / "mixer", config.variant, n, s, config);
+        target_vs.copy(vs).expect("the target networks have the online networks' names");
+        target_vs.freeze();
+        QLearner {
+            mixer: online_mixer,
+            target_vs,
+            target_agent,
+            target_mixer,
+            opt: Adam::new(vs, "q", config.q_lr, 1e-8, 0.0),
+            assembler: EpisodeAssembler::new(num_envs),
+            buffer: ReplayBuffer::new(config.buffer_episodes),
+            episodes_seen: 0,
+        }
+    }
+
+    /// Stores the rollout's finished episodes and takes the gradient steps they are due
+    /// (none until the buffer holds a batch). `vs` is the learner's store, the targets' source.
+    pub fn update(
+        &mut self,
+        vs: &VarStore,
+        policy: &Policy,
+        rollout: &Rollout,
+        config: &TrainConfig,
+    ) -> Result<UpdateStats> {
+        let agent = policy.q.as_ref().context("a value-based learner needs the agent Q-network")?;
+        let mut sums = StepStats::default();
+        let mut steps = 0usize;
+        for episode in self.assembler.absorb(rollout)? {
+            self.buffer.push(episode);
+            self.episodes_seen += 1;
+            if self.episodes_seen.is_multiple_of(config.train_every_episodes as u64) {
+                if let Some(batch) = self.buffer.sample(config.batch_episodes, vs.device()) {
+                    let stats = self.gradient_step(agent, &batch, config);
+                    sums = StepStats {
+                        loss: sums.loss + stats.loss,
+                        td_error: sums.td_error + stats.td_error,
+                        q_taken: sums.q_taken + stats.q_taken,
+                        target: sums.target + stats.target,
+                        grad_norm: sums.grad_norm + stats.grad_norm,
+                    };
+                    steps += 1;
+                }
+            }
+            if self.episodes_seen.is_multiple_of(config.target_update_episodes as u64) {
+                self.update_targets(vs);
+            }
+        }
+        let mean = |x: f64| (steps > 0).then(|| x / steps as f64);
+        Ok(UpdateStats {
+            td_error: mean(sums.td_error),
+            q_taken_mean: mean(sums.q_taken),
+            target_mean: mean(sums.target),
+            q_loss: mean(sums.loss),
+            grad_norm_q: mean(sums.grad_norm),
+            gradient_steps: steps as u64,
+            buffer_episodes: self.buffer.len() as u64,
+            ..UpdateStats::default()
+        })
+    }
+
+    /// The target networks take the online networks' parameters.
+    pub fn update_targets(&mut self, vs: &VarStore) {
+        self.target_vs.copy(vs).expect("the target networks have the online networks' names");
+    }
+
+    fn gradient_step(&mut self, agent: &QAgent, batch: &Batch, config: &TrainConfig) -> StepStats {
+        let (l, m) = (batch.steps, batch.episodes);
+        let n = agent.n_agents;
+        // Every episode starts at step 0, so the agents' memory starts from zero there; the
+        // previous action of step t is the action of step t - 1.
+        let started = Tensor::ones([l, m * n], (Kind::Float, batch.obs.device()));
+        let _ = started.get(0).fill_(0.0);
+        let previous = batch.actions.roll([1], [0]);
+        let inputs = agent.inputs(&batch.obs, &previous, &started);
+        let q = agent.unroll(&inputs, &started.ones_like());
+        let q_taken = q.gather(-1, &batch.actions.unsqueeze(-1), false).squeeze_dim(-1);
+        let q_tot_next = tch::no_grad(|| {
+            let target_q = self.target_agent.unroll(&inputs, &started.ones_like());
+            let next = next_action_values(&q.detach().roll([-1], [0]), &target_q.roll([-1], [0]), config.double_q);
+            let next_state = batch.state.roll([-1], [0]);
+            self.target_mixer.mix(&next.view([l * m, n]), &next_state.view([l * m, -1])).view([l, m])
+        });
+        let q_tot = self.mixer.mix(&q_taken.view([l * m, n]), &batch.state.view([l * m, -1])).view([l, m]);
+        let targets = td_targets(&batch.rewards, &batch.terminated, &q_tot_next, &batch.valid, config);
+        let td = (&q_tot - &targets) * &batch.valid;
+        let count = batch.valid.sum(Kind::Float);
+        let loss = td.square().sum(Kind::Float) / &count;
+        self.opt.zero_grad();
+        loss.backward();
+        let grad_norm = self.opt.clip_and_step(config.max_grad_norm);
+        let masked_mean =
+            |t: &Tensor| tch::no_grad(|| ((t * &batch.valid).sum(Kind::Float) / &count).double_value(&[]));
+        StepStats {
+            loss: loss.double_value(&[]),
+            td_error: masked_mean(&td.abs()),
+            q_taken: masked_mean(&q_tot.detach()),
+            target: masked_mean(&targets),
+            grad_norm,
+        }
+    }
+
+    /// The target networks' parameters, the optimiser and the schedules' episode count, for a
+    /// checkpoint (the buffer is not saved: see `docs/internals.md`).
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out: Vec<(String, Tensor)> =
+            self.target_vs.variables().into_iter().map(|(name, t)| (format!("target.{name}"), t)).collect();
+        out.extend(self.opt.state());
+        out.push(("q.episodes_seen".into(), Tensor::from_slice(&[self.episodes_seen as i64])));
+        out
+    }
+
+    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        for (name, mut t) in self.target_vs.variables() {
+            let key = format!("target.{name}");
+            let value = saved.get(&key).with_context(|| format!("checkpoint lacks {key}"))?;
+            tch::no_grad(|| t.copy_(value));
+        }
+        self.opt.load_state(saved)?;
+        let seen = saved.get("q.episodes_seen").context("checkpoint lacks q.episodes_seen")?;
+        self.episodes_seen = seen.int64_value(&[0]) as u64;
+        Ok(())
+    }
+}
+
+/// The value of the next step's action under the target network: the online network's greedy
+/// action (double Q-learning) or the target's own. `online_next`, `target_next` `[.., A]`.
+pub fn next_action_values(online_next: &Tensor, target_next: &Tensor, double_q: bool) -> Tensor {
+    if double_q {
+        let pick = online_next.argmax(-1, true);
+        target_next.gather(-1, &pick, false).squeeze_dim(-1)
+    } else {
+        target_next.amax([-1], false)
+    }
+}
+
+/// Targets of `Q_tot` at every step, `[L, M]`: `G_t = r_t + gamma (1 - terminal_t) ((1 - lambda)
+/// Q'_{t+1} + lambda G_{t+1})`, where `Q'_{t+1}` (`next [L, M]`) is the target networks' value of
+/// the next step and `G_{t+1}` is used only where the next step has a target itself (at an
+/// episode's end it is `Q'_{t+1}`, or nothing if terminal). `td_lambda = 0`: one-step targets.
+pub fn td_targets(
+    rewards: &Tensor,
+    terminated: &Tensor,
+    next: &Tensor,
+    valid: &Tensor,
+    config: &TrainConfig,
+) -> Tensor {
+    let (gamma, lambda) = (config.gamma, config.td_lambda);
+    let l = rewards.size()[0];
+    let continues = (1.0 - terminated) * gamma;
+    if lambda == 0.0 {
+        return rewards + &continues * next;
+    }
+    let mut out = vec![rewards.get(l - 1) + continues.get(l - 1) * next.get(l - 1)];
+    for t in (0..l - 1).rev() {
+        let later = out.last().unwrap();
+        let blend = next.get(t) + valid.get(t + 1) * lambda * (later - next.get(t));
+        out.push(rewards.get(t) + continues.get(t) * blend);
+    }
+    out.reverse();
+    Tensor::stack(&out, 0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::ActionSpace;
+    use tch::Device;
+
+    fn info() -> EnvInfo {
+        EnvInfo {
+            n_agents: 2,
+            obs_dim: 5,
+            state_dim: 11,
+            action_space: ActionSpace::Discrete { n: 4 },
+            episode_limit: 6,
+            limit_ends_task: true,
+        }
+    }
+
+    #[test]
+    fn the_target_networks_start_as_copies_and_follow_only_when_updated() {
+        let config = TrainConfig { variant: crate::config::Variant::Qmix, ..TrainConfig::default() };
+        let vs = VarStore::new(Device::Cpu);
+        let policy = Policy::new(&vs.root(), &info(), &config);
+        let mut learner = QLearner::new(&vs, &info(), &config, 2);
+        let agent = policy.q.as_ref().unwrap();
+        let inputs = Tensor::randn([6, 4, 5 + 4 + 2], (Kind::Float, Device::Cpu));
+        let masks = Tensor::ones([6, 4], (Kind::Float, Device::Cpu));
+        let state = Tensor::randn([6 * 2, 11], (Kind::Float, Device::Cpu));
+        let tot = |a: &QAgent, m: &dyn Mixer| {
+            tch::no_grad(|| m.mix(&a.unroll(&inputs, &masks).amax([-1], false).view([12, 2]), &state))
+        };
+        let online = tot(agent, learner.mixer.as_ref());
+        assert!(online.equal(&tot(&learner.target_agent, learner.target_mixer.as_ref())));
+        tch::no_grad(|| {
+            for (_, mut t) in vs.variables() {
+                let _ = t.g_add_scalar_(0.1);
+            }
+        });
+        let moved = tot(agent, learner.mixer.as_ref());
+        assert!(!moved.equal(&online));
+        assert!(online.equal(&tot(&learner.target_agent, learner.target_mixer.as_ref())), "the targets stay");
+        learner.update_targets(&vs);
+        assert!(moved.equal(&tot(&learner.target_agent, learner.target_mixer.as_ref())), "until updated");
+        eprintln!("XQ {}", online.abs().mean(Kind::Float).double_value(&[]));
+    }
+
+    fn t(values: &[f32], shape: &[i64]) -> Tensor {
+        Tensor::from_slice(values).view(shape)
+    }
+
+    #[test]
+    fn double_q_values_the_online_greedy_action_with_the_target_network() {
+        // Online prefers action 0; the target network's own best is action 2.
+        let online = t(&[3.0, 1.0, 2.0], &[1, 3]);
+        let target = t(&[0.5, 0.1, 0.9], &[1, 3]);
+        assert_eq!(Vec::<f32>::try_from(next_action_values(&online, &target, true)).unwrap(), vec![0.5]);
+        assert_eq!(Vec::<f32>::try_from(next_action_values(&online, &target, false)).unwrap(), vec![0.9]);
+    }
+
+    #[test]
+    fn td_targets_match_a_hand_computed_episode() {
+        // One episode of three steps ending in a terminal state, one cut after two (its second
+        // step has no target), gamma 0.5.
+        let rewards = t(&[1.0, 0.0, 2.0, 1.0, 3.0, 0.0], &[3, 2]);
+        let terminated = t(&[0.0, 0.0, 0.0, 0.0, 1.0, 0.0], &[3, 2]);
+        let valid = t(&[1.0, 1.0, 1.0, 0.0, 1.0, 0.0], &[3, 2]);
+        let next = t(&[4.0, 8.0, 6.0, 2.0, 9.0, 0.0], &[3, 2]);
+        let one_step = TrainConfig { gamma: 0.5, td_lambda: 0.0, ..TrainConfig::default() };
+        let got = td_targets(&rewards, &terminated, &next, &valid, &one_step);
+        // r + 0.5 * next where not terminal: [1 + 2, 0 + 4; 2 + 3, 1 + 1; 3 + 0, 0 + 0].
+        let want = t(&[3.0, 4.0, 5.0, 2.0, 3.0, 0.0], &[3, 2]);
+        assert!(got.allclose(&want, 1e-6, 1e-6, false), "{got}");
+        // TD(0.5), episode 0 backwards: G2 = 3; G1 = 2 + 0.5 (0.5 * 6 + 0.5 * 3) = 4.25;
+        // G0 = 1 + 0.5 (0.5 * 4 + 0.5 * 4.25) = 3.0625. Episode 1: step 1 has no target, so
+        // G0 = 0 + 0.5 * 8 = 4, the one-step target.
+        let lambda = TrainConfig { td_lambda: 0.5, ..one_step };
+        let got = td_targets(&rewards, &terminated, &next, &valid, &lambda);
+        let (g0, g1) = (got.get(0), got.get(1));
+        assert!((g0.double_value(&[0]) - 3.0625).abs() < 1e-6, "{got}");
+        assert!((g1.double_value(&[0]) - 4.25).abs() < 1e-6, "{got}");
+        assert!((got.double_value(&[2, 0]) - 3.0).abs() < 1e-6 && (g0.double_value(&[1]) - 4.0).abs() < 1e-6, "{got}");
+        // At lambda = 1 with no cut, the Monte-Carlo return: 1 + 0.5 (2 + 0.5 * 3) = 2.75.
+        let mc = TrainConfig { td_lambda: 1.0, ..one_step };
+        assert!((td_targets(&rewards, &terminated, &next, &valid, &mc).double_value(&[0, 0]) - 2.75).abs() < 1e-6);
+    }
+}
