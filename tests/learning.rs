@@ -103,6 +103,83 @@ fn cos_learns_to_reach_the_landmark() {
     learns(Variant::Cos, 300_000);
 }
 
+#[test]
+fn vdn_learns_to_reach_the_landmark() {
+    learns(Variant::Vdn, Q_SMOKE_STEPS);
+}
+
+#[test]
+fn qmix_learns_to_reach_the_landmark() {
+    learns(Variant::Qmix, Q_SMOKE_STEPS);
+}
+
+/// The value-based smoke tests' budget.
+const Q_SMOKE_STEPS: u64 = 200_000;
+
+/// The value-based family keeps its checkpointed state whole (target networks, optimiser,
+/// episode count), resumes with a buffer it refills, and a continuous scenario is refused.
+#[test]
+fn a_value_based_run_checkpoints_its_targets_and_resumes() {
+    let dir = temp_dir("qmix-resume");
+    let mut run = tiny(Variant::Qmix, 6);
+    run.train.batch_episodes = 2;
+    run.train.target_update_episodes = 3;
+    let per_update = run.train.steps_per_update();
+    let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
+    assert_eq!(first.meta.step, 6 * per_update);
+    let rows: Vec<train::TrainRow> =
+        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let last = rows.last().unwrap();
+    // 4 environments x 20 steps an update, 25-step episodes: the first episodes end in update 2.
+    assert_eq!((rows[0].gradient_steps, rows[0].buffer_episodes, rows[0].td_error), (0, 0, None));
+    assert!(rows[0].epsilon.is_some_and(|e| e > 0.9), "{:?}", rows[0]);
+    assert!(last.gradient_steps > 0 && last.buffer_episodes >= 16, "{last:?}");
+    for value in [last.td_error, last.q_taken_mean, last.target_mean, last.q_loss, last.grad_norm_q] {
+        assert!(value.is_some_and(f64::is_finite), "{last:?}");
+    }
+    let saved: std::collections::HashMap<_, _> =
+        tch::Tensor::read_safetensors(checkpoint::tensors_path(&dir)).unwrap().into_iter().collect();
+    let mut learner = train::Learner::new(&first.meta.env_info, &run.train, tch::Device::Cpu);
+    learner.load(&dir, true).unwrap();
+    for (name, value) in learner.vs.variables() {
+        assert!(value.equal(&saved[&format!("param.{name}")]), "{name} differs after loading");
+    }
+    let state: std::collections::HashMap<_, _> = learner.extra_state().into_iter().collect();
+    let mut saved_state: Vec<&String> = saved.keys().filter(|k| !k.starts_with("param.")).collect();
+    let mut loaded: Vec<&String> = state.keys().collect();
+    saved_state.sort();
+    loaded.sort();
+    assert_eq!(loaded, saved_state, "the training state round-trips whole");
+    for (name, value) in &state {
+        assert!(value.equal(&saved[name]), "{name} differs after loading");
+    }
+    for key in ["optim.q.steps", "q.episodes_seen", "target.q.agent.head.weight", "target.q.mixer.hyper_b1.weight"] {
+        assert!(state.contains_key(key), "{key} is saved");
+    }
+    // Resuming goes on counting episodes for the schedules, and learns again once the new
+    // buffer holds a batch.
+    let resumed =
+        train::train(Start::Resume { dir: dir.clone(), total_steps: Some(9 * per_update), device: None }, true)
+            .unwrap();
+    assert_eq!(resumed.meta.step, 9 * per_update);
+    let rows: Vec<train::TrainRow> =
+        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    assert_eq!(rows.len(), 9);
+    assert_eq!(rows[6].buffer_episodes, 0, "the buffer is not checkpointed: {:?}", rows[6]);
+    assert!(rows[8].gradient_steps > 0, "{:?}", rows[8]);
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    let continuous = Scenario::parse(
+        "ccn-2",
+        "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 1\nactions = \"continuous\"\n",
+    )
+    .unwrap();
+    let run = RunConfig::new(continuous, tiny(Variant::Vdn, 1).train);
+    let err = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap_err().to_string();
+    assert!(err.contains("discrete actions only") && err.contains("ccn-2"), "{err}");
+    assert!(!dir.exists(), "a refused run leaves no folder");
+}
+
 fn read_rows(path: &Path) -> Vec<Vec<String>> {
     let mut reader = csv::Reader::from_path(path).unwrap();
     reader.records().map(|r| r.unwrap().iter().map(String::from).collect()).collect()
@@ -336,6 +413,12 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
         let mut reader = csv::Reader::from_path(dir.join("train.csv")).unwrap();
         let rows: Vec<train::TrainRow> = reader.deserialize().map(|r| r.unwrap()).collect();
         let last = rows.last().expect("rows");
+        if variant.is_value_based() {
+            assert!(last.gradient_steps > 0 && last.td_error.is_some_and(f64::is_finite), "{name}: {last:?}");
+            assert!(last.entropy == 0.0 && last.vq_loss == 0.0, "{name}: no PPO or VQ losses: {last:?}");
+            return;
+        }
+        assert!(last.td_error.is_none() && last.epsilon.is_none(), "{name}: no Q columns: {last:?}");
         let gcp = variant.uses_gcp();
         assert_eq!(
             last.gcp_weight,
@@ -365,6 +448,11 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
         run.train = run.train.with_assignment(assignment).unwrap().with_assignment("context_length=3").unwrap();
         run.train.jump = 0.0;
         cases.push((format!("cos, {name}, context 3"), run));
+    }
+    for variant in [Variant::Vdn, Variant::Qmix] {
+        let mut run = tiny(variant, 3);
+        run.train.batch_episodes = 2;
+        cases.push((format!("{} on dcn-2", variant.name()), run));
     }
     for (k, (name, run)) in cases.into_iter().enumerate() {
         let dir = temp_dir(&format!("variant-{k}"));

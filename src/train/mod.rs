@@ -253,12 +253,14 @@ pub struct Learner {
     pub trainer: Trainer,
 }
 
-/// How a learner family updates its policy from a rollout.
+/// How a learner family updates its policy from a rollout. (One per run: the variants' sizes
+/// do not matter.)
+#[allow(clippy::large_enum_variant)]
 pub enum Trainer {
     /// CoS, its ablations and MAPPO: epochs of PPO (and VQGC) on the rollout, then it is dropped.
     Ppo { opt: Optimisers, value_norm: Option<gae::ValueNorm> },
     /// VDN and QMIX: the rollout's episodes into a replay buffer, Q-learning on sampled batches.
-    Q(Box<qlearn::QLearner>),
+    Q(qlearn::QLearner),
 }
 
 impl Learner {
@@ -268,7 +270,7 @@ impl Learner {
         let vs = VarStore::new(device);
         let policy = Policy::new(&vs.root(), info, config);
         let trainer = if config.variant.is_value_based() {
-            Trainer::Q(Box::new(qlearn::QLearner::new(&vs, info, config, config.num_envs)))
+            Trainer::Q(qlearn::QLearner::new(&vs, info, config, config.num_envs))
         } else {
             let opt = Optimisers {
                 actor: Adam::new(&vs, "actor", config.actor_lr, config.adam_eps, 0.0),
@@ -464,6 +466,9 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         train_rows = read_csv::<TrainRow>(&train_csv)?.into_iter().filter(|r| r.step <= saved.step).collect();
         eval_rows = read_csv::<EvalRow>(&eval_csv)?.into_iter().filter(|r| r.step <= saved.step).collect();
         meta = CheckpointMeta { segments: saved.segments + 1, finished: false, ..saved };
+    }
+    if let (Trainer::Q(_), false) = (&learner.trainer, quiet) {
+        eprintln!("{}", replay::describe_buffer(&info, config, segment > 0));
     }
     let mut runner = Runner::new(env, &learner.policy, config.context_length as i64)?;
     let total_updates = config.total_updates();

@@ -259,7 +259,46 @@ mod tests {
         assert!(online.equal(&tot(&learner.target_agent, learner.target_mixer.as_ref())), "the targets stay");
         learner.update_targets(&vs);
         assert!(moved.equal(&tot(&learner.target_agent, learner.target_mixer.as_ref())), "until updated");
-        eprintln!("XQ {}", online.abs().mean(Kind::Float).double_value(&[]));
+    }
+
+    #[test]
+    fn targets_are_copied_at_every_target_update_episodes_th_episode() {
+        let info = EnvInfo {
+            n_agents: 1,
+            obs_dim: 1,
+            state_dim: 1,
+            action_space: ActionSpace::Discrete { n: 3 },
+            episode_limit: 5,
+            limit_ends_task: true,
+        };
+        let rollout = crate::train::replay::tests::rollout();
+        let params = |vs: &VarStore| -> Vec<Tensor> {
+            let mut named = vs.variables().into_iter().collect::<Vec<_>>();
+            named.sort_by(|a, b| a.0.cmp(&b.0));
+            named.into_iter().map(|(_, t)| t.detach().copy()).collect()
+        };
+        let same = |a: &[Tensor], b: &[Tensor]| a.iter().zip(b).all(|(x, y)| x.equal(y));
+        // Each pass of the rollout finishes three episodes; a batch is two, trained at each one.
+        for (every, copied_after_second) in [(6, true), (5, false)] {
+            let config = TrainConfig {
+                variant: crate::config::Variant::Qmix,
+                batch_episodes: 2,
+                target_update_episodes: every,
+                ..TrainConfig::default()
+            };
+            let vs = VarStore::new(Device::Cpu);
+            let policy = Policy::new(&vs.root(), &info, &config);
+            let mut learner = QLearner::new(&vs, &info, &config, 2);
+            let initial = params(&vs);
+            let stats = learner.update(&vs, &policy, &rollout, &config).unwrap();
+            assert_eq!((stats.gradient_steps, stats.buffer_episodes, learner.episodes_seen), (2, 3, 3));
+            assert!(!same(&params(&vs), &initial), "the online networks learned");
+            assert!(same(&params(&learner.target_vs), &initial), "no target update before episode {every}");
+            learner.update(&vs, &policy, &rollout, &config).unwrap();
+            let (online, target) = (params(&vs), params(&learner.target_vs));
+            assert_eq!(same(&online, &target), copied_after_second, "every {every}");
+            assert!(!same(&target, &initial), "every {every}: copied at episode {every}");
+        }
     }
 
     fn t(values: &[f32], shape: &[i64]) -> Tensor {

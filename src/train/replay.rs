@@ -8,6 +8,8 @@ use anyhow::Result;
 use tch::{Device, Kind, Tensor};
 
 use super::rollout::Rollout;
+use crate::config::TrainConfig;
+use crate::env::EnvInfo;
 
 /// One finished episode of L steps: what the agents saw and did at each step, and how it ended.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -75,6 +77,32 @@ impl EpisodeAssembler {
         }
         Ok(finished)
     }
+}
+
+/// The most a buffer of `config.buffer_episodes` episodes of `info`'s environments can take:
+/// every episode at its limit.
+pub fn most_bytes(info: &EnvInfo, config: &TrainConfig) -> usize {
+    let n = info.n_agents;
+    let per_step = 4 * (n * info.obs_dim + info.state_dim + 1) + 8 * n;
+    per_step * info.episode_limit * config.buffer_episodes
+}
+
+/// The line a value-based run prints at its start: what the buffer may take, and on a resumed
+/// run that it starts empty (it is not checkpointed: on GRF it can take gigabytes).
+pub fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> String {
+    let mut line = format!(
+        "replay buffer: up to {} episodes, at most {:.0} MiB (episodes of {} steps; shorter ones take less)",
+        config.buffer_episodes,
+        most_bytes(info, config) as f64 / (1 << 20) as f64,
+        info.episode_limit
+    );
+    if resumed {
+        line += &format!(
+            "; not in the checkpoint, so this resumed run refills it, and learns again once it holds {} episodes",
+            config.batch_episodes
+        );
+    }
+    line
 }
 
 /// The most recent `capacity` episodes, sampled uniformly.
@@ -185,12 +213,13 @@ impl Batch {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    /// A rollout of 2 environments of 1 agent over 5 steps; environment 0 ends an episode at
-    /// steps 1 (terminal) and 4 (cut), environment 1 at step 3 (terminal).
-    fn rollout() -> Rollout {
+    /// A rollout of 2 environments of 1 agent (observation and state of 1, 3 actions) over 5
+    /// steps; environment 0 ends an episode at steps 1 (terminal) and 4 (cut), environment 1
+    /// at step 3 (terminal).
+    pub(crate) fn rollout() -> Rollout {
         let (steps, envs) = (5usize, 2usize);
         let k = |t: usize, e: usize| (t * envs + e) as f32;
         let obs: Vec<f32> = (0..steps * envs).map(|i| i as f32).collect();
