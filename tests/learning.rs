@@ -133,22 +133,7 @@ fn a_value_based_run_checkpoints_its_targets_and_resumes() {
     for value in [last.td_error, last.q_taken_mean, last.target_mean, last.q_loss, last.grad_norm_q] {
         assert!(value.is_some_and(f64::is_finite), "{last:?}");
     }
-    let saved: std::collections::HashMap<_, _> =
-        tch::Tensor::read_safetensors(checkpoint::tensors_path(&dir)).unwrap().into_iter().collect();
-    let mut learner = train::Learner::new(&first.meta.env_info, &run.train, tch::Device::Cpu);
-    learner.load(&dir, true).unwrap();
-    for (name, value) in learner.vs.variables() {
-        assert!(value.equal(&saved[&format!("param.{name}")]), "{name} differs after loading");
-    }
-    let state: std::collections::HashMap<_, _> = learner.extra_state().into_iter().collect();
-    let mut saved_state: Vec<&String> = saved.keys().filter(|k| !k.starts_with("param.")).collect();
-    let mut loaded: Vec<&String> = state.keys().collect();
-    saved_state.sort();
-    loaded.sort();
-    assert_eq!(loaded, saved_state, "the training state round-trips whole");
-    for (name, value) in &state {
-        assert!(value.equal(&saved[name]), "{name} differs after loading");
-    }
+    let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
     for key in ["optim.q.steps", "q.episodes_seen", "target.q.agent.head.weight", "target.q.mixer.hyper_b1.weight"] {
         assert!(state.contains_key(key), "{key} is saved");
     }
@@ -176,6 +161,32 @@ fn a_value_based_run_checkpoints_its_targets_and_resumes() {
     assert!(!dir.exists(), "a refused run leaves no folder");
 }
 
+/// A fresh learner loaded from the run's checkpoint has exactly the saved parameters and every
+/// other saved tensor (its training state), and nothing else; returns that state.
+fn checkpoint_round_trips(
+    dir: &Path,
+    info: &cos_grf::env::EnvInfo,
+    config: &TrainConfig,
+) -> std::collections::HashMap<String, tch::Tensor> {
+    let saved: std::collections::HashMap<_, _> =
+        tch::Tensor::read_safetensors(checkpoint::tensors_path(dir)).unwrap().into_iter().collect();
+    let mut learner = train::Learner::new(info, config, tch::Device::Cpu);
+    learner.load(dir, true).unwrap();
+    for (name, value) in learner.vs.variables() {
+        assert!(value.equal(&saved[&format!("param.{name}")]), "{name} differs after loading");
+    }
+    let state: std::collections::HashMap<_, _> = learner.extra_state().into_iter().collect();
+    let mut saved_state: Vec<&String> = saved.keys().filter(|k| !k.starts_with("param.")).collect();
+    let mut loaded: Vec<&String> = state.keys().collect();
+    saved_state.sort();
+    loaded.sort();
+    assert_eq!(loaded, saved_state, "the training state round-trips whole");
+    for (name, value) in &state {
+        assert!(value.equal(&saved[name]), "{name} differs after loading");
+    }
+    state
+}
+
 fn read_rows(path: &Path) -> Vec<Vec<String>> {
     let mut reader = csv::Reader::from_path(path).unwrap();
     reader.records().map(|r| r.unwrap().iter().map(String::from).collect()).collect()
@@ -201,25 +212,8 @@ fn a_run_folder_has_its_config_csvs_and_checkpoint_and_resumes_where_it_stopped(
         assert!(header.contains(&column.to_string()), "train.csv lacks {column}: {header:?}");
     }
 
-    // A fresh learner loaded from the checkpoint has exactly the saved parameters.
-    let saved: std::collections::HashMap<_, _> =
-        tch::Tensor::read_safetensors(checkpoint::tensors_path(&dir)).unwrap().into_iter().collect();
-    let mut learner = train::Learner::new(&first.meta.env_info, &run.train, tch::Device::Cpu);
-    learner.load(&dir, true).unwrap();
-    for (name, value) in learner.vs.variables() {
-        assert!(value.equal(&saved[&format!("param.{name}")]), "{name} differs after loading");
-    }
-    // ...and every other saved tensor: Adam's moments and step counts, the value normaliser,
-    // the codebook snapshots.
-    let state: std::collections::HashMap<_, _> = learner.extra_state().into_iter().collect();
-    let mut saved_state: Vec<&String> = saved.keys().filter(|k| !k.starts_with("param.")).collect();
-    let mut loaded: Vec<&String> = state.keys().collect();
-    saved_state.sort();
-    loaded.sort();
-    assert_eq!(loaded, saved_state, "the training state round-trips whole");
-    for (name, value) in &state {
-        assert!(value.equal(&saved[name]), "{name} differs after loading");
-    }
+    // Adam's moments and step counts, the value normaliser, the codebook snapshots.
+    let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
     for key in ["optim.actor.steps", "optim.critic.steps", "optim.vq.steps", "vq_snapshots"] {
         assert!(state.contains_key(key), "{key} is saved");
     }

@@ -34,15 +34,12 @@ pub struct UpdateStats {
     pub codebook_perplexity: f64,
     /// Seconds of the update spent in the VQ module's own epochs (0 without them).
     pub vq_update_s: f64,
-    /// The value-based family's (none in the PPO family, and before its buffer holds a batch):
-    /// mean |Q_tot - target| over the steps with a target, mean Q_tot of the actions taken, mean
-    /// target, the squared-TD loss and the gradient norm before clipping.
+    /// The value-based family's, under `TrainRow`'s names and meanings (none in the PPO family).
     pub td_error: Option<f64>,
     pub q_taken_mean: Option<f64>,
     pub target_mean: Option<f64>,
     pub q_loss: Option<f64>,
     pub grad_norm_q: Option<f64>,
-    /// Gradient steps taken in this update, and the episodes in the replay buffer after it.
     pub gradient_steps: u64,
     pub buffer_episodes: u64,
 }
