@@ -591,6 +591,9 @@ fn progress_message(row: &TrainRow) -> String {
         let win = row.success_rate.map(|r| 100.0 * r);
         message += &format!(" win {}% goal diff {}", show(win, 0), show(row.goal_diff_mean, 2));
     }
+    if let Some(epsilon) = row.epsilon {
+        message += &format!(" epsilon {epsilon:.2} td {}", show(row.td_error, 3));
+    }
     if row.worker_restarts > 0 {
         message += &format!(" | {} worker restarts", row.worker_restarts);
     }

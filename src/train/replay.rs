@@ -292,6 +292,24 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn the_buffer_bound_counts_every_number_of_full_episodes() {
+        // GRF 3vs1: 3 players of 115 numbers, a state of 104, 401 steps: 1824 bytes a step.
+        let info = EnvInfo {
+            n_agents: 3,
+            obs_dim: 115,
+            state_dim: 104,
+            action_space: crate::env::ActionSpace::Discrete { n: 19 },
+            episode_limit: 401,
+            limit_ends_task: false,
+        };
+        let config = TrainConfig::default();
+        assert_eq!(most_bytes(&info, &config), 1824 * 401 * 5000);
+        let line = describe_buffer(&info, &config, true);
+        assert!(line.contains("5000 episodes") && line.contains("3488 MiB") && line.contains("refills"), "{line}");
+        assert!(!describe_buffer(&info, &config, false).contains("refills"));
+    }
+
+    #[test]
     fn the_buffer_keeps_the_newest_episodes_and_samples_distinct_ones() {
         let mut buffer = ReplayBuffer::new(3);
         let episode =
