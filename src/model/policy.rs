@@ -120,11 +120,7 @@ impl Policy {
         let value_based = variant.is_value_based();
         let log_std = (!discrete && !value_based).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
         let q = value_based.then(|| {
-            assert!(
-                discrete,
-                "{} acts on discrete actions only (checked by TrainConfig::check_scenario)",
-                variant.name()
-            );
+            assert!(discrete, "{} acts on discrete actions only (checked by RunConfig::validate)", variant.name());
             let n_agents = info.n_agents as i64;
             QAgent::new(root / "q" / "agent", info.obs_dim as i64, head_dim, n_agents, config.q_hidden as i64)
         });

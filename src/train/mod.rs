@@ -264,13 +264,13 @@ pub enum Trainer {
 }
 
 impl Learner {
-    /// The networks on `device` (see `DeviceChoice::resolve`) for `num_envs` training
-    /// environments. The one place that picks a learner family.
+    /// The networks on `device` (see `DeviceChoice::resolve`). The one place that picks a
+    /// learner family.
     pub fn new(info: &crate::env::EnvInfo, config: &TrainConfig, device: tch::Device) -> Learner {
         let vs = VarStore::new(device);
         let policy = Policy::new(&vs.root(), info, config);
         let trainer = if config.variant.is_value_based() {
-            Trainer::Q(qlearn::QLearner::new(&vs, info, config, config.num_envs))
+            Trainer::Q(qlearn::QLearner::new(&vs, info, config))
         } else {
             let opt = Optimisers {
                 actor: Adam::new(&vs, "actor", config.actor_lr, config.adam_eps, 0.0),

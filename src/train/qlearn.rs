@@ -45,7 +45,7 @@ struct StepStats {
 
 impl QLearner {
     /// Builds the mixer in `vs` (beside the policy's agent network) and the target networks.
-    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig, num_envs: usize) -> QLearner {
+    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> QLearner {
         let (n, s) = (info.n_agents as i64, info.state_dim as i64);
         let online_mixer = mixer(vs.root() / "q" / "mixer", config.variant, n, s, config);
         let mut target_vs = VarStore::new(vs.device());
@@ -64,7 +64,7 @@ impl QLearner {
             target_agent,
             target_mixer,
             opt: Adam::new(vs, "q", config.q_lr, 1e-8, 0.0),
-            assembler: EpisodeAssembler::new(num_envs),
+            assembler: EpisodeAssembler::default(),
             buffer: ReplayBuffer::new(config.buffer_episodes),
             episodes_seen: 0,
         }
@@ -129,10 +129,11 @@ impl QLearner {
         let _ = started.get(0).fill_(0.0);
         let previous = batch.actions.roll([1], [0]);
         let inputs = agent.inputs(&batch.obs, &previous, &started);
-        let q = agent.unroll(&inputs, &started.ones_like());
+        let no_resets = started.ones_like();
+        let q = agent.unroll(&inputs, &no_resets);
         let q_taken = q.gather(-1, &batch.actions.unsqueeze(-1), false).squeeze_dim(-1);
         let q_tot_next = tch::no_grad(|| {
-            let target_q = self.target_agent.unroll(&inputs, &started.ones_like());
+            let target_q = self.target_agent.unroll(&inputs, &no_resets);
             let next = next_action_values(&q.detach().roll([-1], [0]), &target_q.roll([-1], [0]), config.double_q);
             let next_state = batch.state.roll([-1], [0]);
             self.target_mixer.mix(&next.view([l * m, n]), &next_state.view([l * m, -1])).view([l, m])
@@ -239,7 +240,7 @@ mod tests {
         let config = TrainConfig { variant: crate::config::Variant::Qmix, ..TrainConfig::default() };
         let vs = VarStore::new(Device::Cpu);
         let policy = Policy::new(&vs.root(), &info(), &config);
-        let mut learner = QLearner::new(&vs, &info(), &config, 2);
+        let mut learner = QLearner::new(&vs, &info(), &config);
         let agent = policy.q.as_ref().unwrap();
         let inputs = Tensor::randn([6, 4, 5 + 4 + 2], (Kind::Float, Device::Cpu));
         let masks = Tensor::ones([6, 4], (Kind::Float, Device::Cpu));
@@ -288,7 +289,7 @@ mod tests {
             };
             let vs = VarStore::new(Device::Cpu);
             let policy = Policy::new(&vs.root(), &info, &config);
-            let mut learner = QLearner::new(&vs, &info, &config, 2);
+            let mut learner = QLearner::new(&vs, &info, &config);
             let initial = params(&vs);
             let stats = learner.update(&vs, &policy, &rollout, &config).unwrap();
             assert_eq!((stats.gradient_steps, stats.buffer_episodes, learner.episodes_seen), (2, 3, 3));

@@ -45,18 +45,17 @@ impl Episode {
 
 /// Cuts the runner's rollouts into episodes. An episode may span rollouts: each environment's
 /// unfinished one is carried to the next.
+#[derive(Default)]
 pub struct EpisodeAssembler {
+    /// One unfinished episode per environment of the rollouts (sized by the first one).
     open: Vec<Episode>,
 }
 
 impl EpisodeAssembler {
-    pub fn new(envs: usize) -> EpisodeAssembler {
-        EpisodeAssembler { open: vec![Episode::default(); envs] }
-    }
-
     /// The episodes that ended in `rollout`, in the order they ended.
     pub fn absorb(&mut self, rollout: &Rollout) -> Result<Vec<Episode>> {
         let (steps, envs, n) = (rollout.steps, rollout.envs, rollout.agents);
+        self.open.resize(envs, Episode::default());
         let obs = Vec::<f32>::try_from(rollout.obs.flatten(0, -1).to_device(Device::Cpu))?;
         let state = Vec::<f32>::try_from(rollout.state.flatten(0, -1).to_device(Device::Cpu))?;
         let actions = Vec::<i64>::try_from(rollout.actions.flatten(0, -1).to_device(Device::Cpu))?;
@@ -255,7 +254,7 @@ pub(crate) mod tests {
 
     #[test]
     fn rollouts_are_cut_into_whole_episodes_carried_across_rollouts() {
-        let mut assembler = EpisodeAssembler::new(2);
+        let mut assembler = EpisodeAssembler::default();
         let first = assembler.absorb(&rollout()).unwrap();
         assert_eq!(first.len(), 3);
         // In the order they ended: env 0 at step 1, env 1 at step 3, env 0 at step 4.
@@ -274,7 +273,7 @@ pub(crate) mod tests {
 
     #[test]
     fn a_batch_pads_episodes_and_masks_what_has_no_target() {
-        let episodes = EpisodeAssembler::new(2).absorb(&rollout()).unwrap();
+        let episodes = EpisodeAssembler::default().absorb(&rollout()).unwrap();
         let batch = Batch::of(&episodes.iter().collect::<Vec<_>>(), Device::Cpu);
         assert_eq!((batch.steps, batch.episodes), (4, 3));
         assert_eq!(batch.obs.size(), vec![4, 3, 1]);
