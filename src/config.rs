@@ -24,6 +24,10 @@ pub enum Variant {
     Vdn,
     /// As VDN, `Q_tot` from a monotonic hypernetwork mixer on the global state.
     Qmix,
+    /// Deterministic actors, a centralised critic per agent on the state and all actions.
+    Maddpg,
+    /// MADDPG with twin critics, target policy smoothing and delayed actor updates.
+    Matd3,
 }
 
 impl Variant {
@@ -35,12 +39,20 @@ impl Variant {
             Variant::CosNoGgp => "cos-no-ggp",
             Variant::Vdn => "vdn",
             Variant::Qmix => "qmix",
+            Variant::Maddpg => "maddpg",
+            Variant::Matd3 => "matd3",
         }
     }
     /// The off-policy value-based family (PyMARL's Q-learner): episodes into a replay buffer,
     /// epsilon-greedy acting, a mixer of the agents' Q-values, target networks.
     pub fn is_value_based(self) -> bool {
         matches!(self, Variant::Vdn | Variant::Qmix)
+    }
+    /// The off-policy actor-critic family (MADDPG, MATD3): transitions into a replay buffer,
+    /// deterministic actors with exploration noise, centralised critics, soft target updates.
+    /// Continuous actions only.
+    pub fn is_deterministic_actor_critic(self) -> bool {
+        matches!(self, Variant::Maddpg | Variant::Matd3)
     }
     pub fn uses_vq(self) -> bool {
         matches!(self, Variant::Cos | Variant::CosNoGcp | Variant::CosNoGgp)
@@ -217,6 +229,41 @@ pub struct TrainConfig {
     pub mixer_embed: usize,
     pub hypernet_hidden: usize,
 
+    // Deterministic actor-critic learners, MADDPG and MATD3 (Lowe et al. 2017, Fujimoto et al.
+    // 2018; `docs/method.md`, "Baselines: MADDPG and MATD3").
+    /// Adam's learning rate for the actors and the critics.
+    pub ddpg_lr: f64,
+    /// Their discount (the particle-world papers' 0.95; the PPO and Q families read `gamma`).
+    pub ddpg_gamma: f64,
+    /// Soft target updates: `target <- (1 - tau) target + tau online` after every actor update.
+    pub ddpg_tau: f64,
+    /// Joint transitions (one step of one environment, every agent) the replay buffer holds.
+    pub ddpg_buffer_steps: usize,
+    /// Transitions per gradient step.
+    pub ddpg_batch: usize,
+    /// One gradient step per so many environment steps (MADDPG's code: one per 100).
+    pub ddpg_train_every_steps: usize,
+    /// No gradient step before the buffer holds so many transitions.
+    pub ddpg_warmup_steps: usize,
+    /// The actors' and critics' two hidden layers.
+    pub ddpg_hidden: usize,
+    /// Gradient-norm clipping of every actor and critic update (MADDPG's code: 0.5).
+    pub ddpg_max_grad_norm: f64,
+    /// One actor and one critic shared by the agents, with the agent id one-hot in their input
+    /// (CN's agents are alike), instead of a pair per agent.
+    pub ddpg_shared: bool,
+    /// Gaussian exploration noise on the actions: its standard deviation from `noise_start` to
+    /// `noise_finish`, linearly over `noise_anneal_steps` environment steps, then constant.
+    pub noise_start: f64,
+    pub noise_finish: f64,
+    pub noise_anneal_steps: u64,
+    /// MATD3's target policy smoothing: noise of this standard deviation on the target actions,
+    /// clipped to +-`td3_noise_clip`.
+    pub td3_target_noise: f64,
+    pub td3_noise_clip: f64,
+    /// MATD3 updates the actors (and the targets) once per so many critic updates.
+    pub td3_policy_delay: usize,
+
     // Evaluation and bookkeeping.
     /// Evaluate every so many environment steps (and at the end).
     pub eval_interval: u64,
@@ -297,6 +344,22 @@ impl Default for TrainConfig {
             q_hidden: 64,
             mixer_embed: 32,
             hypernet_hidden: 64,
+            ddpg_lr: 1e-2,
+            ddpg_gamma: 0.95,
+            ddpg_tau: 0.01,
+            ddpg_buffer_steps: 1_000_000,
+            ddpg_batch: 1024,
+            ddpg_train_every_steps: 100,
+            ddpg_warmup_steps: 25_600,
+            ddpg_hidden: 64,
+            ddpg_max_grad_norm: 0.5,
+            ddpg_shared: true,
+            noise_start: 0.3,
+            noise_finish: 0.05,
+            noise_anneal_steps: 500_000,
+            td3_target_noise: 0.2,
+            td3_noise_clip: 0.5,
+            td3_policy_delay: 2,
             eval_interval: 200_000,
             eval_episodes: 100,
             eval_greedy: false,
@@ -411,12 +474,32 @@ impl TrainConfig {
             "mixer_embed",
             "hypernet_hidden",
         ];
+        const DDPG_ONLY: [&str; 13] = [
+            "ddpg_lr",
+            "ddpg_gamma",
+            "ddpg_tau",
+            "ddpg_buffer_steps",
+            "ddpg_batch",
+            "ddpg_train_every_steps",
+            "ddpg_warmup_steps",
+            "ddpg_hidden",
+            "ddpg_max_grad_norm",
+            "ddpg_shared",
+            "noise_start",
+            "noise_finish",
+            "noise_anneal_steps",
+        ];
+        const TD3_ONLY: [&str; 3] = ["td3_target_noise", "td3_noise_clip", "td3_policy_delay"];
         let v = self.variant;
+        let (q, ddpg) = (v.is_value_based(), v.is_deterministic_actor_critic());
         let unread = HOW_IT_RUNS
             .iter()
-            .chain(PPO_ONLY.iter().filter(|_| v.is_value_based()))
-            .chain(Q_ONLY.iter().filter(|_| !v.is_value_based()))
-            .chain(["input_norm"].iter().filter(|_| v.is_value_based()))
+            .chain(PPO_ONLY.iter().filter(|_| q || ddpg))
+            .chain(Q_ONLY.iter().filter(|_| !q))
+            .chain(DDPG_ONLY.iter().filter(|_| !ddpg))
+            .chain(TD3_ONLY.iter().filter(|_| v != Variant::Matd3))
+            .chain(["gamma"].iter().filter(|_| ddpg))
+            .chain(["input_norm"].iter().filter(|_| q || ddpg))
             .chain(["mixer_embed", "hypernet_hidden"].iter().filter(|_| v == Variant::Vdn))
             .chain(VQ_ONLY.iter().filter(|_| !v.uses_vq()))
             .chain(GCP_AND_GGP.iter().filter(|_| !(v.uses_gcp() && v.uses_ggp())))
@@ -434,6 +517,12 @@ impl TrainConfig {
     pub fn epsilon(&self, step: u64) -> f64 {
         let done = (step as f64 / self.epsilon_anneal_steps.max(1) as f64).min(1.0);
         self.epsilon_start + (self.epsilon_finish - self.epsilon_start) * done
+    }
+
+    /// The deterministic actor-critic family's exploration noise (standard deviation) at `step`.
+    pub fn noise_std(&self, step: u64) -> f64 {
+        let done = (step as f64 / self.noise_anneal_steps.max(1) as f64).min(1.0);
+        self.noise_start + (self.noise_finish - self.noise_start) * done
     }
 
     /// The threads the update runs on.
@@ -544,6 +633,39 @@ impl TrainConfig {
         ] {
             ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
         }
+        self.validate_deterministic_actor_critic()
+    }
+
+    fn validate_deterministic_actor_critic(&self) -> Result<()> {
+        for (name, v) in [("ddpg_lr", self.ddpg_lr), ("ddpg_max_grad_norm", self.ddpg_max_grad_norm)] {
+            ensure!(v > 0.0 && v.is_finite(), "train.{name} = {v}: must be a positive number");
+        }
+        for (name, v) in [("ddpg_gamma", self.ddpg_gamma), ("ddpg_tau", self.ddpg_tau)] {
+            ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
+        }
+        for (name, v) in [
+            ("noise_start", self.noise_start),
+            ("noise_finish", self.noise_finish),
+            ("td3_target_noise", self.td3_target_noise),
+            ("td3_noise_clip", self.td3_noise_clip),
+        ] {
+            ensure!(v >= 0.0 && v.is_finite(), "train.{name} = {v}: must be a non-negative number");
+        }
+        for (name, v) in [
+            ("ddpg_buffer_steps", self.ddpg_buffer_steps),
+            ("ddpg_batch", self.ddpg_batch),
+            ("ddpg_train_every_steps", self.ddpg_train_every_steps),
+            ("ddpg_hidden", self.ddpg_hidden),
+            ("td3_policy_delay", self.td3_policy_delay),
+        ] {
+            ensure!(v > 0, "train.{name} must be positive");
+        }
+        ensure!(
+            self.ddpg_batch <= self.ddpg_buffer_steps,
+            "train.ddpg_batch = {}: must be at most train.ddpg_buffer_steps = {}",
+            self.ddpg_batch,
+            self.ddpg_buffer_steps
+        );
         Ok(())
     }
 }

@@ -140,9 +140,19 @@ mod tests {
     #[test]
     fn every_builtin_scenario_parses() {
         let names = Scenario::builtin_names();
-        for expected in
-            ["dcn-4", "dcn-6", "dcn-10", "ccn-4", "ccn-6", "ccn-10", "3vs1", "counterattack_easy", "counterattack_hard"]
-        {
+        for expected in [
+            "dcn-2",
+            "ccn-2",
+            "dcn-4",
+            "dcn-6",
+            "dcn-10",
+            "ccn-4",
+            "ccn-6",
+            "ccn-10",
+            "3vs1",
+            "counterattack_easy",
+            "counterattack_hard",
+        ] {
             assert!(names.contains(&expected), "{expected} missing from {names:?}");
         }
         for name in names {

@@ -44,27 +44,30 @@ fn tiny(variant: Variant, updates: u64) -> RunConfig {
     run
 }
 
-/// Trains `variant` on dcn-2 in a process of its own (libtorch's generator is process-wide: a
+/// Trains `variant` on `scenario` (`dcn-2` or `ccn-2`), with `sets` applied, in a process of its own (libtorch's generator is process-wide: a
 /// run sharing the test process with others would draw from their stream too, and its result
 /// would vary from run to run), then compares its final evaluation with random actions on the
 /// same 100 evaluation episodes.
-fn learns(variant: Variant, steps: u64) {
-    let run = smoke(variant, steps);
+fn learns_on(scenario: &str, variant: Variant, steps: u64, sets: &[&str]) {
+    let mut run = smoke(variant, steps);
+    run.scenario = Scenario::load(scenario).unwrap();
     let random = train::random_episodes(&run.scenario, 100, run.train.seed, &train::Hosting::default()).unwrap();
     let random = train::summarise(0, &train::evaluation::stats(&random), false);
-    let dir = temp_dir(&format!("learns-{}", variant.name()));
+    let dir = temp_dir(&format!("learns-{}-{scenario}", variant.name()));
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf"))
-        .args(["train", "dcn-2", "--variant", variant.name(), "--steps", &steps.to_string(), "--quiet"])
+        .args(["train", scenario, "--variant", variant.name(), "--steps", &steps.to_string(), "--quiet"])
         .args(["--set", &format!("eval_interval={steps}"), "--run-dir", dir.to_str().unwrap()])
+        .args(sets.iter().flat_map(|set| ["--set", set]))
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let mut reader = csv::Reader::from_path(dir.join("eval.csv")).unwrap();
     let evals: Vec<train::EvalRow> = reader.deserialize().map(|r| r.unwrap()).collect();
     let trained = evals.last().expect("a final evaluation").clone();
-    assert_eq!((trained.step, trained.episodes), (steps.div_ceil(1600) * 1600, 100));
+    let per_update = run.train.num_envs as u64 * rollout_length(sets).unwrap_or(run.train.rollout_length as u64);
+    assert_eq!((trained.step, trained.episodes), (steps.div_ceil(per_update) * per_update, 100));
     eprintln!(
-        "{}: random return {:.2}, end step {:.2}; trained return {:.2}, end step {:.2}, solved {:.0}%",
+        "{} on {scenario}: random return {:.2}, end step {:.2}; trained return {:.2}, end step {:.2}, solved {:.0}%",
         variant.name(),
         random.return_mean,
         random.end_step_mean,
@@ -93,6 +96,15 @@ fn learns(variant: Variant, steps: u64) {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
+fn learns(variant: Variant, steps: u64) {
+    learns_on("dcn-2", variant, steps, &[]);
+}
+
+/// The `rollout_length` that `sets` gives, if any.
+fn rollout_length(sets: &[&str]) -> Option<u64> {
+    sets.iter().find_map(|s| s.strip_prefix("rollout_length=")).map(|v| v.parse().unwrap())
+}
+
 #[test]
 fn mappo_learns_to_reach_the_landmark() {
     learns(Variant::Mappo, 150_000);
@@ -103,11 +115,33 @@ fn cos_learns_to_reach_the_landmark() {
     learns(Variant::Cos, 300_000);
 }
 
-/// At the scenario's defaults (measured: 35% solved at 150k steps, end step 22.5). QMIX has no
-/// such test yet: on dcn-2 it had not learned the task by 200k steps (README, "VDN and QMIX").
+/// At the scenario's defaults (measured: 35% solved at 150k steps, end step 22.5).
 #[test]
 fn vdn_learns_to_reach_the_landmark() {
     learns(Variant::Vdn, 200_000);
+}
+
+/// With TD(0.6) targets and episode-long rollouts (measured at 200k steps, seeds 0-2: 99%,
+/// 100%, 100% solved, end steps 12.95, 12.03, 11.96; with one-step targets it had not learned by 175k: README, "VDN and QMIX").
+/// One update thread, so that the run is the one measured.
+#[test]
+fn qmix_learns_to_reach_the_landmark() {
+    let sets = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
+    learns_on("dcn-2", Variant::Qmix, 200_000, &sets);
+}
+
+/// On the continuous twin of dcn-2 at the defaults (measured at 300k steps, seeds 0-2: 100%,
+/// 99%, 98% solved, end steps 9.06, 9.22, 9.44). One update thread, as measured.
+#[test]
+fn maddpg_learns_to_reach_the_landmark() {
+    learns_on("ccn-2", Variant::Maddpg, 300_000, &["update_threads=1"]);
+}
+
+/// As MADDPG (its delayed actor updates learn more slowly; measured in the README, "MADDPG and
+/// MATD3").
+#[test]
+fn matd3_learns_to_reach_the_landmark() {
+    learns_on("ccn-2", Variant::Matd3, 300_000, &["update_threads=1"]);
 }
 
 /// The value-based family keeps its checkpointed state whole (target networks, optimiser,
@@ -158,6 +192,56 @@ fn a_value_based_run_checkpoints_its_targets_and_resumes() {
     let run = RunConfig::new(continuous, tiny(Variant::Vdn, 1).train);
     let err = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap_err().to_string();
     assert!(err.contains("discrete actions only") && err.contains("ccn-2"), "{err}");
+    assert!(!dir.exists(), "a refused run leaves no folder");
+}
+
+/// The deterministic actor-critic family keeps its checkpointed state whole (target networks,
+/// both optimisers, the schedules' counts), resumes with a buffer it refills, and a discrete
+/// scenario is refused.
+#[test]
+fn a_deterministic_actor_critic_run_checkpoints_its_targets_and_resumes() {
+    let dir = temp_dir("matd3-resume");
+    let mut run = RunConfig::new(Scenario::load("ccn-2").unwrap(), tiny(Variant::Matd3, 4).train);
+    run.train = TrainConfig { ddpg_batch: 16, ddpg_warmup_steps: 150, ddpg_train_every_steps: 10, ..run.train };
+    let per_update = run.train.steps_per_update();
+    let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
+    let rows: Vec<train::TrainRow> =
+        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    // 4 environments x 20 steps an update; the last step of each rollout waits for the next.
+    let buffered: Vec<u64> = rows.iter().map(|r| r.buffer_steps).collect();
+    assert_eq!(buffered, vec![76, 156, 236, 316]);
+    // Short of the warm-up (150) in update 1; then one step per 10 transitions crossed.
+    let steps: Vec<u64> = rows.iter().map(|r| r.gradient_steps).collect();
+    assert_eq!(steps, vec![0, 8, 8, 8]);
+    assert_eq!((rows[0].critic_loss, rows[0].actor_loss), (None, None));
+    assert!(rows[0].noise_std.is_some_and(|n| (n - run.train.noise_std(0)).abs() < 1e-12), "{:?}", rows[0]);
+    let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
+    for key in [
+        "optim.ddpg.actor.steps",
+        "optim.ddpg.critic.steps",
+        "ddpg.counts",
+        "target.ddpg.actor.out.weight",
+        "target.ddpg.critic.1.l1.weight",
+    ] {
+        assert!(state.contains_key(key), "{key} is saved: {:?}", state.keys().collect::<Vec<_>>());
+    }
+    let counts = Vec::<i64>::try_from(&state["ddpg.counts"]).unwrap();
+    assert_eq!(counts, vec![316, 24], "transitions seen, critic updates");
+    let resumed =
+        train::train(Start::Resume { dir: dir.clone(), total_steps: Some(7 * per_update), device: None }, true)
+            .unwrap();
+    assert_eq!(resumed.meta.step, 7 * per_update);
+    let rows: Vec<train::TrainRow> =
+        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let after: Vec<(u64, u64)> = rows[4..].iter().map(|r| (r.buffer_steps, r.gradient_steps)).collect();
+    // The buffer starts empty again (76 transitions, then 156: past the warm-up), while the
+    // schedule goes on counting from 316.
+    assert_eq!(after, vec![(76, 0), (156, 8), (236, 8)]);
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    let run = RunConfig::new(Scenario::load("dcn-2").unwrap(), tiny(Variant::Maddpg, 1).train);
+    let err = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap_err().to_string();
+    assert!(err.contains("continuous actions only") && err.contains("dcn-2"), "{err}");
     assert!(!dir.exists(), "a refused run leaves no folder");
 }
 
@@ -406,9 +490,19 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
         if variant.is_value_based() {
             assert!(last.gradient_steps > 0 && last.td_error.is_some_and(f64::is_finite), "{name}: {last:?}");
             assert!(last.entropy == 0.0 && last.vq_loss == 0.0, "{name}: no PPO or VQ losses: {last:?}");
+            assert!(last.critic_loss.is_none() && last.noise_std.is_none(), "{name}: no DDPG columns: {last:?}");
+            return;
+        }
+        if variant.is_deterministic_actor_critic() {
+            assert!(last.gradient_steps > 0 && last.critic_loss.is_some_and(f64::is_finite), "{name}: {last:?}");
+            assert!(last.actor_loss.is_some_and(f64::is_finite) && last.q_mean.is_some(), "{name}: {last:?}");
+            assert!(last.noise_std.is_some_and(|n| n > 0.0) && last.buffer_steps > 0, "{name}: {last:?}");
+            assert!(last.grad_norm_critic > 0.0 && last.grad_norm_actor > 0.0, "{name}: {last:?}");
+            assert!(last.entropy == 0.0 && last.td_error.is_none(), "{name}: no PPO or Q columns: {last:?}");
             return;
         }
         assert!(last.td_error.is_none() && last.epsilon.is_none(), "{name}: no Q columns: {last:?}");
+        assert!(last.critic_loss.is_none() && last.noise_std.is_none(), "{name}: no DDPG columns: {last:?}");
         let gcp = variant.uses_gcp();
         assert_eq!(
             last.gcp_weight,
@@ -443,6 +537,13 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
         let mut run = tiny(variant, 3);
         run.train.batch_episodes = 2;
         cases.push((format!("{} on dcn-2", variant.name()), run));
+    }
+    for (variant, shared) in [(Variant::Maddpg, true), (Variant::Matd3, true), (Variant::Matd3, false)] {
+        let mut run = tiny(variant, 3);
+        run.train = TrainConfig { ddpg_batch: 16, ddpg_warmup_steps: 80, ddpg_train_every_steps: 20, ..run.train };
+        run.train.ddpg_shared = shared;
+        let name = format!("{} on ccn-2 (shared {shared})", variant.name());
+        cases.push((name, RunConfig::new(continuous.clone(), run.train)));
     }
     for (k, (name, run)) in cases.into_iter().enumerate() {
         let dir = temp_dir(&format!("variant-{k}"));

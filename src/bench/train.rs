@@ -1,4 +1,4 @@
-//! Throughput of the whole training loop (collect, GAE, PPO and VQ epochs), per variant, with
+//! Throughput of the whole training loop (collect, then each family's update), per variant, with
 //! MAPPO as the peer measured in the same run, and the CPU as the peer of a GPU.
 
 use anyhow::Result;
@@ -20,7 +20,9 @@ pub struct LoopSetting {
 }
 
 /// Median environment steps/s of `updates` updates (the first, warm-up, left out), with the GCP
-/// acting from the start (`jump = 0`) so that CoS is measured at its steady-state cost.
+/// acting from the start (`jump = 0`) so that CoS is measured at its steady-state cost, and
+/// MADDPG and MATD3 learning as soon as their buffer holds a batch (their warm-up alone would
+/// outlast the measurement).
 pub fn measure(scenario: &str, variant: Variant, updates: u64, setting: LoopSetting) -> Result<f64> {
     let rows = measured_rows(scenario, variant, updates, setting)?;
     let mut rates: Vec<f64> = rows.iter().map(|r| r.steps_per_s).collect();
@@ -34,6 +36,7 @@ pub fn measured_rows(scenario: &str, variant: Variant, updates: u64, setting: Lo
     let mut config = scenario.train.clone().unwrap_or_default();
     config.variant = variant;
     config.jump = 0.0;
+    config.ddpg_warmup_steps = config.ddpg_batch;
     config.threads = setting.threads;
     config.workers = setting.workers;
     config.device = setting.device;

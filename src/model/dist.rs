@@ -12,6 +12,11 @@ pub enum ActionDist {
     Categorical { log_probs: Tensor },
     /// `[B, A]` means and `[A]` log standard deviations.
     Gaussian { mean: Tensor, log_std: Tensor },
+    /// A deterministic actor's `[B, A]` actions with Gaussian exploration noise of standard
+    /// deviation `noise_std` (0: none), the noisy action clipped to `[low, high]`. It has no
+    /// density that anything reads: its log-probability and entropy are zeros (its learners
+    /// are off-policy and never ask).
+    Deterministic { action: Tensor, noise_std: f64, low: f64, high: f64 },
 }
 
 /// A policy head's raw output: logits (discrete) or means (continuous).
@@ -85,7 +90,7 @@ impl ActionDist {
     pub fn noise(&self, lead: &[i64]) -> Tensor {
         match self {
             ActionDist::Categorical { log_probs } => action_noise(None, lead, log_probs.size()[0], log_probs.device()),
-            ActionDist::Gaussian { mean, .. } => {
+            ActionDist::Gaussian { mean, .. } | ActionDist::Deterministic { action: mean, .. } => {
                 let (rows, dim) = (mean.size()[0], mean.size()[1]);
                 action_noise(Some(dim), lead, rows, mean.device())
             }
@@ -103,6 +108,9 @@ impl ActionDist {
                 below.sum_dim_intlist(-1i64, false, Kind::Int64).clamp_max(last)
             }
             ActionDist::Gaussian { mean, log_std } => mean + noise * log_std.exp(),
+            ActionDist::Deterministic { action, noise_std, low, high } => {
+                (action + noise * *noise_std).clamp(*low, *high)
+            }
         }
     }
 
@@ -111,6 +119,7 @@ impl ActionDist {
         match self {
             ActionDist::Categorical { log_probs } => log_probs.argmax(-1, false),
             ActionDist::Gaussian { mean, .. } => mean.shallow_clone(),
+            ActionDist::Deterministic { action, .. } => action.shallow_clone(),
         }
     }
 
@@ -128,6 +137,7 @@ impl ActionDist {
                     Kind::Float,
                 )
             }
+            ActionDist::Deterministic { action, .. } => action.zeros_like().sum_dim_intlist(-1i64, false, Kind::Float),
         }
     }
 
@@ -141,6 +151,7 @@ impl ActionDist {
                 let per_dim = log_std + 0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln());
                 per_dim.sum(Kind::Float).expand([mean.size()[0]], false)
             }
+            ActionDist::Deterministic { action, .. } => action.zeros_like().sum_dim_intlist(-1i64, false, Kind::Float),
         }
     }
 }
@@ -244,6 +255,24 @@ mod tests {
         let (mean, std) = (x.mean_dim(0, false, Kind::Float), x.std_dim(0, true, false));
         assert!(mean.allclose(&Tensor::from_slice(&[1.0f32, -2.0]), 0.0, 0.05, false), "{mean}");
         assert!(std.allclose(&Tensor::from_slice(&[1.0f32, 0.5f32.exp()]), 0.0, 0.05, false), "{std}");
+    }
+
+    #[test]
+    fn a_deterministic_actors_noisy_actions_stay_in_bounds_and_its_mode_is_the_action() {
+        let action = Tensor::from_slice(&[0.9f32, -0.2, -0.95, 0.0]).view([2, 2]);
+        let dist = ActionDist::Deterministic { action: action.shallow_clone(), noise_std: 0.5, low: -1.0, high: 1.0 };
+        let z = Tensor::from_slice(&[1.0f32, 1.0, -1.0, 3.0]).view([2, 2]);
+        let want = Tensor::from_slice(&[1.0f32, 0.3, -1.0, 1.0]).view([2, 2]);
+        assert!(dist.sample_from(&z).allclose(&want, 1e-6, 1e-6, false), "{}", dist.sample_from(&z));
+        tch::manual_seed(0);
+        let many = ActionDist::Deterministic { action: action.repeat([500, 1]), noise_std: 2.0, low: -1.0, high: 1.0 };
+        let x = many.sample();
+        assert!(x.abs().max().double_value(&[]) <= 1.0 && x.abs().max().double_value(&[]) > 0.99);
+        assert!(dist.mode().equal(&action));
+        let quiet = ActionDist::Deterministic { action: action.shallow_clone(), noise_std: 0.0, low: -1.0, high: 1.0 };
+        assert!(quiet.sample().equal(&action), "without noise the actor's own action");
+        assert_eq!(dist.log_prob(&action).size(), vec![2]);
+        assert_eq!(dist.entropy().size(), vec![2]);
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The networks, their distributions and their optimiser, all on libtorch.
 
+pub mod ddpg;
 pub mod dist;
 pub mod gru;
 pub mod hyper;

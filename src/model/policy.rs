@@ -6,6 +6,7 @@
 use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 use super::{
+    ddpg::DeterministicActor,
     dist::ActionDist,
     gru::GruCell,
     hyper::HyperPolicy,
@@ -38,7 +39,10 @@ pub struct Policy {
     log_std: Option<Tensor>,
     /// The value-based family's agent network (VDN, QMIX), instead of the GCP and GGP.
     pub q: Option<QAgent>,
-    /// The PPO family's centralised critic (none in the value-based family).
+    /// The deterministic actor-critic family's actors (MADDPG, MATD3; their critics are the
+    /// learner's), instead of the GCP and GGP.
+    pub deterministic: Option<DeterministicActor>,
+    /// The PPO family's centralised critic (none in the off-policy families).
     critic: Option<nn::Sequential>,
     /// Width of the acting network's recurrent state (0 without a GGP or agent Q-network).
     pub hidden_dim: i64,
@@ -50,18 +54,20 @@ pub struct Policy {
 }
 
 /// How the policy acts at a stage of training: the GCP's share in the PPO family (see
-/// [`Policy::gcp_weight`]), the exploration rate of the value-based family's epsilon-greedy.
+/// [`Policy::gcp_weight`]), the exploration rate of the value-based family's epsilon-greedy,
+/// the deterministic actors' exploration noise.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Acting {
     pub gcp_weight: f64,
     pub epsilon: f64,
+    pub noise_std: f64,
 }
 
 impl Acting {
-    /// Evaluation explores not at all: the greedy Q-action (the PPO family's policies are
-    /// stochastic themselves and unchanged).
+    /// Evaluation explores not at all: the greedy Q-action, the actor's own action (the PPO
+    /// family's policies are stochastic themselves and unchanged).
     pub fn for_evaluation(self) -> Acting {
-        Acting { epsilon: 0.0, ..self }
+        Acting { epsilon: 0.0, noise_std: 0.0, ..self }
     }
 }
 
@@ -118,13 +124,23 @@ impl Policy {
             }
         });
         let value_based = variant.is_value_based();
-        let log_std = (!discrete && !value_based).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
+        let off_policy = value_based || variant.is_deterministic_actor_critic();
+        let log_std = (!discrete && !off_policy).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
         let q = value_based.then(|| {
             assert!(discrete, "{} acts on discrete actions only (checked by RunConfig::validate)", variant.name());
             let n_agents = info.n_agents as i64;
             QAgent::new(root / "q" / "agent", info.obs_dim as i64, head_dim, n_agents, config.q_hidden as i64)
         });
-        let critic = (!value_based).then(|| {
+        let deterministic = variant.is_deterministic_actor_critic().then(|| {
+            let ActionSpace::Continuous { low, high, .. } = info.action_space else {
+                panic!("{} acts on continuous actions only (checked by RunConfig::validate)", variant.name())
+            };
+            let (n_agents, hidden) = (info.n_agents as i64, config.ddpg_hidden as i64);
+            let p = root / "ddpg" / "actor";
+            let (low, high) = (low as f64, high as f64);
+            DeterministicActor::new(p, info.obs_dim as i64, head_dim, n_agents, hidden, config.ddpg_shared, low, high)
+        });
+        let critic = (!off_policy).then(|| {
             let c = root / "critic";
             let ch = config.critic_hidden as i64;
             let mut critic = nn::seq();
@@ -150,6 +166,7 @@ impl Policy {
             ggp,
             log_std,
             q,
+            deterministic,
             critic,
             action_width: if discrete { 1 } else { head_dim },
             discrete,
@@ -183,7 +200,8 @@ impl Policy {
     /// How the policy acts at `step` of training.
     pub fn acting(&self, step: u64, config: &TrainConfig) -> Acting {
         let epsilon = if self.q.is_some() { config.epsilon(step) } else { 0.0 };
-        Acting { gcp_weight: self.gcp_weight(step, config), epsilon }
+        let noise_std = if self.deterministic.is_some() { config.noise_std(step) } else { 0.0 };
+        Acting { gcp_weight: self.gcp_weight(step, config), epsilon, noise_std }
     }
 
     /// Whether acting reads each agent's previous action (the agent Q-network's input).
@@ -203,6 +221,11 @@ impl Policy {
         previous: Option<(&Tensor, &Tensor)>,
         acting: Acting,
     ) -> (ActionDist, Tensor) {
+        if let Some(actor) = &self.deterministic {
+            let (low, high) = (actor.low, actor.high);
+            let dist = ActionDist::Deterministic { action: actor.act(obs), noise_std: acting.noise_std, low, high };
+            return (dist, hidden.shallow_clone());
+        }
         match (&self.q, previous) {
             (Some(q), Some((previous, started))) => {
                 let (values, hidden) = q.step(&q.inputs(obs, previous, started), hidden);
@@ -287,7 +310,7 @@ impl Policy {
     }
 
     /// `[B]` value of `state [B, state]` (on the normalised scale when value normalisation is on);
-    /// zeros in the value-based family, which has no critic.
+    /// zeros in the off-policy families, which have no critic of the state alone.
     pub fn value(&self, state: &Tensor) -> Tensor {
         match &self.critic {
             Some(critic) => critic.forward(state).squeeze_dim(-1),
@@ -438,7 +461,7 @@ mod tests {
             let h = policy.initial_hidden(8);
             let probs = |w: f64| match policy.act(&obs, Some(&group), None, &h, w).0 {
                 ActionDist::Categorical { log_probs } => log_probs.exp(),
-                ActionDist::Gaussian { .. } => unreachable!(),
+                _ => unreachable!(),
             };
             let off = probs(0.0);
             let change = |w: f64| (probs(w) - &off).abs().max().double_value(&[]);

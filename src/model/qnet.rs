@@ -13,9 +13,14 @@ use crate::config::{Activation, Init, TrainConfig, Variant};
 /// which PyMARL's networks keep: tch's default draws the weights sqrt(6) times wider, and through
 /// the mixer's two hypernetwork layers that starts `Q_tot` some fifty times too large.
 fn linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
-    let bound = 1.0 / (in_dim as f64).sqrt();
-    let init = nn::Init::Uniform { lo: -bound, up: bound };
+    let init = pytorch_uniform(in_dim);
     nn::linear(p, in_dim, out_dim, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true })
+}
+
+/// PyTorch's initialisation of a layer with `in_dim` inputs: uniform in +-1/sqrt(in_dim).
+pub fn pytorch_uniform(in_dim: i64) -> nn::Init {
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    nn::Init::Uniform { lo: -bound, up: bound }
 }
 
 /// PyMARL's agent: `fc (ReLU) -> GRU -> fc` over `[o, previous action one-hot, agent id one-hot]`,
@@ -52,8 +57,7 @@ impl QAgent {
         let previous = previous.one_hot(self.n_actions).to_kind(Kind::Float) * started.unsqueeze(-1);
         let mut shape = previous.size();
         *shape.last_mut().unwrap() = self.n_agents;
-        let ids = Tensor::arange(rows, (Kind::Int64, obs.device())).remainder(self.n_agents).one_hot(self.n_agents);
-        let ids = ids.to_kind(Kind::Float).expand(&shape, false);
+        let ids = super::ddpg::agent_ids(rows, self.n_agents, obs.device()).expand(&shape, false);
         Tensor::cat(&[obs.shallow_clone(), previous, ids], -1)
     }
 

@@ -5,6 +5,7 @@
 //! `train.csv`, `eval.csv` and `checkpoints/`. `--resume` continues from the last checkpoint.
 
 pub mod checkpoint;
+pub mod ddpg;
 pub mod evaluation;
 pub mod gae;
 pub mod groups;
@@ -12,6 +13,7 @@ pub mod ppo;
 pub mod qlearn;
 pub mod replay;
 pub mod rollout;
+pub mod transitions;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -20,7 +22,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 
-use crate::config::TrainConfig;
+use crate::config::{TrainConfig, Variant};
 use crate::env::grf::{pool::PoolOptions, GrfVecEnv, Placement};
 use crate::env::{cn::CnVecEnv, EpisodeStats, Health, VecEnv};
 use crate::model::{
@@ -57,6 +59,14 @@ impl RunConfig {
             bail!(
                 "--variant {} acts on discrete actions only, and {} has continuous ones: choose a discrete scenario \
                  (d-CN, GRF) or a variant that acts on either (cos, mappo)",
+                variant.name(),
+                self.scenario.name
+            );
+        }
+        if variant.is_deterministic_actor_critic() && !self.scenario.env.action_names().is_empty() {
+            bail!(
+                "--variant {} acts on continuous actions only, and {} has discrete ones: choose a continuous scenario \
+                 (c-CN) or a variant that acts on either (cos, mappo)",
                 variant.name(),
                 self.scenario.name
             );
@@ -119,6 +129,17 @@ pub struct TrainRow {
     pub grad_norm_q: Option<f64>,
     pub gradient_steps: u64,
     pub buffer_episodes: u64,
+    /// The deterministic actor-critic family's (empty in the other families' rows, and while
+    /// the buffer holds less than its warm-up): the critics' squared-TD loss (summed over
+    /// MATD3's twins), the actors' loss (`-Q` plus the pre-activation penalty; empty in an
+    /// update without an actor step), the mean critic value of the actions taken, the
+    /// exploration noise it acted with and the buffer's transitions. `gradient_steps`,
+    /// `grad_norm_actor` and `grad_norm_critic` count and measure its steps too.
+    pub critic_loss: Option<f64>,
+    pub actor_loss: Option<f64>,
+    pub q_mean: Option<f64>,
+    pub noise_std: Option<f64>,
+    pub buffer_steps: u64,
     pub steps_per_s: f64,
     /// Seconds of this update spent collecting the rollout, of them inside the environments'
     /// `step` (the engines; the rest of the update is the learner's), and in the PPO and VQ
@@ -261,6 +282,9 @@ pub enum Trainer {
     Ppo { opt: Optimisers, value_norm: Option<gae::ValueNorm> },
     /// VDN and QMIX: the rollout's episodes into a replay buffer, Q-learning on sampled batches.
     Q(qlearn::QLearner),
+    /// MADDPG and MATD3: the rollout's transitions into a replay buffer, deterministic policy
+    /// gradients through centralised critics.
+    Ddpg(ddpg::DdpgLearner),
 }
 
 impl Learner {
@@ -271,6 +295,8 @@ impl Learner {
         let policy = Policy::new(&vs.root(), info, config);
         let trainer = if config.variant.is_value_based() {
             Trainer::Q(qlearn::QLearner::new(&vs, info, config))
+        } else if config.variant.is_deterministic_actor_critic() {
+            Trainer::Ddpg(ddpg::DdpgLearner::new(&vs, info, config))
         } else {
             let opt = Optimisers {
                 actor: Adam::new(&vs, "actor", config.actor_lr, config.adam_eps, 0.0),
@@ -286,7 +312,7 @@ impl Learner {
     pub fn value_norm(&self) -> Option<&gae::ValueNorm> {
         match &self.trainer {
             Trainer::Ppo { value_norm, .. } => value_norm.as_ref(),
-            Trainer::Q(_) => None,
+            Trainer::Q(_) | Trainer::Ddpg(_) => None,
         }
     }
 
@@ -297,6 +323,7 @@ impl Learner {
                 Ok(ppo::update(&mut self.policy, opt, rollout, value_norm.as_mut(), config))
             }
             Trainer::Q(q) => q.update(&self.vs, &self.policy, rollout, config),
+            Trainer::Ddpg(d) => d.update(&self.vs, &self.policy, rollout, config),
         }
     }
 
@@ -320,6 +347,7 @@ impl Learner {
                 extra
             }
             Trainer::Q(q) => q.state(),
+            Trainer::Ddpg(d) => d.state(),
         }
     }
 
@@ -344,7 +372,8 @@ impl Learner {
                 }
             }
             Trainer::Q(q) if with_training_state => q.load_state(&saved)?,
-            Trainer::Q(_) => {}
+            Trainer::Ddpg(d) if with_training_state => d.load_state(&saved)?,
+            Trainer::Q(_) | Trainer::Ddpg(_) => {}
         }
         Ok(())
     }
@@ -467,8 +496,10 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         eval_rows = read_csv::<EvalRow>(&eval_csv)?.into_iter().filter(|r| r.step <= saved.step).collect();
         meta = CheckpointMeta { segments: saved.segments + 1, finished: false, ..saved };
     }
-    if let (Trainer::Q(_), false) = (&learner.trainer, quiet) {
-        eprintln!("{}", replay::describe_buffer(&info, config, segment > 0));
+    match (&learner.trainer, quiet) {
+        (Trainer::Q(_), false) => eprintln!("{}", replay::describe_buffer(&info, config, segment > 0)),
+        (Trainer::Ddpg(_), false) => eprintln!("{}", transitions::describe_buffer(&info, config, segment > 0)),
+        _ => {}
     }
     let mut runner = Runner::new(env, &learner.policy, config.context_length as i64)?;
     let total_updates = config.total_updates();
@@ -524,8 +555,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             update_s,
             steps_per_s: config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
         };
-        let value_based = config.variant.is_value_based();
-        let row = train_row(&meta, &episodes, &stats, acting, value_based, timing, runner.env.health());
+        let row = train_row(&meta, &episodes, &stats, acting, config.variant, timing, runner.env.health());
         progress.set_position(meta.step.min(config.total_steps));
         progress.set_message(progress_message(&row));
         train_rows.push(row);
@@ -594,6 +624,9 @@ fn progress_message(row: &TrainRow) -> String {
     if let Some(epsilon) = row.epsilon {
         message += &format!(" epsilon {epsilon:.2} td {}", show(row.td_error, 3));
     }
+    if let Some(noise) = row.noise_std {
+        message += &format!(" noise {noise:.2} critic loss {}", show(row.critic_loss, 3));
+    }
     if row.worker_restarts > 0 {
         message += &format!(" | {} worker restarts", row.worker_restarts);
     }
@@ -613,7 +646,7 @@ fn train_row(
     episodes: &[EpisodeStats],
     stats: &UpdateStats,
     acting: Acting,
-    value_based: bool,
+    variant: Variant,
     timing: Timing,
     health: Health,
 ) -> TrainRow {
@@ -646,7 +679,7 @@ fn train_row(
         codebook_perplexity: stats.codebook_perplexity,
         gcp_active: acting.gcp_weight > 0.0,
         gcp_weight: acting.gcp_weight,
-        epsilon: value_based.then_some(acting.epsilon),
+        epsilon: variant.is_value_based().then_some(acting.epsilon),
         td_error: stats.td_error,
         q_taken_mean: stats.q_taken_mean,
         target_mean: stats.target_mean,
@@ -654,6 +687,11 @@ fn train_row(
         grad_norm_q: stats.grad_norm_q,
         gradient_steps: stats.gradient_steps,
         buffer_episodes: stats.buffer_episodes,
+        critic_loss: stats.critic_loss,
+        actor_loss: stats.actor_loss,
+        q_mean: stats.q_mean,
+        noise_std: variant.is_deterministic_actor_critic().then_some(acting.noise_std),
+        buffer_steps: stats.buffer_steps,
         steps_per_s: timing.steps_per_s,
         collect_s: timing.collect_s,
         env_s: timing.env_s,

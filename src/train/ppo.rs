@@ -42,6 +42,11 @@ pub struct UpdateStats {
     pub grad_norm_q: Option<f64>,
     pub gradient_steps: u64,
     pub buffer_episodes: u64,
+    /// The deterministic actor-critic family's, likewise (see `TrainRow`).
+    pub critic_loss: Option<f64>,
+    pub actor_loss: Option<f64>,
+    pub q_mean: Option<f64>,
+    pub buffer_steps: u64,
 }
 
 impl UpdateStats {
@@ -50,6 +55,8 @@ impl UpdateStats {
             .iter()
             .chain(self.q_loss.iter())
             .chain(self.grad_norm_q.iter())
+            .chain(self.critic_loss.iter())
+            .chain(self.actor_loss.iter())
             .all(|v| v.is_finite())
     }
 }

@@ -904,9 +904,11 @@ mod tests {
             let mut b = Runner::new(Starving::new(&[2, 1, 2]), &policy, 2).unwrap();
             for _ in 0..2 {
                 tch::manual_seed(11);
-                let (r, ep_a) = a.collect(&policy, 30, Acting { gcp_weight: 1.0, epsilon: 0.0 }, None, true).unwrap();
+                let (r, ep_a) =
+                    a.collect(&policy, 30, Acting { gcp_weight: 1.0, ..Acting::default() }, None, true).unwrap();
                 tch::manual_seed(11);
-                let (s, ep_b) = b.collect(&policy, 30, Acting { gcp_weight: 1.0, epsilon: 0.0 }, None, true).unwrap();
+                let (s, ep_b) =
+                    b.collect(&policy, 30, Acting { gcp_weight: 1.0, ..Acting::default() }, None, true).unwrap();
                 let (mut ep_a, mut ep_b) = (ep_a, ep_b);
                 ep_a.sort_by_key(|e| (e.env_index, e.length));
                 ep_b.sort_by_key(|e| (e.env_index, e.length));
