@@ -231,7 +231,8 @@ pub struct TrainConfig {
 
     // Deterministic actor-critic learners, MADDPG and MATD3 (Lowe et al. 2017, Fujimoto et al.
     // 2018; `docs/method.md`, "Baselines: MADDPG and MATD3").
-    /// Adam's learning rate for the actors and the critics.
+    /// Adam's learning rate for the actors and the critics: the reimplementations' 1e-3, not the
+    /// paper's 1e-2, which learned worse on ccn-2 (README, "MADDPG and MATD3").
     pub ddpg_lr: f64,
     /// Their discount (the particle-world papers' 0.95; the PPO and Q families read `gamma`).
     pub ddpg_gamma: f64,
@@ -344,7 +345,7 @@ impl Default for TrainConfig {
             q_hidden: 64,
             mixer_embed: 32,
             hypernet_hidden: 64,
-            ddpg_lr: 1e-2,
+            ddpg_lr: 1e-3,
             ddpg_gamma: 0.95,
             ddpg_tau: 0.01,
             ddpg_buffer_steps: 1_000_000,
@@ -498,7 +499,7 @@ impl TrainConfig {
             .chain(Q_ONLY.iter().filter(|_| !q))
             .chain(DDPG_ONLY.iter().filter(|_| !ddpg))
             .chain(TD3_ONLY.iter().filter(|_| v != Variant::Matd3))
-            .chain(["gamma"].iter().filter(|_| ddpg))
+            .chain(["gamma", "max_grad_norm"].iter().filter(|_| ddpg))
             .chain(["input_norm"].iter().filter(|_| q || ddpg))
             .chain(["mixer_embed", "hypernet_hidden"].iter().filter(|_| v == Variant::Vdn))
             .chain(VQ_ONLY.iter().filter(|_| !v.uses_vq()))
@@ -563,9 +564,14 @@ impl TrainConfig {
             "train.worker_timeout_s = {}: must be at least 1 second",
             self.worker_timeout_s
         );
-        for (name, v) in
-            [("gamma", self.gamma), ("gae_lambda", self.gae_lambda), ("jump", self.jump), ("jump_ramp", self.jump_ramp)]
-        {
+        for (name, v) in [
+            ("gamma", self.gamma),
+            ("gae_lambda", self.gae_lambda),
+            ("jump", self.jump),
+            ("jump_ramp", self.jump_ramp),
+            ("ddpg_gamma", self.ddpg_gamma),
+            ("ddpg_tau", self.ddpg_tau),
+        ] {
             ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
         }
         for (name, v) in [
@@ -576,6 +582,8 @@ impl TrainConfig {
             ("adam_eps", self.adam_eps),
             ("max_grad_norm", self.max_grad_norm),
             ("huber_delta", self.huber_delta),
+            ("ddpg_lr", self.ddpg_lr),
+            ("ddpg_max_grad_norm", self.ddpg_max_grad_norm),
         ] {
             ensure!(v > 0.0 && v.is_finite(), "train.{name} = {v}: must be a positive number");
         }
@@ -586,6 +594,10 @@ impl TrainConfig {
             ("vq_beta", self.vq_beta),
             ("poincare_coef", self.poincare_coef),
             ("vq_weight_decay", self.vq_weight_decay),
+            ("noise_start", self.noise_start),
+            ("noise_finish", self.noise_finish),
+            ("td3_target_noise", self.td3_target_noise),
+            ("td3_noise_clip", self.td3_noise_clip),
         ] {
             ensure!(v >= 0.0 && v.is_finite(), "train.{name} = {v}: must be a non-negative number");
         }
@@ -617,6 +629,11 @@ impl TrainConfig {
             ("train_every_episodes", self.train_every_episodes),
             ("target_update_episodes", self.target_update_episodes),
             ("mixer_embed", self.mixer_embed),
+            ("ddpg_buffer_steps", self.ddpg_buffer_steps),
+            ("ddpg_batch", self.ddpg_batch),
+            ("ddpg_train_every_steps", self.ddpg_train_every_steps),
+            ("ddpg_hidden", self.ddpg_hidden),
+            ("td3_policy_delay", self.td3_policy_delay),
         ] {
             ensure!(v > 0, "train.{name} must be positive");
         }
@@ -632,33 +649,6 @@ impl TrainConfig {
             ("td_lambda", self.td_lambda),
         ] {
             ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
-        }
-        self.validate_deterministic_actor_critic()
-    }
-
-    fn validate_deterministic_actor_critic(&self) -> Result<()> {
-        for (name, v) in [("ddpg_lr", self.ddpg_lr), ("ddpg_max_grad_norm", self.ddpg_max_grad_norm)] {
-            ensure!(v > 0.0 && v.is_finite(), "train.{name} = {v}: must be a positive number");
-        }
-        for (name, v) in [("ddpg_gamma", self.ddpg_gamma), ("ddpg_tau", self.ddpg_tau)] {
-            ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
-        }
-        for (name, v) in [
-            ("noise_start", self.noise_start),
-            ("noise_finish", self.noise_finish),
-            ("td3_target_noise", self.td3_target_noise),
-            ("td3_noise_clip", self.td3_noise_clip),
-        ] {
-            ensure!(v >= 0.0 && v.is_finite(), "train.{name} = {v}: must be a non-negative number");
-        }
-        for (name, v) in [
-            ("ddpg_buffer_steps", self.ddpg_buffer_steps),
-            ("ddpg_batch", self.ddpg_batch),
-            ("ddpg_train_every_steps", self.ddpg_train_every_steps),
-            ("ddpg_hidden", self.ddpg_hidden),
-            ("td3_policy_delay", self.td3_policy_delay),
-        ] {
-            ensure!(v > 0, "train.{name} must be positive");
         }
         ensure!(
             self.ddpg_batch <= self.ddpg_buffer_steps,
@@ -700,6 +690,13 @@ mod tests {
             assert!(!same(Variant::Qmix, set), "qmix with {set}");
         }
         assert!(same(Variant::Vdn, "mixer_embed=7") && !same(Variant::Vdn, "q_hidden=7"));
+        for set in ["ddpg_lr=0.1", "noise_start=0.9", "ddpg_shared=false"] {
+            assert!(!same(Variant::Maddpg, set) && !same(Variant::Matd3, set), "ddpg with {set}");
+            assert!(same(Variant::Mappo, set) && same(Variant::Qmix, set), "others with {set}");
+        }
+        assert!(same(Variant::Maddpg, "td3_policy_delay=5") && !same(Variant::Matd3, "td3_policy_delay=5"));
+        assert!(same(Variant::Maddpg, "gamma=0.5") && same(Variant::Maddpg, "actor_lr=0.1"));
+        assert!(same(Variant::Matd3, "q_lr=0.1") && same(Variant::Matd3, "input_norm=true"));
     }
 
     #[test]
@@ -769,6 +766,20 @@ mod tests {
             ("epsilon_start", "1.5"),
             ("epsilon_finish", "-0.1"),
             ("td_lambda", "2.0"),
+            ("ddpg_lr", "0.0"),
+            ("ddpg_gamma", "1.5"),
+            ("ddpg_tau", "-0.1"),
+            ("ddpg_buffer_steps", "0"),
+            ("ddpg_batch", "0"),
+            ("ddpg_batch", "2000000"),
+            ("ddpg_train_every_steps", "0"),
+            ("ddpg_hidden", "0"),
+            ("ddpg_max_grad_norm", "0.0"),
+            ("noise_start", "-0.1"),
+            ("noise_finish", "nan"),
+            ("td3_target_noise", "-1.0"),
+            ("td3_noise_clip", "-1.0"),
+            ("td3_policy_delay", "0"),
         ];
         for (field, value) in cases {
             let config = TrainConfig::default().with_assignment(&format!("{field}={value}")).unwrap();
@@ -778,6 +789,15 @@ mod tests {
             assert!(named, "{field} = {value}: {message}");
         }
         assert!(TrainConfig::default().validate().is_ok());
+    }
+
+    #[test]
+    fn the_exploration_noise_falls_linearly_then_stays() {
+        let config =
+            TrainConfig { noise_start: 0.3, noise_finish: 0.05, noise_anneal_steps: 1000, ..Default::default() };
+        assert_eq!(config.noise_std(0), 0.3);
+        assert!((config.noise_std(500) - 0.175).abs() < 1e-12);
+        assert!((config.noise_std(1000) - 0.05).abs() < 1e-12 && (config.noise_std(10_000) - 0.05).abs() < 1e-12);
     }
 
     #[test]

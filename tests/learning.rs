@@ -130,15 +130,15 @@ fn qmix_learns_to_reach_the_landmark() {
     learns_on("dcn-2", Variant::Qmix, 200_000, &sets);
 }
 
-/// On the continuous twin of dcn-2 at the defaults (measured at 300k steps, seeds 0-2: 100%,
-/// 99%, 98% solved, end steps 9.06, 9.22, 9.44). One update thread, as measured.
+/// On the continuous twin of dcn-2 at the defaults (measured at 300k steps, seeds 0-2: 100%
+/// solved each, end steps 9.54, 10.22, 9.66). One update thread, as measured.
 #[test]
 fn maddpg_learns_to_reach_the_landmark() {
     learns_on("ccn-2", Variant::Maddpg, 300_000, &["update_threads=1"]);
 }
 
-/// As MADDPG (its delayed actor updates learn more slowly; measured in the README, "MADDPG and
-/// MATD3").
+/// As MADDPG (measured at 300k steps, seeds 0-2: 100%, 100%, 18% solved, end steps 8.98, 9.12,
+/// 22.15: its delayed actor updates learn more slowly, and seed 2 had not yet found the task).
 #[test]
 fn matd3_learns_to_reach_the_landmark() {
     learns_on("ccn-2", Variant::Matd3, 300_000, &["update_threads=1"]);

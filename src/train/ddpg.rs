@@ -213,8 +213,7 @@ impl DdpgLearner {
     /// The target networks, both optimisers and the schedules' counts, for a checkpoint (the
     /// buffer is not saved: see `docs/internals.md`).
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        let mut out: Vec<(String, Tensor)> =
-            self.target_vs.variables().into_iter().map(|(name, t)| (format!("target.{name}"), t)).collect();
+        let mut out = super::checkpoint::target_state(&self.target_vs);
         out.extend(self.actor_opt.state());
         out.extend(self.critic_opt.state());
         let counts = [self.steps_seen as i64, self.critic_updates as i64];
@@ -223,11 +222,7 @@ impl DdpgLearner {
     }
 
     pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        for (name, mut t) in self.target_vs.variables() {
-            let key = format!("target.{name}");
-            let value = saved.get(&key).with_context(|| format!("checkpoint lacks {key}"))?;
-            tch::no_grad(|| t.copy_(value));
-        }
+        super::checkpoint::load_target_state(&mut self.target_vs, saved)?;
         self.actor_opt.load_state(saved)?;
         self.critic_opt.load_state(saved)?;
         let counts = saved.get("ddpg.counts").context("checkpoint lacks ddpg.counts")?;

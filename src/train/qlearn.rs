@@ -160,19 +160,14 @@ impl QLearner {
     /// The target networks' parameters, the optimiser and the schedules' episode count, for a
     /// checkpoint (the buffer is not saved: see `docs/internals.md`).
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        let mut out: Vec<(String, Tensor)> =
-            self.target_vs.variables().into_iter().map(|(name, t)| (format!("target.{name}"), t)).collect();
+        let mut out = super::checkpoint::target_state(&self.target_vs);
         out.extend(self.opt.state());
         out.push(("q.episodes_seen".into(), Tensor::from_slice(&[self.episodes_seen as i64])));
         out
     }
 
     pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        for (name, mut t) in self.target_vs.variables() {
-            let key = format!("target.{name}");
-            let value = saved.get(&key).with_context(|| format!("checkpoint lacks {key}"))?;
-            tch::no_grad(|| t.copy_(value));
-        }
+        super::checkpoint::load_target_state(&mut self.target_vs, saved)?;
         self.opt.load_state(saved)?;
         let seen = saved.get("q.episodes_seen").context("checkpoint lacks q.episodes_seen")?;
         self.episodes_seen = seen.int64_value(&[0]) as u64;
