@@ -262,6 +262,10 @@ pub enum Bench {
         updates: u64,
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// libtorch threads of the update (default: each scenario's `update_threads`; 0 is one
+        /// per core, which spins when other processes hold the cores).
+        #[arg(long)]
+        update_threads: Option<usize>,
         /// Environment counts to measure (default: each scenario's own).
         #[arg(long, value_delimiter = ',')]
         envs: Vec<usize>,
@@ -335,8 +339,9 @@ pub fn run(cli: Cli) -> Result<()> {
                 updates,
             })
         }
-        Command::Bench(Bench::Train { scenarios, variants, updates, threads, envs, devices }) => {
-            crate::bench::train::TrainBench { scenarios, variants, envs, devices, updates, threads }.run()
+        Command::Bench(Bench::Train { scenarios, variants, updates, threads, update_threads, envs, devices }) => {
+            crate::bench::train::TrainBench { scenarios, variants, envs, devices, updates, threads, update_threads }
+                .run()
         }
         Command::Scenarios => {
             println!(

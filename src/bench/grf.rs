@@ -225,7 +225,8 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
         for _ in 0..spec.rounds {
             let plain_w = bench.plain(w)?;
             let alone = engine.pool(workers)?;
-            let setting = LoopSetting { threads: run.threads, workers, device: run.device, num_envs: None };
+            let setting =
+                LoopSetting { threads: run.threads, update_threads: None, workers, device: run.device, num_envs: None };
             let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, setting)?;
             let mut rates: Vec<f64> = rows.iter().map(|r| r.steps_per_s).collect();
             let whole = median(&mut rates);

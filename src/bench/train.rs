@@ -12,6 +12,8 @@ use crate::train::{self, RunConfig, Start, TrainRow};
 #[derive(Clone, Copy, Debug)]
 pub struct LoopSetting {
     pub threads: usize,
+    /// The update's threads (none: the scenario's `update_threads`).
+    pub update_threads: Option<usize>,
     /// GRF engine workers (0: the default).
     pub workers: usize,
     pub device: DeviceChoice,
@@ -38,6 +40,7 @@ pub fn measured_rows(scenario: &str, variant: Variant, updates: u64, setting: Lo
     config.jump = 0.0;
     config.ddpg_warmup_steps = config.ddpg_batch;
     config.threads = setting.threads;
+    config.update_threads = setting.update_threads.unwrap_or(config.update_threads);
     config.workers = setting.workers;
     config.device = setting.device;
     config.num_envs = setting.num_envs.unwrap_or(config.num_envs);
@@ -64,6 +67,7 @@ pub struct TrainBench {
     pub devices: Vec<DeviceChoice>,
     pub updates: u64,
     pub threads: usize,
+    pub update_threads: Option<usize>,
 }
 
 impl TrainBench {
@@ -74,9 +78,10 @@ impl TrainBench {
         let resolved: Vec<String> =
             self.devices.iter().map(|d| d.resolve().map(|r| format!("{d} = {r:?}"))).collect::<Result<_>>()?;
         println!(
-            "training loop throughput, {} updates each (median), {} thread(s), GCP acting from the start; devices: {}",
+            "training loop throughput, {} updates each (median), {} thread(s), update threads {}, GCP acting from the start; devices: {}",
             self.updates,
             self.threads,
+            self.update_threads.map_or("as the scenario's".to_string(), |n| n.to_string()),
             resolved.join(", ")
         );
         println!(
@@ -91,7 +96,13 @@ impl TrainBench {
                 let mut measured: Vec<(DeviceChoice, Variant, f64)> = Vec::new();
                 for &device in &self.devices {
                     for &variant in &self.variants {
-                        let setting = LoopSetting { threads: self.threads, workers: 0, device, num_envs };
+                        let setting = LoopSetting {
+                            threads: self.threads,
+                            update_threads: self.update_threads,
+                            workers: 0,
+                            device,
+                            num_envs,
+                        };
                         measured.push((device, variant, measure(scenario, variant, self.updates, setting)?));
                     }
                 }
