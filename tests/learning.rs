@@ -130,15 +130,19 @@ fn qmix_learns_to_reach_the_landmark() {
     learns_on("dcn-2", Variant::Qmix, 200_000, &sets);
 }
 
-/// On the continuous twin of dcn-2 at the defaults (measured at 300k steps, seeds 0-2: 100%
-/// solved each, end steps 9.54, 10.22, 9.66). One update thread, as measured.
+/// On the continuous twin of dcn-2 at the defaults. This run (seed 0, one update thread, an
+/// evaluation only at the end) measured 78% solved, end step 13.31. The sweep of seeds 0-2 with
+/// evaluations every 100k (which draw from the same generator, so their runs differ from this
+/// one): 100% solved each at 300k, end steps 9.54, 10.22, 9.66
+/// (`results/summaries/ddpg-baselines/ccn-2-lr/`).
 #[test]
 fn maddpg_learns_to_reach_the_landmark() {
     learns_on("ccn-2", Variant::Maddpg, 300_000, &["update_threads=1"]);
 }
 
-/// As MADDPG (measured at 300k steps, seeds 0-2: 100%, 100%, 18% solved, end steps 8.98, 9.12,
-/// 22.15: its delayed actor updates learn more slowly, and seed 2 had not yet found the task).
+/// As MADDPG. This run measured 100% solved, end step 8.97; the sweep's seeds 0-2: 100%, 100%,
+/// 18% solved at 300k (end steps 8.98, 9.12, 22.15): its delayed actor updates learn more
+/// slowly, and one seed in three had not yet found the task.
 #[test]
 fn matd3_learns_to_reach_the_landmark() {
     learns_on("ccn-2", Variant::Matd3, 300_000, &["update_threads=1"]);
