@@ -6,7 +6,7 @@ unexport LIBTORCH_USE_PYTORCH
 CARGO ?= cargo
 BIN := target/release/cos-grf
 
-.PHONY: setup build test train bench-venv bench-cn
+.PHONY: setup build test train bench-venv bench-cn ray-venv
 
 setup:
 	@bash scripts/setup.sh
@@ -14,7 +14,7 @@ setup:
 build: setup
 	$(CARGO) build --release --locked
 
-test: build
+test: build ray-venv
 	$(CARGO) fmt --check
 	$(CARGO) clippy --release --all-targets --locked -- -D warnings
 	# The unit tests one at a time: libtorch's random generator is process-wide, and seeded tests
@@ -24,6 +24,10 @@ test: build
 
 train: build
 	$(BIN) train 3vs1
+
+# Ray, for `sweep --ray` and its test, in a venv of its own (a cluster's nodes need it; cos-grf does not).
+ray-venv:
+	@bash scripts/setup-ray.sh
 
 # The benchmark peers live in their own venv (several GB: a full PyTorch for VMAS).
 bench-venv:

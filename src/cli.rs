@@ -52,6 +52,13 @@ pub enum Command {
         /// Where every run's learner runs (as `train --device`; runs side by side share it).
         #[arg(long)]
         device: Option<DeviceChoice>,
+        /// Run the grid on a Ray cluster: its dashboard's address, e.g. `http://HEAD:8265`. The run
+        /// folders (--out) and this binary must be at the same paths on every node.
+        #[arg(long, value_name = "URL")]
+        ray: Option<String>,
+        /// With --ray: how many times a failed job is started again (resuming its checkpoint).
+        #[arg(long, default_value_t = 1)]
+        retries: usize,
     },
     /// Aggregate finished runs: end-step tables (CSV, Markdown), learning curves and group pictures (PNG).
     Report {
@@ -297,9 +304,10 @@ pub fn run(cli: Cli) -> Result<()> {
             Some(checkpoint) if !args.random => run_eval(&args, checkpoint),
             _ => run_random_eval(&args),
         },
-        Command::Sweep { scenario, variants, seeds, parallel, steps, set, out, device } => {
+        Command::Sweep { scenario, variants, seeds, parallel, steps, set, out, device, ray, retries } => {
             let seeds = crate::sweep::parse_seeds(&seeds)?;
-            crate::sweep::SweepSpec { scenario, variants, seeds, parallel, steps, sets: set, out, device }.run()
+            let ray = ray.map(|address| crate::sweep::ray::RayOptions { address, retries });
+            crate::sweep::SweepSpec { scenario, variants, seeds, parallel, steps, sets: set, out, device, ray }.run()
         }
         Command::Report { dirs, out, vs, include_unfinished } => {
             for path in crate::report::write(&dirs, &out, vs.as_deref(), include_unfinished)? {

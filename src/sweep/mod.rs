@@ -1,7 +1,10 @@
 //! `cos-grf sweep`: the grid of variants x seeds of one scenario, one run folder each
 //! (`OUT/SCENARIO/VARIANT/seedS`, as `train` makes them), run as `cos-grf train` child processes,
 //! at most P at a time. Finished runs are skipped, unfinished ones resumed, so a sweep that was
-//! interrupted is completed by starting it again.
+//! interrupted is completed by starting it again. With `--ray` the same runs go to a Ray
+//! cluster as jobs (`ray.rs`).
+
+pub mod ray;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -29,6 +32,8 @@ pub struct SweepSpec {
     pub out: PathBuf,
     /// Where every run's learner runs (`train --device`); none: each run's own setting.
     pub device: Option<DeviceChoice>,
+    /// Run the grid on this Ray cluster instead of this machine.
+    pub ray: Option<ray::RayOptions>,
 }
 
 /// What a sweep has to do for one run folder.
@@ -93,6 +98,9 @@ impl SweepSpec {
 
     /// Runs what the plan says, `parallel` at a time, and reports as runs end.
     pub fn run(&self) -> Result<()> {
+        if let Some(options) = &self.ray {
+            return ray::run(self, options);
+        }
         let cells = self.plan()?;
         let exe = std::env::current_exe().context("cannot find the cos-grf executable")?;
         let todo: Vec<&Cell> = cells.iter().filter(|c| c.todo != Todo::Skip).collect();
@@ -142,45 +150,50 @@ impl SweepSpec {
     fn spawn(&self, exe: &Path, cell: &Cell) -> Result<Child> {
         std::fs::create_dir_all(&cell.dir)?;
         let log = std::fs::OpenOptions::new().create(true).append(true).open(log_path(&cell.dir))?;
-        let mut command = Command::new(exe);
-        command.arg("train").arg("--quiet");
-        match cell.todo {
-            Todo::Fresh => {
-                command.arg(&self.scenario).args(["--variant", cell.variant.name()]);
-                command.args(["--seed", &cell.seed.to_string()]).arg("--run-dir").arg(&cell.dir);
-                command.args(["--steps", &cell.config.total_steps.to_string()]);
-                for assignment in &self.sets {
-                    command.args(["--set", assignment]);
-                }
-                // Runs side by side share the cores: each update gets its share, unless set.
-                if self.parallel > 1 && !self.sets.iter().any(|a| a.trim_start().starts_with("update_threads")) {
-                    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-                    command.args(["--set", &format!("update_threads={}", (cores / self.parallel).max(1))]);
-                }
-            }
-            Todo::Resume => {
-                command.arg("--resume").arg(&cell.dir).args(["--steps", &cell.config.total_steps.to_string()]);
-            }
-            Todo::Skip => unreachable!("skipped cells are not started"),
-        }
-        if let Some(device) = self.device {
-            command.args(["--device", &device.to_string()]);
-        }
-        command
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Command::new(exe)
+            .args(self.train_args(cell, (self.parallel > 1).then(|| (cores / self.parallel).max(1))))
             .stdin(Stdio::null())
             .stdout(log.try_clone()?)
             .stderr(log)
             .spawn()
             .with_context(|| format!("cannot start the run in {}", cell.dir.display()))
     }
+
+    /// The `cos-grf` arguments that train or resume `cell`. `update_threads`: the update's share
+    /// of the cores where runs sit side by side (unless the sweep sets it itself).
+    fn train_args(&self, cell: &Cell, update_threads: Option<usize>) -> Vec<String> {
+        let mut args: Vec<String> = vec!["train".into(), "--quiet".into()];
+        let dir = cell.dir.display().to_string();
+        let steps = cell.config.total_steps.to_string();
+        match cell.todo {
+            Todo::Fresh => {
+                args.extend([self.scenario.clone(), "--variant".into(), cell.variant.name().into()]);
+                args.extend(["--seed".into(), cell.seed.to_string(), "--run-dir".into(), dir, "--steps".into(), steps]);
+                for assignment in &self.sets {
+                    args.extend(["--set".into(), assignment.clone()]);
+                }
+                let set_by_sweep = self.sets.iter().any(|a| a.trim_start().starts_with("update_threads"));
+                if let (Some(threads), false) = (update_threads, set_by_sweep) {
+                    args.extend(["--set".into(), format!("update_threads={threads}")]);
+                }
+            }
+            Todo::Resume => args.extend(["--resume".into(), dir, "--steps".into(), steps]),
+            Todo::Skip => unreachable!("skipped cells are not started"),
+        }
+        if let Some(device) = self.device {
+            args.extend(["--device".into(), device.to_string()]);
+        }
+        args
+    }
 }
 
-fn log_path(dir: &Path) -> PathBuf {
+pub(crate) fn log_path(dir: &Path) -> PathBuf {
     dir.join("train.log")
 }
 
 /// What to do with the folder `dir` for a run of `config` on `scenario`.
-fn todo(dir: &Path, scenario: &Scenario, config: &TrainConfig) -> Result<Todo> {
+pub(crate) fn todo(dir: &Path, scenario: &Scenario, config: &TrainConfig) -> Result<Todo> {
     if !dir.join("config.toml").exists() {
         return Ok(Todo::Fresh);
     }
