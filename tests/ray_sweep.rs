@@ -135,6 +135,33 @@ fn finished(dir: &Path) -> (bool, u64) {
     (meta["finished"].as_bool().unwrap(), meta["step"].as_integer().unwrap() as u64)
 }
 
+/// The sweep arguments of one dcn-2 MAPPO run of 100 updates that checkpoints after each.
+fn one_long_run(seed: u64) -> Vec<String> {
+    let args = format!("dcn-2 --variants mappo --seeds {seed} --steps 160000 --set checkpoint_interval=1");
+    args.split(' ').map(String::from).chain(["--set".into(), "eval_interval=1000000".into()]).collect()
+}
+
+/// Starts a sweep of `args` on the cluster and returns it, with its run's folder, once that
+/// run has written its first checkpoint.
+fn sweep_until_first_checkpoint(args: &[String], out: &Path, address: &str, seed: u64) -> (Child, PathBuf) {
+    let child = Command::new(env!("CARGO_BIN_EXE_cos-grf"))
+        .arg("sweep")
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .args(["--ray", address])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run = out.join(format!("dcn-2/mappo/seed{seed}"));
+    let started = Instant::now();
+    while !run.join("checkpoints/latest.toml").exists() {
+        assert!(started.elapsed() < Duration::from_secs(180), "no checkpoint in 180 s");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    (child, run)
+}
+
 #[test]
 fn a_sweep_runs_on_a_ray_cluster_as_it_runs_here_skips_what_is_done_and_resumes_what_was_stopped() {
     let ray = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-ray/bin/ray");
@@ -175,24 +202,8 @@ fn a_sweep_runs_on_a_ray_cluster_as_it_runs_here_skips_what_is_done_and_resumes_
     assert!(out.status.success() && said.matches("skip ").count() == 4 && !said.contains("submit"), "{said}");
 
     // A run stopped mid-way (Ctrl-C to the sweep stops its jobs) is resumed by the next sweep.
-    let long = ["dcn-2", "--variants", "mappo", "--seeds", "7", "--steps", "160000"];
-    let long: Vec<&str> =
-        long.iter().copied().chain(["--set", "checkpoint_interval=1", "--set", "eval_interval=1000000"]).collect();
-    let child = Command::new(env!("CARGO_BIN_EXE_cos-grf"))
-        .arg("sweep")
-        .args(&long)
-        .arg("--out")
-        .arg(&remote)
-        .args(["--ray", &address])
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let run = remote.join("dcn-2/mappo/seed7");
-    let started = Instant::now();
-    while !run.join("checkpoints/latest.toml").exists() {
-        assert!(started.elapsed() < Duration::from_secs(180), "no checkpoint in 180 s");
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    let long = one_long_run(7);
+    let (child, run) = sweep_until_first_checkpoint(&long, &remote, &address, 7);
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let stopped = child.wait_with_output().unwrap();
     let said = String::from_utf8_lossy(&stopped.stdout);
@@ -209,6 +220,7 @@ fn a_sweep_runs_on_a_ray_cluster_as_it_runs_here_skips_what_is_done_and_resumes_
         }
     };
     assert!(!done && step < 160_000, "stopped mid-way: finished {done}, step {step}");
+    let long: Vec<&str> = long.iter().map(String::as_str).collect();
     let out = sweep(&long, &remote, Some(&address));
     let said = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success() && said.contains("(resume, 1 CPUs)"), "{said}");
@@ -218,24 +230,8 @@ fn a_sweep_runs_on_a_ray_cluster_as_it_runs_here_skips_what_is_done_and_resumes_
 
     // A job that dies (its trainer killed) is reported with its log's tail and started again,
     // resuming its checkpoint.
-    let dying = ["dcn-2", "--variants", "mappo", "--seeds", "8", "--steps", "160000"];
-    let dying: Vec<&str> =
-        dying.iter().copied().chain(["--set", "checkpoint_interval=1", "--set", "eval_interval=1000000"]).collect();
-    let child = Command::new(env!("CARGO_BIN_EXE_cos-grf"))
-        .arg("sweep")
-        .args(&dying)
-        .arg("--out")
-        .arg(&remote)
-        .args(["--ray", &address])
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let run = remote.join("dcn-2/mappo/seed8");
-    let started = Instant::now();
-    while !run.join("checkpoints/latest.toml").exists() {
-        assert!(started.elapsed() < Duration::from_secs(180), "no checkpoint in 180 s");
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    let dying = one_long_run(8);
+    let (child, run) = sweep_until_first_checkpoint(&dying, &remote, &address, 8);
     let killed = Command::new("pkill").args(["-9", "-f", &run.display().to_string()]).status().unwrap();
     assert!(killed.success(), "the trainer was found");
     let out = child.wait_with_output().unwrap();
