@@ -54,6 +54,17 @@ impl Variant {
     pub fn is_deterministic_actor_critic(self) -> bool {
         matches!(self, Variant::Maddpg | Variant::Matd3)
     }
+    /// The action kind the variant is limited to: `Some(true)` discrete (the value-based
+    /// family), `Some(false)` continuous (the deterministic actor-critic family), `None` either.
+    pub fn discrete_actions(self) -> Option<bool> {
+        if self.is_value_based() {
+            Some(true)
+        } else if self.is_deterministic_actor_critic() {
+            Some(false)
+        } else {
+            None
+        }
+    }
     pub fn uses_vq(self) -> bool {
         matches!(self, Variant::Cos | Variant::CosNoGcp | Variant::CosNoGgp)
     }

@@ -19,7 +19,12 @@ fn temp_dir(name: &str) -> PathBuf {
 
 /// A run configuration on the smallest CN: one landmark, two agents.
 fn smoke(variant: Variant, steps: u64) -> RunConfig {
-    let scenario = Scenario::load("dcn-2").unwrap();
+    smoke_on("dcn-2", variant, steps)
+}
+
+/// As [`smoke`], on `scenario` (`dcn-2` or its continuous twin `ccn-2`).
+fn smoke_on(scenario: &str, variant: Variant, steps: u64) -> RunConfig {
+    let scenario = Scenario::load(scenario).unwrap();
     let mut config = scenario.train.clone().unwrap_or_default();
     config.variant = variant;
     config.total_steps = steps;
@@ -49,8 +54,7 @@ fn tiny(variant: Variant, updates: u64) -> RunConfig {
 /// would vary from run to run), then compares its final evaluation with random actions on the
 /// same 100 evaluation episodes.
 fn learns_on(scenario: &str, variant: Variant, steps: u64, sets: &[&str]) {
-    let mut run = smoke(variant, steps);
-    run.scenario = Scenario::load(scenario).unwrap();
+    let run = smoke_on(scenario, variant, steps);
     let random = train::random_episodes(&run.scenario, 100, run.train.seed, &train::Hosting::default()).unwrap();
     let random = train::summarise(0, &train::evaluation::stats(&random), false);
     let dir = temp_dir(&format!("learns-{}-{scenario}", variant.name()));

@@ -130,9 +130,8 @@ fn header_and_rows(path: &Path) -> (Vec<String>, usize) {
 }
 
 fn finished(dir: &Path) -> (bool, u64) {
-    let meta: toml::Table =
-        toml::from_str(&std::fs::read_to_string(dir.join("checkpoints/latest.toml")).unwrap()).unwrap();
-    (meta["finished"].as_bool().unwrap(), meta["step"].as_integer().unwrap() as u64)
+    let meta = cos_grf::train::checkpoint::load_meta(dir).unwrap();
+    (meta.finished, meta.step)
 }
 
 /// The sweep arguments of one dcn-2 MAPPO run of 100 updates that checkpoints after each.

@@ -8,6 +8,16 @@
 use tch::{nn, Kind, Tensor};
 
 use super::qnet::pytorch_uniform;
+use crate::config::TrainConfig;
+use crate::env::{ActionSpace, EnvInfo};
+
+/// The action dimension and box of a continuous action space.
+fn continuous(info: &EnvInfo, config: &TrainConfig) -> (i64, f64, f64) {
+    let ActionSpace::Continuous { dim, low, high } = info.action_space else {
+        panic!("{} acts on continuous actions only (checked by RunConfig::validate)", config.variant.name())
+    };
+    (dim as i64, low as f64, high as f64)
+}
 
 /// The agent id one-hot of `rows` agent rows ordered environment-major, agent-minor, as
 /// everywhere: `[rows, n_agents]`.
@@ -125,6 +135,13 @@ impl DeterministicActor {
         DeterministicActor { mlp, grouping, action_dim, low, high }
     }
 
+    /// The run's actors under `p`, sized by `info` and `config` (`ddpg_hidden`, `ddpg_shared`).
+    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> DeterministicActor {
+        let (dim, low, high) = continuous(info, config);
+        let (n, hidden) = (info.n_agents as i64, config.ddpg_hidden as i64);
+        DeterministicActor::new(p, info.obs_dim as i64, dim, n, hidden, config.ddpg_shared, low, high)
+    }
+
     /// `obs [M, N, obs]` -> `(actions [M, N, A], pre-activations [M, N, A])`; MADDPG's actor
     /// loss penalises the pre-activations a little so that the tanh does not saturate.
     pub fn forward(&self, obs: &Tensor) -> (Tensor, Tensor) {
@@ -160,6 +177,13 @@ impl CentralCritic {
         let grouping = Grouping { n_agents, shared };
         let in_dim = state_dim + n_agents * action_dim + grouping.id_width();
         CentralCritic { mlp: GroupMlp::new(p, grouping.groups(), in_dim, hidden, 1), grouping }
+    }
+
+    /// The run's critics under `p`, sized by `info` and `config`.
+    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> CentralCritic {
+        let (dim, _, _) = continuous(info, config);
+        let (n, s, hidden) = (info.n_agents as i64, info.state_dim as i64, config.ddpg_hidden as i64);
+        CentralCritic::new(p, s, dim, n, hidden, config.ddpg_shared)
     }
 
     /// `Q_i` of every agent for one joint action: `state [M, S]`, `actions [M, N, A]` -> `[M, N]`.

@@ -131,15 +131,9 @@ impl Policy {
             let n_agents = info.n_agents as i64;
             QAgent::new(root / "q" / "agent", info.obs_dim as i64, head_dim, n_agents, config.q_hidden as i64)
         });
-        let deterministic = variant.is_deterministic_actor_critic().then(|| {
-            let ActionSpace::Continuous { low, high, .. } = info.action_space else {
-                panic!("{} acts on continuous actions only (checked by RunConfig::validate)", variant.name())
-            };
-            let (n_agents, hidden) = (info.n_agents as i64, config.ddpg_hidden as i64);
-            let p = root / "ddpg" / "actor";
-            let (low, high) = (low as f64, high as f64);
-            DeterministicActor::new(p, info.obs_dim as i64, head_dim, n_agents, hidden, config.ddpg_shared, low, high)
-        });
+        let deterministic = variant
+            .is_deterministic_actor_critic()
+            .then(|| DeterministicActor::for_run(root / "ddpg" / "actor", info, config));
         let critic = (!off_policy).then(|| {
             let c = root / "critic";
             let ch = config.critic_hidden as i64;

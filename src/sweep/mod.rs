@@ -104,9 +104,7 @@ impl SweepSpec {
         let cells = self.plan()?;
         let exe = std::env::current_exe().context("cannot find the cos-grf executable")?;
         let todo: Vec<&Cell> = cells.iter().filter(|c| c.todo != Todo::Skip).collect();
-        for cell in cells.iter().filter(|c| c.todo == Todo::Skip) {
-            println!("skip    {} (finished)", cell.dir.display());
-        }
+        announce_skips(&cells);
         let (total, started) = (todo.len(), Instant::now());
         let mut queue = todo.into_iter();
         let mut running: Vec<(&Cell, Child)> = Vec::new();
@@ -185,6 +183,13 @@ impl SweepSpec {
             args.extend(["--device".into(), device.to_string()]);
         }
         args
+    }
+}
+
+/// Says which runs of the plan are finished already.
+fn announce_skips(cells: &[Cell]) {
+    for cell in cells.iter().filter(|c| c.todo == Todo::Skip) {
+        println!("skip    {} (finished)", cell.dir.display());
     }
 }
 

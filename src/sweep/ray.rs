@@ -7,7 +7,7 @@
 //! failed job is reported with its log's tail and retried (resuming what it left); Ctrl-C stops
 //! the sweep's jobs.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 use std::path::Path;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -188,9 +188,7 @@ pub fn run(spec: &SweepSpec, options: &RayOptions) -> Result<()> {
     let scenario = Scenario::load(&spec.scenario)?;
     let cells = spec.plan()?;
     let exe = std::env::current_exe().context("cannot find the cos-grf executable")?;
-    for cell in cells.iter().filter(|c| c.todo == Todo::Skip) {
-        println!("skip    {} (finished)", cell.dir.display());
-    }
+    super::announce_skips(&cells);
     crate::stop::install();
     let stamp = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
     let mut queue: VecDeque<(&Cell, usize)> = cells.iter().filter(|c| c.todo != Todo::Skip).map(|c| (c, 0)).collect();
@@ -255,9 +253,10 @@ pub fn run(spec: &SweepSpec, options: &RayOptions) -> Result<()> {
                 failed.push(flight.cell.dir.display().to_string());
             }
         }
-        let counts = (done, flights.len(), queue.len(), failed.len());
+        // Printed when any of them changes, a job that starts running included.
+        let running = flights.iter().filter(|f| f.status == "RUNNING").count();
+        let counts = (done, running, flights.len(), queue.len(), failed.len());
         if last_counts != Some(counts) {
-            let running = flights.iter().filter(|f| f.status == "RUNNING").count();
             println!(
                 "runs: {done} done, {running} running, {} pending, {} failed of {total} [{:.0} s]",
                 flights.len() - running + queue.len(),
@@ -287,9 +286,10 @@ fn report_failure(jobs: &Jobs, flight: &Flight, info: &JobInfo) {
         let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
         lines[lines.len().saturating_sub(10)..].iter().map(|l| format!("        | {l}")).collect()
     };
-    let mut shown = BTreeMap::new();
-    shown.insert("job log", jobs.logs(&flight.id).unwrap_or_default());
-    shown.insert("train.log", std::fs::read_to_string(log_path(&flight.cell.dir)).unwrap_or_default());
+    let shown = [
+        ("job log", jobs.logs(&flight.id).unwrap_or_default()),
+        ("train.log", std::fs::read_to_string(log_path(&flight.cell.dir)).unwrap_or_default()),
+    ];
     for (name, text) in shown {
         let lines = tail(&text);
         if !lines.is_empty() {

@@ -16,7 +16,7 @@ use super::ppo::UpdateStats;
 use super::rollout::Rollout;
 use super::transitions::{TransitionAssembler, TransitionBuffer, Transitions};
 use crate::config::{TrainConfig, Variant};
-use crate::env::{ActionSpace, EnvInfo};
+use crate::env::EnvInfo;
 use crate::model::ddpg::{joint_with_own, CentralCritic, DeterministicActor};
 use crate::model::optim::Adam;
 use crate::model::policy::Policy;
@@ -25,8 +25,7 @@ use crate::model::policy::Policy;
 const PREACTIVATION_PENALTY: f64 = 1e-3;
 
 pub struct DdpgLearner {
-    twin: bool,
-    /// The online critics (one; two for MATD3), `ddpg.critic.K.*` in the learner's store.
+    /// The online critics (one; two, the twins, for MATD3), `ddpg.critic.K.*` in the learner's store.
     critics: Vec<CentralCritic>,
     /// The target actors and critics: a store of their own with the same names.
     target_vs: VarStore,
@@ -52,20 +51,10 @@ struct StepStats {
     grad_norm_actor: Option<f64>,
 }
 
-fn actor_like(p: tch::nn::Path, info: &EnvInfo, config: &TrainConfig) -> DeterministicActor {
-    let ActionSpace::Continuous { dim, low, high } = info.action_space else {
-        panic!("{} acts on continuous actions only (checked by RunConfig::validate)", config.variant.name())
-    };
-    let (n, hidden) = (info.n_agents as i64, config.ddpg_hidden as i64);
-    DeterministicActor::new(p, info.obs_dim as i64, dim as i64, n, hidden, config.ddpg_shared, low as f64, high as f64)
-}
-
-fn critics(vs: &VarStore, info: &EnvInfo, config: &TrainConfig, twin: bool) -> Vec<CentralCritic> {
-    let ActionSpace::Continuous { dim, .. } = info.action_space else { unreachable!("checked by actor_like") };
-    let (n, s, hidden) = (info.n_agents as i64, info.state_dim as i64, config.ddpg_hidden as i64);
-    (0..if twin { 2 } else { 1 })
-        .map(|k| CentralCritic::new(vs.root() / "ddpg" / "critic" / k, s, dim as i64, n, hidden, config.ddpg_shared))
-        .collect()
+/// The online critics (one; two for MATD3) under `ddpg.critic.K` in `vs`.
+fn critics(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Vec<CentralCritic> {
+    let count = if config.variant == Variant::Matd3 { 2 } else { 1 };
+    (0..count).map(|k| CentralCritic::for_run(vs.root() / "ddpg" / "critic" / k, info, config)).collect()
 }
 
 /// MATD3's target policy smoothing: Gaussian noise clipped to +-`td3_noise_clip` on the target
@@ -84,15 +73,13 @@ fn steps_due(before: u64, after: u64, every: u64) -> u64 {
 impl DdpgLearner {
     /// Builds the critics in `vs` (beside the policy's actors) and the target networks.
     pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> DdpgLearner {
-        let twin = config.variant == Variant::Matd3;
-        let online_critics = critics(vs, info, config, twin);
+        let online_critics = critics(vs, info, config);
         let mut target_vs = VarStore::new(vs.device());
-        let target_actor = actor_like(target_vs.root() / "ddpg" / "actor", info, config);
-        let target_critics = critics(&target_vs, info, config, twin);
+        let target_actor = DeterministicActor::for_run(target_vs.root() / "ddpg" / "actor", info, config);
+        let target_critics = critics(&target_vs, info, config);
         target_vs.copy(vs).expect("the target networks have the online networks' names");
         target_vs.freeze();
         DdpgLearner {
-            twin,
             critics: online_critics,
             target_vs,
             target_actor,
@@ -121,7 +108,7 @@ impl DdpgLearner {
         let before = self.steps_seen;
         self.steps_seen += transitions.len() as u64;
         let due = steps_due(before, self.steps_seen, every);
-        let ready = self.buffer.len() >= config.ddpg_warmup_steps.max(config.ddpg_batch);
+        let ready = self.buffer.len() >= super::transitions::learning_starts(config);
         let mut all = Vec::new();
         for _ in 0..if ready { due } else { 0 } {
             let batch = self.buffer.sample(config.ddpg_batch).expect("the buffer holds a batch");
@@ -148,11 +135,11 @@ impl DdpgLearner {
     pub fn targets(&self, batch: &Transitions, config: &TrainConfig) -> Tensor {
         tch::no_grad(|| {
             let (mut next, _) = self.target_actor.forward(&batch.next_obs);
-            if self.twin {
+            if self.twin() {
                 next = smoothed(&next, &self.target_actor, config);
             }
             let values: Vec<Tensor> = self.target_critics.iter().map(|c| c.values(&batch.next_state, &next)).collect();
-            let next_q = if self.twin { values[0].minimum(&values[1]) } else { values[0].shallow_clone() };
+            let next_q = if self.twin() { values[0].minimum(&values[1]) } else { values[0].shallow_clone() };
             let keep = (1.0f64 - &batch.terminal).unsqueeze(-1) * config.ddpg_gamma;
             batch.rewards.unsqueeze(-1) + keep * next_q
         })
@@ -192,10 +179,15 @@ impl DdpgLearner {
         stats
     }
 
+    /// MATD3's twin critics (and with them its smoothing and delay).
+    fn twin(&self) -> bool {
+        self.critics.len() == 2
+    }
+
     /// Whether the critic update just taken is followed by an actor update: every one for
     /// MADDPG, every `td3_policy_delay`-th for MATD3.
     fn actor_due(&self, config: &TrainConfig) -> bool {
-        !self.twin || self.critic_updates.is_multiple_of(config.td3_policy_delay as u64)
+        !self.twin() || self.critic_updates.is_multiple_of(config.td3_policy_delay as u64)
     }
 
     /// `target <- (1 - tau) target + tau online`, every target parameter.
@@ -235,6 +227,7 @@ impl DdpgLearner {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::env::ActionSpace;
     use crate::model::policy::Policy;
     use tch::Device;
 

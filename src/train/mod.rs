@@ -55,18 +55,13 @@ impl RunConfig {
     pub fn validate(&self) -> Result<()> {
         self.train.validate()?;
         let variant = self.train.variant;
-        if variant.is_value_based() && self.scenario.env.action_names().is_empty() {
+        let discrete = !self.scenario.env.action_names().is_empty();
+        if let Some(needs) = variant.discrete_actions().filter(|&needs| needs != discrete) {
+            let (kind, other, scenarios) =
+                if needs { ("discrete", "continuous", "d-CN, GRF") } else { ("continuous", "discrete", "c-CN") };
             bail!(
-                "--variant {} acts on discrete actions only, and {} has continuous ones: choose a discrete scenario \
-                 (d-CN, GRF) or a variant that acts on either (cos, mappo)",
-                variant.name(),
-                self.scenario.name
-            );
-        }
-        if variant.is_deterministic_actor_critic() && !self.scenario.env.action_names().is_empty() {
-            bail!(
-                "--variant {} acts on continuous actions only, and {} has discrete ones: choose a continuous scenario \
-                 (c-CN) or a variant that acts on either (cos, mappo)",
+                "--variant {} acts on {kind} actions only, and {} has {other} ones: choose a {kind} scenario \
+                 ({scenarios}) or a variant that acts on either (cos, mappo)",
                 variant.name(),
                 self.scenario.name
             );

@@ -60,6 +60,21 @@ struct Step {
     terminated: Tensor,
 }
 
+impl Step {
+    fn fields(&self) -> [&Tensor; 6] {
+        [&self.obs, &self.state, &self.actions, &self.rewards, &self.dones, &self.terminated]
+    }
+
+    fn from_fields(f: [Tensor; 6]) -> Step {
+        let [obs, state, actions, rewards, dones, terminated] = f;
+        Step { obs, state, actions, rewards, dones, terminated }
+    }
+
+    fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> Step {
+        Step::from_fields(self.fields().map(f))
+    }
+}
+
 /// Cuts rollouts into transitions. The last step of a rollout waits for the next rollout's
 /// first observation, its successor.
 #[derive(Default)]
@@ -83,18 +98,15 @@ impl TransitionAssembler {
             dones: flags(&rollout.dones).view([t, e]).to_device(device),
             terminated: flags(&rollout.terminated).view([t, e]).to_device(device),
         };
-        let with_pending = |now: &Tensor, pending: Option<&Tensor>| match pending {
-            Some(p) => Tensor::cat(&[p.unsqueeze(0), now.shallow_clone()], 0),
-            None => now.shallow_clone(),
-        };
-        let p = self.pending.as_ref();
-        let seq = Step {
-            obs: with_pending(&steps.obs, p.map(|p| &p.obs)),
-            state: with_pending(&steps.state, p.map(|p| &p.state)),
-            actions: with_pending(&steps.actions, p.map(|p| &p.actions)),
-            rewards: with_pending(&steps.rewards, p.map(|p| &p.rewards)),
-            dones: with_pending(&steps.dones, p.map(|p| &p.dones)),
-            terminated: with_pending(&steps.terminated, p.map(|p| &p.terminated)),
+        // The pending step of the rollout before goes first, as step -1.
+        let seq = match &self.pending {
+            Some(pending) => {
+                let (before, now) = (pending.fields(), steps.fields());
+                Step::from_fields(std::array::from_fn(|k| {
+                    Tensor::cat(&[before[k].unsqueeze(0), now[k].shallow_clone()], 0)
+                }))
+            }
+            None => steps.map(Tensor::shallow_clone),
         };
         let len = seq.rewards.size()[0];
         let (now, next) = (|x: &Tensor| x.narrow(0, 0, len - 1), |x: &Tensor| x.narrow(0, 1, len - 1));
@@ -110,15 +122,7 @@ impl TransitionAssembler {
             next_state: flat(next(&seq.state)),
             terminal: flat(now(&seq.terminated)),
         };
-        let last = |x: &Tensor| x.get(t - 1);
-        self.pending = Some(Step {
-            obs: last(&steps.obs),
-            state: last(&steps.state),
-            actions: last(&steps.actions),
-            rewards: last(&steps.rewards),
-            dones: last(&steps.dones),
-            terminated: last(&steps.terminated),
-        });
+        self.pending = Some(steps.map(|x| x.get(t - 1)));
         Ok(all.map(|x| x.index_select(0, &keep)))
     }
 }
@@ -191,6 +195,12 @@ pub fn most_bytes(info: &EnvInfo, config: &TrainConfig) -> usize {
     per_step * config.ddpg_buffer_steps
 }
 
+/// The transitions the buffer must hold before the first gradient step: the warm-up, and at
+/// least a batch.
+pub fn learning_starts(config: &TrainConfig) -> usize {
+    config.ddpg_warmup_steps.max(config.ddpg_batch)
+}
+
 /// The line a MADDPG or MATD3 run prints at its start: what the buffer may take, and on a
 /// resumed run that it starts empty.
 pub fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> String {
@@ -202,7 +212,7 @@ pub fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> S
     if resumed {
         line += &format!(
             "; not in the checkpoint, so this resumed run refills it, and learns again once it holds {} transitions",
-            config.ddpg_warmup_steps.max(config.ddpg_batch)
+            learning_starts(config)
         );
     }
     line
