@@ -24,6 +24,9 @@ pub enum Variant {
     Vdn,
     /// As VDN, `Q_tot` from a monotonic hypernetwork mixer on the global state.
     Qmix,
+    /// QMIX whose agents draw stochastic roles that generate their networks' last layer, kept
+    /// identifiable and specialised by two losses (Wang et al. 2020).
+    Roma,
     /// Deterministic actors, a centralised critic per agent on the state and all actions.
     Maddpg,
     /// MADDPG with twin critics, target policy smoothing and delayed actor updates.
@@ -39,6 +42,7 @@ impl Variant {
             Variant::CosNoGgp => "cos-no-ggp",
             Variant::Vdn => "vdn",
             Variant::Qmix => "qmix",
+            Variant::Roma => "roma",
             Variant::Maddpg => "maddpg",
             Variant::Matd3 => "matd3",
         }
@@ -46,7 +50,7 @@ impl Variant {
     /// The off-policy value-based family (PyMARL's Q-learner): episodes into a replay buffer,
     /// epsilon-greedy acting, a mixer of the agents' Q-values, target networks.
     pub fn is_value_based(self) -> bool {
-        matches!(self, Variant::Vdn | Variant::Qmix)
+        matches!(self, Variant::Vdn | Variant::Qmix | Variant::Roma)
     }
     /// The off-policy actor-critic family (MADDPG, MATD3): transitions into a replay buffer,
     /// deterministic actors with exploration noise, centralised critics, soft target updates.
@@ -240,6 +244,24 @@ pub struct TrainConfig {
     pub mixer_embed: usize,
     pub hypernet_hidden: usize,
 
+    // ROMA's roles, on the QMIX learner (the authors' SMAC defaults, `qmix_smac_latent.yaml`;
+    // `docs/method.md`, "ROMA").
+    /// The role's dimension.
+    pub roma_latent_dim: usize,
+    /// Width of the role encoder, the trajectory inference net, the role embedding and the
+    /// dissimilarity net (the authors' `NN_HIDDEN_SIZE`).
+    pub roma_hidden: usize,
+    /// Floor of the roles' variances.
+    pub roma_var_floor: f64,
+    /// Weights of the role entropy and of `KL(role || inferred role)` in the identifiability
+    /// loss (their `h_loss_weight`, `kl_loss_weight`).
+    pub roma_entropy_weight: f64,
+    pub roma_kl_weight: f64,
+    /// Weight of the specialisation loss (their `dis_loss_weight`), and of its push term against
+    /// its L1 norm (their `soft_constraint_weight`).
+    pub roma_dis_weight: f64,
+    pub roma_soft_constraint_weight: f64,
+
     // Deterministic actor-critic learners, MADDPG and MATD3 (Lowe et al. 2017, Fujimoto et al.
     // 2018; `docs/method.md`, "Baselines: MADDPG and MATD3").
     /// Adam's learning rate for the actors and the critics: the reimplementations' 1e-3, not the
@@ -356,6 +378,13 @@ impl Default for TrainConfig {
             q_hidden: 64,
             mixer_embed: 32,
             hypernet_hidden: 64,
+            roma_latent_dim: 3,
+            roma_hidden: 16,
+            roma_var_floor: 0.002,
+            roma_entropy_weight: 1e-4,
+            roma_kl_weight: 1e-4,
+            roma_dis_weight: 1e-3,
+            roma_soft_constraint_weight: 1.0,
             ddpg_lr: 1e-3,
             ddpg_gamma: 0.95,
             ddpg_tau: 0.01,
@@ -502,6 +531,15 @@ impl TrainConfig {
             "noise_anneal_steps",
         ];
         const TD3_ONLY: [&str; 3] = ["td3_target_noise", "td3_noise_clip", "td3_policy_delay"];
+        const ROMA_ONLY: [&str; 7] = [
+            "roma_latent_dim",
+            "roma_hidden",
+            "roma_var_floor",
+            "roma_entropy_weight",
+            "roma_kl_weight",
+            "roma_dis_weight",
+            "roma_soft_constraint_weight",
+        ];
         let v = self.variant;
         let (q, ddpg) = (v.is_value_based(), v.is_deterministic_actor_critic());
         let unread = HOW_IT_RUNS
@@ -510,6 +548,7 @@ impl TrainConfig {
             .chain(Q_ONLY.iter().filter(|_| !q))
             .chain(DDPG_ONLY.iter().filter(|_| !ddpg))
             .chain(TD3_ONLY.iter().filter(|_| v != Variant::Matd3))
+            .chain(ROMA_ONLY.iter().filter(|_| v != Variant::Roma))
             .chain(["gamma", "max_grad_norm"].iter().filter(|_| ddpg))
             .chain(["input_norm"].iter().filter(|_| q || ddpg))
             .chain(["mixer_embed", "hypernet_hidden"].iter().filter(|_| v == Variant::Vdn))
@@ -609,6 +648,10 @@ impl TrainConfig {
             ("noise_finish", self.noise_finish),
             ("td3_target_noise", self.td3_target_noise),
             ("td3_noise_clip", self.td3_noise_clip),
+            ("roma_entropy_weight", self.roma_entropy_weight),
+            ("roma_kl_weight", self.roma_kl_weight),
+            ("roma_dis_weight", self.roma_dis_weight),
+            ("roma_soft_constraint_weight", self.roma_soft_constraint_weight),
         ] {
             ensure!(v >= 0.0 && v.is_finite(), "train.{name} = {v}: must be a non-negative number");
         }
@@ -645,6 +688,8 @@ impl TrainConfig {
             ("ddpg_train_every_steps", self.ddpg_train_every_steps),
             ("ddpg_hidden", self.ddpg_hidden),
             ("td3_policy_delay", self.td3_policy_delay),
+            ("roma_latent_dim", self.roma_latent_dim),
+            ("roma_hidden", self.roma_hidden),
         ] {
             ensure!(v > 0, "train.{name} must be positive");
         }
@@ -661,6 +706,11 @@ impl TrainConfig {
         ] {
             ensure!((0.0..=1.0).contains(&v), "train.{name} = {v}: must be in [0, 1]");
         }
+        ensure!(
+            self.roma_var_floor > 0.0 && self.roma_var_floor.is_finite(),
+            "train.roma_var_floor = {}: must be a positive number",
+            self.roma_var_floor
+        );
         ensure!(
             self.ddpg_batch <= self.ddpg_buffer_steps,
             "train.ddpg_batch = {}: must be at most train.ddpg_buffer_steps = {}",
@@ -708,6 +758,12 @@ mod tests {
         assert!(same(Variant::Maddpg, "td3_policy_delay=5") && !same(Variant::Matd3, "td3_policy_delay=5"));
         assert!(same(Variant::Maddpg, "gamma=0.5") && same(Variant::Maddpg, "actor_lr=0.1"));
         assert!(same(Variant::Matd3, "q_lr=0.1") && same(Variant::Matd3, "input_norm=true"));
+        // ROMA reads the QMIX learner's options and its roles'; no one else reads those.
+        for set in ["roma_latent_dim=2", "roma_dis_weight=0.1", "roma_var_floor=0.1"] {
+            assert!(!same(Variant::Roma, set), "roma with {set}");
+            assert!(same(Variant::Qmix, set) && same(Variant::Cos, set), "others with {set}");
+        }
+        assert!(!same(Variant::Roma, "mixer_embed=7") && same(Variant::Roma, "actor_lr=0.1"));
     }
 
     #[test]
@@ -826,6 +882,10 @@ mod tests {
         assert!(bad.validate().unwrap_err().to_string().contains("train.rollout_length = 25"));
         let bad = TrainConfig { jump: 1.5, ..Default::default() };
         assert!(bad.validate().unwrap_err().to_string().contains("train.jump = 1.5"));
+        let bad = TrainConfig { roma_var_floor: 0.0, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("train.roma_var_floor = 0"));
+        let bad = TrainConfig { roma_latent_dim: 0, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("train.roma_latent_dim must be positive"));
         assert_eq!(TrainConfig::default().codebook_entries(6), 6);
     }
 }

@@ -203,6 +203,45 @@ fn a_value_based_run_checkpoints_its_targets_and_resumes() {
     assert!(!dir.exists(), "a refused run leaves no folder");
 }
 
+/// ROMA on the Q-learner: its role losses are logged, its role networks (online and target)
+/// are checkpointed with the rest, it resumes, and its roles are left for the pictures, grouped
+/// by agent.
+#[test]
+fn a_roma_run_logs_its_role_losses_checkpoints_its_roles_and_resumes() {
+    let dir = temp_dir("roma-resume");
+    let mut run = tiny(Variant::Roma, 5);
+    run.train.batch_episodes = 2;
+    let per_update = run.train.steps_per_update();
+    let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
+    let rows: Vec<train::TrainRow> =
+        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    assert_eq!((rows[0].role_ce_loss, rows[0].role_dis_loss), (None, None), "no gradient step yet: {:?}", rows[0]);
+    let last = &rows[4];
+    assert!(last.gradient_steps > 0, "{last:?}");
+    // softplus of a CE near 0 (its weights are 1e-4) is near ln 2.
+    assert!(last.role_ce_loss.is_some_and(|ce| ce.is_finite() && (ce - 2f64.ln()).abs() < 0.05), "{last:?}");
+    assert!(last.role_dis_loss.is_some_and(f64::is_finite), "{last:?}");
+    let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
+    for key in ["target.q.agent.roma.encoder.out.weight", "target.q.agent.roma.weights.weight", "q.episodes_seen"] {
+        assert!(state.contains_key(key), "{key} is saved");
+    }
+    let saved = checkpoint::load_meta(&dir).unwrap();
+    assert_eq!(saved.step, 5 * per_update);
+    // The roles of the last rollout's window, grouped by agent; each agent's mean role marked.
+    let points = read_rows(&dir.join("embeddings.csv"));
+    let header = read_header(&dir.join("embeddings.csv"));
+    assert_eq!(header, ["step", "env", "agent", "group", "z0", "z1", "z2"]);
+    assert_eq!(points.len(), 4 * 2 * 19, "4 environments x 2 agents x the window of 19 steps");
+    assert!(points.iter().all(|r| r[2] == r[3]), "the group is the agent");
+    let centres = read_rows(&dir.join("codebook.csv"));
+    assert_eq!(centres.iter().map(|r| r[1].as_str()).collect::<Vec<_>>(), ["76", "76"]);
+    let resumed =
+        train::train(Start::Resume { dir: dir.clone(), total_steps: Some(7 * per_update), device: None }, true)
+            .unwrap();
+    assert_eq!(resumed.meta.step, 7 * per_update);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The deterministic actor-critic family keeps its checkpointed state whole (target networks,
 /// both optimisers, the schedules' counts), resumes with a buffer it refills, and a discrete
 /// scenario is refused.

@@ -9,4 +9,5 @@ pub mod optim;
 pub mod poincare;
 pub mod policy;
 pub mod qnet;
+pub mod roma;
 pub mod vq;

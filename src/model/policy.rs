@@ -126,11 +126,7 @@ impl Policy {
         let value_based = variant.is_value_based();
         let off_policy = value_based || variant.is_deterministic_actor_critic();
         let log_std = (!discrete && !off_policy).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
-        let q = value_based.then(|| {
-            assert!(discrete, "{} acts on discrete actions only (checked by RunConfig::validate)", variant.name());
-            let n_agents = info.n_agents as i64;
-            QAgent::new(root / "q" / "agent", info.obs_dim as i64, head_dim, n_agents, config.q_hidden as i64)
-        });
+        let q = value_based.then(|| QAgent::for_run(root / "q" / "agent", info, config));
         let deterministic = variant
             .is_deterministic_actor_critic()
             .then(|| DeterministicActor::for_run(root / "ddpg" / "actor", info, config));

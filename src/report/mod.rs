@@ -496,7 +496,8 @@ fn draw_groups(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
         }
         if run.dir.join("embeddings.csv").exists() && run.config.train.variant != Variant::Mappo {
             let path = out.join(format!("{name}_embeddings.png"));
-            draw_embeddings(&run.dir, &path, &name)?;
+            let roles = run.config.train.variant == Variant::Roma;
+            draw_embeddings(&run.dir, &path, &name, roles)?;
             written.push(path);
         }
         let trace = run.dir.join("final_episode").join("groups.csv");
@@ -527,8 +528,9 @@ fn numeric_csv(path: &Path) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
     Ok((header, rows))
 }
 
-/// The PCA scatter of a run's group embeddings, coloured by group, entries marked.
-pub fn draw_embeddings(dir: &Path, path: &Path, name: &str) -> Result<()> {
+/// The PCA scatter of a run's group embeddings, coloured by group, entries marked; with `roles`
+/// (ROMA), its agents' roles coloured by agent, each agent's mean role marked.
+pub fn draw_embeddings(dir: &Path, path: &Path, name: &str, roles: bool) -> Result<()> {
     let (header, rows) = numeric_csv(&dir.join("embeddings.csv"))?;
     let first_z = header.iter().position(|h| h == "z0").context("embeddings.csv has no z0 column")?;
     let group_col = header.iter().position(|h| h == "group").context("embeddings.csv has no group column")?;
@@ -540,7 +542,11 @@ pub fn draw_embeddings(dir: &Path, path: &Path, name: &str) -> Result<()> {
     let points: Vec<(f64, f64, usize)> =
         points.iter().zip(&rows).map(|(p, r)| (p[0], p[1], r[group_col] as usize)).collect();
     let centres: Vec<(f64, f64, usize)> = centres.iter().zip(&used).map(|(p, r)| (p[0], p[1], r[0] as usize)).collect();
-    let title = format!("{name}: group embeddings z_e (PCA), {} agent-steps", points.len());
+    let title = if roles {
+        format!("{name}: role means by agent (PCA), {} agent-steps", points.len())
+    } else {
+        format!("{name}: group embeddings z_e (PCA), {} agent-steps", points.len())
+    };
     plot::scatter(path, &title, &points, &centres)
 }
 

@@ -1,54 +1,109 @@
-//! What a run leaves for the pictures of its groups, written at its end (VQ variants):
-//! - `embeddings.csv`: the encoder output `z_e` and the group of every agent over the last
-//!   `group_window` steps of the last rollout: `step, env, agent, group, z0 .. z{D-1}`;
-//! - `codebook.csv`: the entries with how often each was chosen in that window:
-//!   `group, used, e0 .. e{D-1}`;
+//! What a run leaves for the pictures of its groups, written at its end (VQ variants, and ROMA's
+//! roles, grouped by agent):
+//! - `embeddings.csv`: the encoder output `z_e` (ROMA: the role's mean) and the group (ROMA: the
+//!   agent) of every agent over the last `group_window` steps of the last rollout:
+//!   `step, env, agent, group, z0 .. z{D-1}`;
+//! - `codebook.csv`: the entries (ROMA: each agent's mean role) with how often each was chosen
+//!   in that window: `group, used, e0 .. e{D-1}`;
 //! - `final_episode/`: one evaluation episode traced step by step (`episodes.csv`,
 //!   `summary.csv`, `groups.csv`: positions and groups), as `eval --trace` writes it.
 
 use std::path::Path;
 
 use anyhow::Result;
-use tch::{Kind, Tensor};
+use tch::Kind;
 
 use super::evaluation::{run_episodes, write_evaluation, EvaluationFiles};
 use super::rollout::Rollout;
 use super::RunConfig;
 use crate::model::policy::Policy;
 
-/// Writes the three group files of a finished run into `dir`.
-pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, step: u64) -> Result<()> {
-    let (Some(vq), Some(tokens)) = (&policy.vq, &rollout.tokens) else { return Ok(()) };
+/// The points of a run's group picture: one `z` per agent-step of the window, its group, and the
+/// marked centres (`entries` of them) with how often each group was chosen.
+struct Points {
+    z: Vec<f32>,
+    dim: usize,
+    group: Vec<i64>,
+    centres: Vec<f32>,
+    window: i64,
+}
+
+/// CoS: the encoder output `z_e` of the last `group_window` steps and the codebook entry each
+/// chose, the codebook as the centres.
+fn vq_points(run: &RunConfig, policy: &Policy, rollout: &Rollout) -> Result<Option<Points>> {
+    let (Some(vq), Some(tokens)) = (&policy.vq, &rollout.tokens) else { return Ok(None) };
     let window = run.train.group_window.clamp(1, rollout.steps) as i64;
     let first = rollout.steps as i64 - window;
-    let (b, agents) = ((rollout.envs * rollout.agents) as i64, rollout.agents as i64);
     let q = tch::no_grad(|| vq.forward(&tokens.narrow(0, first, window).flatten(0, 1)));
-    let z = Vec::<f32>::try_from(q.z_e.to_kind(Kind::Float).flatten(0, -1))?;
-    let index = Vec::<i64>::try_from(&q.index)?;
-    let dim = q.z_e.size()[1] as usize;
+    let codebook = tch::no_grad(|| vq.codebook.detach().flatten(0, -1));
+    Ok(Some(Points {
+        z: Vec::<f32>::try_from(q.z_e.to_kind(Kind::Float).flatten(0, -1))?,
+        dim: q.z_e.size()[1] as usize,
+        group: Vec::<i64>::try_from(&q.index)?,
+        centres: Vec::<f32>::try_from(codebook)?,
+        window,
+    }))
+}
+
+/// ROMA: each agent's role (the mean of its role distribution) over the last `group_window`
+/// steps, grouped by agent (roles are continuous: the picture shows whether the agents' roles
+/// part), each agent's mean role as its centre. The first step of the rollout is left out: its
+/// previous action, an input of the role encoder, belongs to the rollout before.
+fn role_points(run: &RunConfig, policy: &Policy, rollout: &Rollout) -> Result<Option<Points>> {
+    let Some(agent) = policy.q.as_ref() else { return Ok(None) };
+    let Some(roma) = agent.roma() else { return Ok(None) };
+    if rollout.steps < 2 {
+        return Ok(None);
+    }
+    let window = run.train.group_window.clamp(1, rollout.steps - 1);
+    let (window, first) = (window as i64, (rollout.steps - window) as i64);
+    let previous = rollout.actions.narrow(0, first - 1, window);
+    let masks = rollout.masks.narrow(0, first, window);
+    let inputs = agent.inputs(&rollout.obs.narrow(0, first, window), &previous, &masks);
+    let mean = tch::no_grad(|| roma.role(&inputs).mean);
+    let (b, n) = (rollout.envs * rollout.agents, rollout.agents as i64);
+    let group: Vec<i64> = (0..window as usize * b).map(|row| row as i64 % n).collect();
+    let centres = tch::no_grad(|| mean.view([-1, n, roma.shape.latent_dim]).mean_dim(0i64, false, Kind::Float));
+    Ok(Some(Points {
+        z: Vec::<f32>::try_from(mean.flatten(0, -1))?,
+        dim: roma.shape.latent_dim as usize,
+        group,
+        centres: Vec::<f32>::try_from(centres.flatten(0, -1))?,
+        window,
+    }))
+}
+
+/// Writes the three group files of a finished run into `dir`.
+pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, step: u64) -> Result<()> {
+    let points = match vq_points(run, policy, rollout)? {
+        Some(points) => points,
+        None => match role_points(run, policy, rollout)? {
+            Some(points) => points,
+            None => return Ok(()),
+        },
+    };
+    let Points { z, dim, group, centres, window } = points;
+    let (b, agents) = ((rollout.envs * rollout.agents) as i64, rollout.agents as i64);
     let mut text = String::from("step,env,agent,group");
     (0..dim).for_each(|d| text += &format!(",z{d}"));
     text.push('\n');
-    for (row, group) in index.iter().enumerate() {
+    for (row, g) in group.iter().enumerate() {
         let (t, slot) = (row as i64 / b, row as i64 % b);
         // The rollout ended at `step`: its step t of the window is that many steps before.
         let at = step as i64 - (window - t);
-        text += &format!("{at},{},{},{group}", slot / agents, slot % agents);
+        text += &format!("{at},{},{},{g}", slot / agents, slot % agents);
         z[row * dim..(row + 1) * dim].iter().for_each(|v| text += &format!(",{v}"));
         text.push('\n');
     }
     crate::io::write_atomic(&dir.join("embeddings.csv"), text.as_bytes())?;
 
-    let codebook: &Tensor = &vq.codebook;
-    let entries = codebook.size()[0] as usize;
-    let values = Vec::<f32>::try_from(tch::no_grad(|| codebook.detach().flatten(0, -1)))?;
     let mut text = String::from("group,used");
     (0..dim).for_each(|d| text += &format!(",e{d}"));
     text.push('\n');
-    for j in 0..entries {
-        let used = index.iter().filter(|&&i| i == j as i64).count();
+    for j in 0..centres.len() / dim {
+        let used = group.iter().filter(|&&i| i == j as i64).count();
         text += &format!("{j},{used}");
-        values[j * dim..(j + 1) * dim].iter().for_each(|v| text += &format!(",{v}"));
+        centres[j * dim..(j + 1) * dim].iter().for_each(|v| text += &format!(",{v}"));
         text.push('\n');
     }
     crate::io::write_atomic(&dir.join("codebook.csv"), text.as_bytes())?;

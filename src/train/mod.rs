@@ -124,6 +124,11 @@ pub struct TrainRow {
     pub grad_norm_q: Option<f64>,
     pub gradient_steps: u64,
     pub buffer_episodes: u64,
+    /// ROMA's (empty in every other variant's rows, and while the buffer holds less than a
+    /// batch): the role identifiability loss `softplus(CE)` and the specialisation loss, both
+    /// weighted as they enter the loss (`q_loss` is the TD loss alone).
+    pub role_ce_loss: Option<f64>,
+    pub role_dis_loss: Option<f64>,
     /// The deterministic actor-critic family's (empty in the other families' rows, and while
     /// the buffer holds less than its warm-up): the critics' squared-TD loss (summed over
     /// MATD3's twins), the actors' loss (`-Q` plus the pre-activation penalty; empty in an
@@ -682,6 +687,8 @@ fn train_row(
         grad_norm_q: stats.grad_norm_q,
         gradient_steps: stats.gradient_steps,
         buffer_episodes: stats.buffer_episodes,
+        role_ce_loss: stats.role_ce_loss,
+        role_dis_loss: stats.role_dis_loss,
         critic_loss: stats.critic_loss,
         actor_loss: stats.actor_loss,
         q_mean: stats.q_mean,

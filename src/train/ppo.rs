@@ -42,6 +42,9 @@ pub struct UpdateStats {
     pub grad_norm_q: Option<f64>,
     pub gradient_steps: u64,
     pub buffer_episodes: u64,
+    /// ROMA's role losses, likewise.
+    pub role_ce_loss: Option<f64>,
+    pub role_dis_loss: Option<f64>,
     /// The deterministic actor-critic family's, likewise (see `TrainRow`).
     pub critic_loss: Option<f64>,
     pub actor_loss: Option<f64>,
@@ -55,6 +58,8 @@ impl UpdateStats {
             .iter()
             .chain(self.q_loss.iter())
             .chain(self.grad_norm_q.iter())
+            .chain(self.role_ce_loss.iter())
+            .chain(self.role_dis_loss.iter())
             .chain(self.critic_loss.iter())
             .chain(self.actor_loss.iter())
             .all(|v| v.is_finite())

@@ -41,6 +41,23 @@ struct StepStats {
     q_taken: f64,
     target: f64,
     grad_norm: f64,
+    role_ce: f64,
+    role_dis: f64,
+}
+
+impl std::ops::Add for StepStats {
+    type Output = StepStats;
+    fn add(self, o: StepStats) -> StepStats {
+        StepStats {
+            loss: self.loss + o.loss,
+            td_error: self.td_error + o.td_error,
+            q_taken: self.q_taken + o.q_taken,
+            target: self.target + o.target,
+            grad_norm: self.grad_norm + o.grad_norm,
+            role_ce: self.role_ce + o.role_ce,
+            role_dis: self.role_dis + o.role_dis,
+        }
+    }
 }
 
 impl QLearner {
@@ -49,12 +66,7 @@ impl QLearner {
         let (n, s) = (info.n_agents as i64, info.state_dim as i64);
         let online_mixer = mixer(vs.root() / "q" / "mixer", config.variant, n, s, config);
         let mut target_vs = VarStore::new(vs.device());
-        let n_actions = match info.action_space {
-            crate::env::ActionSpace::Discrete { n } => n as i64,
-            crate::env::ActionSpace::Continuous { .. } => panic!("value-based variants act on discrete actions"),
-        };
-        let target_agent =
-            QAgent::new(target_vs.root() / "q" / "agent", info.obs_dim as i64, n_actions, n, config.q_hidden as i64);
+        let target_agent = QAgent::for_run(target_vs.root() / "q" / "agent", info, config);
         let target_mixer = mixer(target_vs.root() / "q" / "mixer", config.variant, n, s, config);
         target_vs.copy(vs).expect("the target networks have the online networks' names");
         target_vs.freeze();
@@ -87,14 +99,7 @@ impl QLearner {
             self.episodes_seen += 1;
             if self.episodes_seen.is_multiple_of(config.train_every_episodes as u64) {
                 if let Some(batch) = self.buffer.sample(config.batch_episodes, vs.device()) {
-                    let stats = self.gradient_step(agent, &batch, config);
-                    sums = StepStats {
-                        loss: sums.loss + stats.loss,
-                        td_error: sums.td_error + stats.td_error,
-                        q_taken: sums.q_taken + stats.q_taken,
-                        target: sums.target + stats.target,
-                        grad_norm: sums.grad_norm + stats.grad_norm,
-                    };
+                    sums = sums + self.gradient_step(agent, &batch, config);
                     steps += 1;
                 }
             }
@@ -109,6 +114,8 @@ impl QLearner {
             target_mean: mean(sums.target),
             q_loss: mean(sums.loss),
             grad_norm_q: mean(sums.grad_norm),
+            role_ce_loss: mean(sums.role_ce).filter(|_| agent.roma().is_some()),
+            role_dis_loss: mean(sums.role_dis).filter(|_| agent.roma().is_some()),
             gradient_steps: steps as u64,
             buffer_episodes: self.buffer.len() as u64,
             ..UpdateStats::default()
@@ -130,7 +137,8 @@ impl QLearner {
         let previous = batch.actions.roll([1], [0]);
         let inputs = agent.inputs(&batch.obs, &previous, &started);
         let no_resets = started.ones_like();
-        let q = agent.unroll(&inputs, &no_resets);
+        let unrolled = agent.unroll_with_roles(&inputs, &no_resets);
+        let q = unrolled.q;
         let q_taken = q.gather(-1, &batch.actions.unsqueeze(-1), false).squeeze_dim(-1);
         let q_tot_next = tch::no_grad(|| {
             let target_q = self.target_agent.unroll(&inputs, &no_resets);
@@ -142,18 +150,32 @@ impl QLearner {
         let targets = td_targets(&batch.rewards, &batch.terminated, &q_tot_next, &batch.valid, config);
         let td = (&q_tot - &targets) * &batch.valid;
         let count = batch.valid.sum(Kind::Float);
-        let loss = td.square().sum(Kind::Float) / &count;
+        let td_loss = td.square().sum(Kind::Float) / &count;
+        let roles = match (agent.roma(), &unrolled.roles) {
+            (Some(roma), Some((role, rho, entering))) => {
+                let inferred = roma.inferred(entering, &inputs);
+                Some(roma.losses(role, &inferred, rho, &batch.valid, n, config))
+            }
+            _ => None,
+        };
+        let loss = match &roles {
+            Some(r) => &td_loss + &r.ce + &r.dis,
+            None => td_loss.shallow_clone(),
+        };
         self.opt.zero_grad();
         loss.backward();
         let grad_norm = self.opt.clip_and_step(config.max_grad_norm);
         let masked_mean =
             |t: &Tensor| tch::no_grad(|| ((t * &batch.valid).sum(Kind::Float) / &count).double_value(&[]));
+        let value = |t: Option<&Tensor>| t.map_or(0.0, |t| t.double_value(&[]));
         StepStats {
-            loss: loss.double_value(&[]),
+            loss: td_loss.double_value(&[]),
             td_error: masked_mean(&td.abs()),
             q_taken: masked_mean(&q_tot.detach()),
             target: masked_mean(&targets),
             grad_norm,
+            role_ce: value(roles.as_ref().map(|r| &r.ce)),
+            role_dis: value(roles.as_ref().map(|r| &r.dis)),
         }
     }
 
