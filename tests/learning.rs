@@ -134,6 +134,13 @@ fn qmix_learns_to_reach_the_landmark() {
     learns_on("dcn-2", Variant::Qmix, 200_000, &sets);
 }
 
+/// As QMIX (measured: 100% solved, end step 11.68 at 200k steps, seed 0).
+#[test]
+fn roma_learns_to_reach_the_landmark() {
+    let sets = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
+    learns_on("dcn-2", Variant::Roma, 200_000, &sets);
+}
+
 /// On the continuous twin of dcn-2 at the defaults. This run (seed 0, one update thread, an
 /// evaluation only at the end) measured 78% solved, end step 13.31. The sweep of seeds 0-2 with
 /// evaluations every 100k (which draw from the same generator, so their runs differ from this
