@@ -27,6 +27,10 @@ pub enum Variant {
     /// QMIX whose agents draw stochastic roles that generate their networks' last layer, kept
     /// identifiable and specialised by two losses (Wang et al. 2020).
     Roma,
+    /// QMIX on two time scales: actions clustered by their learned effects into restricted
+    /// role action spaces, a role selector every few steps, role policies over their own actions
+    /// (Wang et al. 2021).
+    Rode,
     /// Deterministic actors, a centralised critic per agent on the state and all actions.
     Maddpg,
     /// MADDPG with twin critics, target policy smoothing and delayed actor updates.
@@ -43,6 +47,7 @@ impl Variant {
             Variant::Vdn => "vdn",
             Variant::Qmix => "qmix",
             Variant::Roma => "roma",
+            Variant::Rode => "rode",
             Variant::Maddpg => "maddpg",
             Variant::Matd3 => "matd3",
         }
@@ -50,7 +55,7 @@ impl Variant {
     /// The off-policy value-based family (PyMARL's Q-learner): episodes into a replay buffer,
     /// epsilon-greedy acting, a mixer of the agents' Q-values, target networks.
     pub fn is_value_based(self) -> bool {
-        matches!(self, Variant::Vdn | Variant::Qmix | Variant::Roma)
+        matches!(self, Variant::Vdn | Variant::Qmix | Variant::Roma | Variant::Rode)
     }
     /// The off-policy actor-critic family (MADDPG, MATD3): transitions into a replay buffer,
     /// deterministic actors with exploration noise, centralised critics, soft target updates.
@@ -262,6 +267,25 @@ pub struct TrainConfig {
     pub roma_dis_weight: f64,
     pub roma_soft_constraint_weight: f64,
 
+    // RODE's roles, on the QMIX learner (the authors' defaults, `rode.yaml`; `docs/method.md`,
+    // "RODE").
+    /// Clusters the actions are split into (at most; one role each). The d-CN scenarios set 3:
+    /// the authors' 5 is for SMAC's larger action sets, and on CN's 5 actions it would make
+    /// every role a single action.
+    pub rode_role_clusters: usize,
+    /// Steps between two role choices (`c`).
+    pub rode_role_interval: usize,
+    /// Width of the action representations, and of the forward model's observation encoding.
+    pub rode_action_latent: usize,
+    pub rode_state_latent: usize,
+    /// Environment steps of the first phase: the forward model learns the actions'
+    /// representations while the agents act with all actions; then the actions are clustered
+    /// into the roles' spaces once, and exploration starts again from `epsilon_start`.
+    pub rode_pretrain_steps: u64,
+    /// RODE's epsilon anneals over this many steps, in each phase (the authors' 70k, for
+    /// actions and roles alike; `epsilon_anneal_steps` is the other value-based variants').
+    pub rode_epsilon_anneal_steps: u64,
+
     // Deterministic actor-critic learners, MADDPG and MATD3 (Lowe et al. 2017, Fujimoto et al.
     // 2018; `docs/method.md`, "Baselines: MADDPG and MATD3").
     /// Adam's learning rate for the actors and the critics: the reimplementations' 1e-3, not the
@@ -385,6 +409,12 @@ impl Default for TrainConfig {
             roma_kl_weight: 1e-4,
             roma_dis_weight: 1e-3,
             roma_soft_constraint_weight: 1.0,
+            rode_role_clusters: 5,
+            rode_role_interval: 5,
+            rode_action_latent: 20,
+            rode_state_latent: 32,
+            rode_pretrain_steps: 50_000,
+            rode_epsilon_anneal_steps: 70_000,
             ddpg_lr: 1e-3,
             ddpg_gamma: 0.95,
             ddpg_tau: 0.01,
@@ -540,6 +570,14 @@ impl TrainConfig {
             "roma_dis_weight",
             "roma_soft_constraint_weight",
         ];
+        const RODE_ONLY: [&str; 6] = [
+            "rode_role_clusters",
+            "rode_role_interval",
+            "rode_action_latent",
+            "rode_state_latent",
+            "rode_pretrain_steps",
+            "rode_epsilon_anneal_steps",
+        ];
         let v = self.variant;
         let (q, ddpg) = (v.is_value_based(), v.is_deterministic_actor_critic());
         let unread = HOW_IT_RUNS
@@ -549,6 +587,8 @@ impl TrainConfig {
             .chain(DDPG_ONLY.iter().filter(|_| !ddpg))
             .chain(TD3_ONLY.iter().filter(|_| v != Variant::Matd3))
             .chain(ROMA_ONLY.iter().filter(|_| v != Variant::Roma))
+            .chain(RODE_ONLY.iter().filter(|_| v != Variant::Rode))
+            .chain(["epsilon_anneal_steps"].iter().filter(|_| v == Variant::Rode))
             .chain(["gamma", "max_grad_norm"].iter().filter(|_| ddpg))
             .chain(["input_norm"].iter().filter(|_| q || ddpg))
             .chain(["mixer_embed", "hypernet_hidden"].iter().filter(|_| v == Variant::Vdn))
@@ -564,9 +604,18 @@ impl TrainConfig {
     }
 
     /// The value-based family's exploration rate at `step`: linear from `epsilon_start` to
-    /// `epsilon_finish` over `epsilon_anneal_steps`, then constant (PyMARL's schedule).
+    /// `epsilon_finish` over `epsilon_anneal_steps`, then constant (PyMARL's schedule). RODE's
+    /// anneals over `rode_epsilon_anneal_steps`, and again from the start once its first phase
+    /// ends (`rode_pretrain_steps`), as the authors' schedule restarts at the clustering.
     pub fn epsilon(&self, step: u64) -> f64 {
-        let done = (step as f64 / self.epsilon_anneal_steps.max(1) as f64).min(1.0);
+        let (since, anneal) = match self.variant {
+            Variant::Rode if step >= self.rode_pretrain_steps => {
+                (step - self.rode_pretrain_steps, self.rode_epsilon_anneal_steps)
+            }
+            Variant::Rode => (step, self.rode_epsilon_anneal_steps),
+            _ => (step, self.epsilon_anneal_steps),
+        };
+        let done = (since as f64 / anneal.max(1) as f64).min(1.0);
         self.epsilon_start + (self.epsilon_finish - self.epsilon_start) * done
     }
 
@@ -690,6 +739,10 @@ impl TrainConfig {
             ("td3_policy_delay", self.td3_policy_delay),
             ("roma_latent_dim", self.roma_latent_dim),
             ("roma_hidden", self.roma_hidden),
+            ("rode_role_clusters", self.rode_role_clusters),
+            ("rode_role_interval", self.rode_role_interval),
+            ("rode_action_latent", self.rode_action_latent),
+            ("rode_state_latent", self.rode_state_latent),
         ] {
             ensure!(v > 0, "train.{name} must be positive");
         }
@@ -764,6 +817,12 @@ mod tests {
             assert!(same(Variant::Qmix, set) && same(Variant::Cos, set), "others with {set}");
         }
         assert!(!same(Variant::Roma, "mixer_embed=7") && same(Variant::Roma, "actor_lr=0.1"));
+        for set in ["rode_role_clusters=2", "rode_role_interval=3", "rode_pretrain_steps=7"] {
+            assert!(!same(Variant::Rode, set), "rode with {set}");
+            assert!(same(Variant::Qmix, set) && same(Variant::Roma, set), "others with {set}");
+        }
+        // RODE anneals its exploration by its own schedule.
+        assert!(same(Variant::Rode, "epsilon_anneal_steps=7") && !same(Variant::Rode, "epsilon_finish=0.5"));
     }
 
     #[test]
@@ -874,6 +933,15 @@ mod tests {
         let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
         assert!(close(config.epsilon(0), 1.0) && close(config.epsilon(500), 0.525), "{}", config.epsilon(500));
         assert!(close(config.epsilon(1000), 0.05) && close(config.epsilon(10_000_000), 0.05));
+        // RODE: its own anneal, from the start again when its first phase ends.
+        let rode = TrainConfig {
+            variant: Variant::Rode,
+            rode_pretrain_steps: 600,
+            rode_epsilon_anneal_steps: 400,
+            ..config
+        };
+        assert!(close(rode.epsilon(200), 0.525) && close(rode.epsilon(599), 0.05));
+        assert!(close(rode.epsilon(600), 1.0) && close(rode.epsilon(800), 0.525) && close(rode.epsilon(5000), 0.05));
     }
 
     #[test]

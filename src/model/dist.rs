@@ -79,6 +79,17 @@ impl ActionDist {
         ActionDist::Categorical { log_probs: probs.log() }
     }
 
+    /// As [`ActionDist::epsilon_greedy`] among the actions `allowed [B, A]` (1 or 0) only: the
+    /// best allowed action, or with probability `epsilon` one of them uniformly (RODE's roles).
+    pub fn epsilon_greedy_within(q: &Tensor, allowed: &Tensor, epsilon: f64) -> ActionDist {
+        let actions = q.size()[1];
+        let masked: Tensor = q + (allowed - 1.0) * 1e9;
+        let greedy = masked.argmax(-1, false).one_hot(actions).to_kind(Kind::Float);
+        let uniform = allowed / allowed.sum_dim_intlist(-1i64, true, Kind::Float);
+        let probs = greedy * (1.0 - epsilon) + uniform * epsilon;
+        ActionDist::Categorical { log_probs: probs.log() }
+    }
+
     /// One sample per row: `[B]` indices (Int64) or `[B, A]` reals.
     pub fn sample(&self) -> Tensor {
         self.sample_from(&self.noise(&[]))

@@ -9,5 +9,6 @@ pub mod optim;
 pub mod poincare;
 pub mod policy;
 pub mod qnet;
+pub mod rode;
 pub mod roma;
 pub mod vq;

@@ -144,7 +144,7 @@ impl Policy {
         });
         let hidden_dim = match (&ggp, &q) {
             (Some(_), _) => hidden,
-            (None, Some(q)) => q.hidden_dim,
+            (None, Some(q)) => q.state_width(),
             (None, None) => 0,
         };
         Policy {
@@ -202,6 +202,7 @@ impl Policy {
     /// The acting distribution of either family for a batch of agent rows: [`Policy::act`], or
     /// epsilon-greedy over the agent Q-network's values. `previous` (the previous actions and 1
     /// inside an episode, 0 at its start, both `[B]`) is what the Q-network reads besides `obs`.
+    /// The third part is each row's role where the roles are chosen (RODE).
     pub fn act_agents(
         &self,
         obs: &Tensor,
@@ -210,20 +211,25 @@ impl Policy {
         hidden: &Tensor,
         previous: Option<(&Tensor, &Tensor)>,
         acting: Acting,
-    ) -> (ActionDist, Tensor) {
+    ) -> (ActionDist, Tensor, Option<Tensor>) {
         if let Some(actor) = &self.deterministic {
             let (low, high) = (actor.low, actor.high);
             let dist = ActionDist::Deterministic { action: actor.act(obs), noise_std: acting.noise_std, low, high };
-            return (dist, hidden.shallow_clone());
+            return (dist, hidden.shallow_clone(), None);
         }
         match (&self.q, previous) {
-            (Some(q), Some((previous, started))) => {
-                let (values, hidden) = q.step(&q.inputs(obs, previous, started), hidden);
-                (ActionDist::epsilon_greedy(&values, acting.epsilon), hidden)
-            }
+            (Some(q), Some((previous, started))) => q.act(&q.inputs(obs, previous, started), hidden, acting.epsilon),
             (Some(_), None) => panic!("the agent Q-network reads the previous actions"),
-            (None, _) => self.act(obs, group, group_index, hidden, acting.gcp_weight),
+            (None, _) => {
+                let (dist, hidden) = self.act(obs, group, group_index, hidden, acting.gcp_weight);
+                (dist, hidden, None)
+            }
         }
+    }
+
+    /// Whether acting chooses a role per agent that the rollout keeps (RODE).
+    pub fn chooses_roles(&self) -> bool {
+        self.q.as_ref().is_some_and(|q| q.rode().is_some())
     }
 
     /// The acting distribution for a batch of agents. `obs [B, obs]`, `group [B, D]` (`e^j`;

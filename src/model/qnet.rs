@@ -7,6 +7,8 @@ use tch::{nn, nn::Module, Kind, Tensor};
 
 use super::gru::GruCell;
 use super::layers::Layers;
+use super::dist::ActionDist;
+use super::rode::{Rode, RodeShape};
 use super::roma::{RoleDist, Roma, RomaShape};
 use crate::config::{Activation, Init, TrainConfig, Variant};
 use crate::env::{ActionSpace, EnvInfo};
@@ -38,11 +40,21 @@ pub struct QAgent {
     pub n_agents: i64,
 }
 
-/// The agent network's last layer: one for every agent, or generated from each agent's role.
+/// The agent network's last layer: one for every agent, generated from each agent's role
+/// (ROMA), or one per role over its own actions, the role chosen by a selector of its own (RODE).
 #[derive(Debug)]
 enum Head {
     Shared(nn::Linear),
     Roles(Roma),
+    RoleSpaces(Rode),
+}
+
+/// What kind of roles an agent network has, for its constructor.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Roles {
+    None,
+    Roma(RomaShape),
+    Rode(RodeShape),
 }
 
 /// The agent network's Q-values along sequences, with what ROMA's losses need.
@@ -52,6 +64,8 @@ pub struct Unrolled {
     /// ROMA: the role distributions, the sampled roles `[L, B, D]` and the GRU state entering
     /// each step `[L, B, H]`.
     pub roles: Option<(RoleDist, Tensor, Tensor)>,
+    /// RODE: the role selector's values `[L, B, K]`.
+    pub role_q: Option<Tensor>,
 }
 
 impl QAgent {
@@ -61,13 +75,14 @@ impl QAgent {
         n_actions: i64,
         n_agents: i64,
         hidden: i64,
-        roles: Option<RomaShape>,
+        roles: Roles,
     ) -> QAgent {
         let layers = Layers { init: Init::Default, activation: Activation::Relu, input_norm: false, layer_norm: false };
         let in_dim = obs_dim + n_actions + n_agents;
         let head = match roles {
-            Some(shape) => Head::Roles(Roma::new(&p / "roma", in_dim, hidden, n_actions, shape)),
-            None => Head::Shared(linear(&p / "head", hidden, n_actions)),
+            Roles::Roma(shape) => Head::Roles(Roma::new(&p / "roma", in_dim, hidden, n_actions, shape)),
+            Roles::Rode(shape) => Head::RoleSpaces(Rode::new(&p / "rode", in_dim, hidden, n_actions, shape)),
+            Roles::None => Head::Shared(linear(&p / "head", hidden, n_actions)),
         };
         QAgent {
             input: linear(&p / "input", in_dim, hidden),
@@ -84,7 +99,11 @@ impl QAgent {
         let ActionSpace::Discrete { n } = info.action_space else {
             panic!("{} acts on discrete actions only (checked by RunConfig::validate)", config.variant.name())
         };
-        let roles = (config.variant == Variant::Roma).then(|| RomaShape::of(config));
+        let roles = match config.variant {
+            Variant::Roma => Roles::Roma(RomaShape::of(config)),
+            Variant::Rode => Roles::Rode(RodeShape::of(config)),
+            _ => Roles::None,
+        };
         QAgent::new(p, info.obs_dim as i64, n as i64, info.n_agents as i64, config.q_hidden as i64, roles)
     }
 
@@ -92,19 +111,63 @@ impl QAgent {
     pub fn roma(&self) -> Option<&Roma> {
         match &self.head {
             Head::Roles(roma) => Some(roma),
-            Head::Shared(_) => None,
+            _ => None,
         }
     }
 
+    /// RODE's roles, if the agent has them.
+    pub fn rode(&self) -> Option<&Rode> {
+        match &self.head {
+            Head::RoleSpaces(rode) => Some(rode),
+            _ => None,
+        }
+    }
+
+    /// Width of the state the agent carries from step to step: the GRU's; under RODE also the
+    /// role selector's GRU, the role held and the steps since the episode began
+    /// (`[h, h_role, role, t]`), so that the runner resets all of it where an episode starts.
+    pub fn state_width(&self) -> i64 {
+        match &self.head {
+            Head::RoleSpaces(_) => 2 * self.hidden_dim + 2,
+            _ => self.hidden_dim,
+        }
+    }
+
+    /// The acting distribution for agent rows `inputs [B, in]` and their carried state
+    /// `[B, state_width]`: epsilon-greedy over the Q-values (under RODE among the actions of
+    /// each agent's role, chosen again every `c` steps, also epsilon-greedily). Returns the
+    /// distribution, the next state and, under RODE, each row's role.
+    pub fn act(&self, inputs: &Tensor, state: &Tensor, epsilon: f64) -> (ActionDist, Tensor, Option<Tensor>) {
+        let Head::RoleSpaces(rode) = &self.head else {
+            let (q, h) = self.step(inputs, state);
+            return (ActionDist::epsilon_greedy(&q, epsilon), h, None);
+        };
+        let hd = self.hidden_dim;
+        let h = self.gru.step(&inputs.apply(&self.input).relu(), &state.narrow(1, 0, hd));
+        let h_role = rode.role_step(inputs, &state.narrow(1, hd, hd));
+        let (held, t) = (state.select(1, 2 * hd).to_kind(Kind::Int64), state.select(1, 2 * hd + 1));
+        let due = t.fmod(rode.shape.interval as f64).eq(0.0);
+        let chosen = rode.choose_roles(&rode.role_values(&h_role), epsilon);
+        let roles = chosen.where_self(&due, &held);
+        let q = rode.values_of(&h, &roles);
+        let dist = ActionDist::epsilon_greedy_within(&q, &rode.allowed(&roles), epsilon);
+        let next = Tensor::cat(&[h, h_role, roles.to_kind(Kind::Float).unsqueeze(-1), (t + 1.0).unsqueeze(-1)], -1);
+        (dist, next, Some(roles))
+    }
+
     /// Q-values from GRU outputs `h [.., B, H]` and the inputs that made them; under ROMA with
-    /// the roles drawn for them.
-    fn values(&self, h: &Tensor, inputs: &Tensor) -> (Tensor, Option<(RoleDist, Tensor)>) {
+    /// the roles drawn for them, under RODE those of the roles `taken [.., B]`.
+    fn values(&self, h: &Tensor, inputs: &Tensor, taken: Option<&Tensor>) -> (Tensor, Option<(RoleDist, Tensor)>) {
         match &self.head {
             Head::Shared(head) => (h.apply(head), None),
             Head::Roles(roma) => {
                 let role = roma.role(inputs);
                 let rho = role.rsample();
                 (roma.q(h, &rho), Some((role, rho)))
+            }
+            Head::RoleSpaces(rode) => {
+                let taken = taken.expect("RODE's values are those of the roles taken");
+                (rode.values_of(h, taken), None)
             }
         }
     }
@@ -125,18 +188,20 @@ impl QAgent {
     /// One step: `inputs [B, in]`, `hidden [B, H]` -> `(Q [B, A], hidden' [B, H])`.
     pub fn step(&self, inputs: &Tensor, hidden: &Tensor) -> (Tensor, Tensor) {
         let h = self.gru.step(&inputs.apply(&self.input).relu(), hidden);
-        (self.values(&h, inputs).0, h)
+        (self.values(&h, inputs, None).0, h)
     }
 
     /// Q-values along whole sequences from a zero state: `inputs [L, B, in]`, `masks [L, B]`
     /// (0 where an episode starts) -> `[L, B, A]`. The input layer runs on every step at once;
     /// only the recurrence goes step by step.
     pub fn unroll(&self, inputs: &Tensor, masks: &Tensor) -> Tensor {
-        self.unroll_with_roles(inputs, masks).q
+        self.unroll_with_roles(inputs, masks, None).q
     }
 
-    /// As [`QAgent::unroll`], with the roles behind the Q-values (ROMA).
-    pub fn unroll_with_roles(&self, inputs: &Tensor, masks: &Tensor) -> Unrolled {
+    /// As [`QAgent::unroll`], with the roles behind the Q-values (ROMA), or with the roles
+    /// `taken [L, B]` and the role selector's values (RODE; its recurrence starts from zero at
+    /// step 0, as every replayed episode does).
+    pub fn unroll_with_roles(&self, inputs: &Tensor, masks: &Tensor, taken: Option<&Tensor>) -> Unrolled {
         let (l, b) = (inputs.size()[0], inputs.size()[1]);
         let x = inputs.apply(&self.input).relu();
         let mut h = Tensor::zeros([b, self.hidden_dim], (Kind::Float, inputs.device()));
@@ -147,8 +212,9 @@ impl QAgent {
             h = self.gru.step(&x.get(t), &h);
             outs.push(h.shallow_clone());
         }
-        let (q, roles) = self.values(&Tensor::stack(&outs, 0), inputs);
-        Unrolled { q, roles: roles.map(|(role, rho)| (role, rho, Tensor::stack(&entering, 0))) }
+        let (q, roles) = self.values(&Tensor::stack(&outs, 0), inputs, taken);
+        let role_q = self.rode().map(|rode| rode.role_values(&rode.role_unroll(inputs)));
+        Unrolled { q, roles: roles.map(|(role, rho)| (role, rho, Tensor::stack(&entering, 0))), role_q }
     }
 }
 
@@ -221,7 +287,7 @@ impl Mixer for QMixer {
 /// The variant's mixer, its parameters under `p`.
 pub fn mixer(p: nn::Path, variant: Variant, n_agents: i64, state_dim: i64, config: &TrainConfig) -> Box<dyn Mixer> {
     match variant {
-        Variant::Qmix | Variant::Roma => {
+        Variant::Qmix | Variant::Roma | Variant::Rode => {
             Box::new(QMixer::new(p, n_agents, state_dim, config.mixer_embed as i64, config.hypernet_hidden as i64))
         }
         Variant::Vdn => Box::new(VdnMixer),
@@ -266,7 +332,7 @@ mod tests {
     #[test]
     fn the_agent_input_carries_the_previous_action_and_the_agent_id() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let agent = QAgent::new(vs.root(), 2, 3, 2, 8, None);
+        let agent = QAgent::new(vs.root(), 2, 3, 2, 8, Roles::None);
         // Two environments of two agents; the second environment's episode just started.
         let obs = Tensor::from_slice(&[0.5f32, 0.5, 1.0, 1.0, 2.0, 2.0, 3.0, 3.0]).view([4, 2]);
         let previous = Tensor::from_slice(&[2i64, 0, 1, 1]);
@@ -288,7 +354,7 @@ mod tests {
     #[test]
     fn unrolling_a_sequence_gives_the_q_values_of_stepping_through_it() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let agent = QAgent::new(vs.root(), 4, 3, 2, 8, None);
+        let agent = QAgent::new(vs.root(), 4, 3, 2, 8, Roles::None);
         let inputs = Tensor::randn([5, 6, 9], (Kind::Float, Device::Cpu));
         let masks = Tensor::ones([5, 6], (Kind::Float, Device::Cpu));
         let _ = masks.get(3).narrow(0, 0, 2).fill_(0.0);

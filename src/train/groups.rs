@@ -5,6 +5,7 @@
 //!   `step, env, agent, group, z0 .. z{D-1}`;
 //! - `codebook.csv`: the entries (ROMA: each agent's mean role) with how often each was chosen
 //!   in that window: `group, used, e0 .. e{D-1}`;
+//! - RODE instead: `role_actions.csv`, each role's actions (its roles are in the traced episode);
 //! - `final_episode/`: one evaluation episode traced step by step (`episodes.csv`,
 //!   `summary.csv`, `groups.csv`: positions and groups), as `eval --trace` writes it.
 
@@ -73,15 +74,46 @@ fn role_points(run: &RunConfig, policy: &Policy, rollout: &Rollout) -> Result<Op
     }))
 }
 
-/// Writes the three group files of a finished run into `dir`.
+/// Writes the group files of a finished run into `dir`.
 pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, step: u64) -> Result<()> {
     let points = match vq_points(run, policy, rollout)? {
-        Some(points) => points,
-        None => match role_points(run, policy, rollout)? {
-            Some(points) => points,
-            None => return Ok(()),
-        },
+        Some(points) => Some(points),
+        None => role_points(run, policy, rollout)?,
     };
+    match points {
+        Some(points) => write_points(dir, points, rollout, step)?,
+        None if policy.chooses_roles() => write_role_spaces(dir, policy)?,
+        None => return Ok(()),
+    }
+    let config = &run.train;
+    let episode = run_episodes(&run.scenario, policy, config, 1, config.eval_greedy, step, true)?;
+    let files = EvaluationFiles {
+        dir: &dir.join("final_episode"),
+        scenario: &run.scenario,
+        seed: config.eval_seed,
+        step,
+        greedy: config.eval_greedy,
+    };
+    write_evaluation(&files, &episode)?;
+    Ok(())
+}
+
+/// RODE: `role_actions.csv`, each role's actions as the clustering left them (`role, in_use,
+/// actions`, the actions by index separated by spaces; every action in every role before it).
+fn write_role_spaces(dir: &Path, policy: &Policy) -> Result<()> {
+    let Some(rode) = policy.q.as_ref().and_then(|q| q.rode()) else { return Ok(()) };
+    let spaces = tch::no_grad(|| rode.role_spaces.to_device(tch::Device::Cpu));
+    let in_use = Vec::<f32>::try_from(&rode.roles_in_use.to_device(tch::Device::Cpu))?;
+    let mut text = String::from("role,in_use,actions\n");
+    for (k, used) in in_use.iter().enumerate() {
+        let row = Vec::<f32>::try_from(spaces.get(k as i64))?;
+        let actions: Vec<String> = row.iter().enumerate().filter(|(_, &x)| x > 0.5).map(|(a, _)| a.to_string()).collect();
+        text += &format!("{k},{},{}\n", *used > 0.5, actions.join(" "));
+    }
+    crate::io::write_atomic(&dir.join("role_actions.csv"), text.as_bytes())
+}
+
+fn write_points(dir: &Path, points: Points, rollout: &Rollout, step: u64) -> Result<()> {
     let Points { z, dim, group, centres, window } = points;
     let (b, agents) = ((rollout.envs * rollout.agents) as i64, rollout.agents as i64);
     let mut text = String::from("step,env,agent,group");
@@ -106,17 +138,5 @@ pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, ste
         centres[j * dim..(j + 1) * dim].iter().for_each(|v| text += &format!(",{v}"));
         text.push('\n');
     }
-    crate::io::write_atomic(&dir.join("codebook.csv"), text.as_bytes())?;
-
-    let config = &run.train;
-    let episode = run_episodes(&run.scenario, policy, config, 1, config.eval_greedy, step, true)?;
-    let files = EvaluationFiles {
-        dir: &dir.join("final_episode"),
-        scenario: &run.scenario,
-        seed: config.eval_seed,
-        step,
-        greedy: config.eval_greedy,
-    };
-    write_evaluation(&files, &episode)?;
-    Ok(())
+    crate::io::write_atomic(&dir.join("codebook.csv"), text.as_bytes())
 }

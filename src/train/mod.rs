@@ -129,6 +129,10 @@ pub struct TrainRow {
     /// weighted as they enter the loss (`q_loss` is the TD loss alone).
     pub role_ce_loss: Option<f64>,
     pub role_dis_loss: Option<f64>,
+    /// RODE's (empty otherwise): the role selector's TD loss, and the forward model's loss in
+    /// its first phase (empty once the actions are clustered).
+    pub role_td_loss: Option<f64>,
+    pub action_model_loss: Option<f64>,
     /// The deterministic actor-critic family's (empty in the other families' rows, and while
     /// the buffer holds less than its warm-up): the critics' squared-TD loss (summed over
     /// MATD3's twins), the actors' loss (`-Q` plus the pre-activation penalty; empty in an
@@ -689,6 +693,8 @@ fn train_row(
         buffer_episodes: stats.buffer_episodes,
         role_ce_loss: stats.role_ce_loss,
         role_dis_loss: stats.role_dis_loss,
+        role_td_loss: stats.role_td_loss,
+        action_model_loss: stats.action_model_loss,
         critic_loss: stats.critic_loss,
         actor_loss: stats.actor_loss,
         q_mean: stats.q_mean,

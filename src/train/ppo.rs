@@ -45,6 +45,8 @@ pub struct UpdateStats {
     /// ROMA's role losses, likewise.
     pub role_ce_loss: Option<f64>,
     pub role_dis_loss: Option<f64>,
+    pub role_td_loss: Option<f64>,
+    pub action_model_loss: Option<f64>,
     /// The deterministic actor-critic family's, likewise (see `TrainRow`).
     pub critic_loss: Option<f64>,
     pub actor_loss: Option<f64>,
@@ -60,6 +62,8 @@ impl UpdateStats {
             .chain(self.grad_norm_q.iter())
             .chain(self.role_ce_loss.iter())
             .chain(self.role_dis_loss.iter())
+            .chain(self.role_td_loss.iter())
+            .chain(self.action_model_loss.iter())
             .chain(self.critic_loss.iter())
             .chain(self.actor_loss.iter())
             .all(|v| v.is_finite())

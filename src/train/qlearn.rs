@@ -13,10 +13,11 @@ use super::ppo::UpdateStats;
 use super::replay::{Batch, EpisodeAssembler, ReplayBuffer};
 use super::rollout::Rollout;
 use crate::config::TrainConfig;
-use crate::env::EnvInfo;
+use crate::env::{ActionSpace, EnvInfo};
 use crate::model::optim::Adam;
 use crate::model::policy::Policy;
-use crate::model::qnet::{mixer, Mixer, QAgent};
+use crate::model::qnet::{mixer, Mixer, QAgent, QMixer};
+use crate::model::rode::{ActionEncoder, Rode};
 
 pub struct QLearner {
     /// The online mixer (its parameters `q.mixer.*` sit beside the agent's in the learner's store).
@@ -31,6 +32,18 @@ pub struct QLearner {
     pub buffer: ReplayBuffer,
     /// Episodes put into the buffer since the run began (the schedules count these).
     pub episodes_seen: u64,
+    /// Environment steps collected since the run began (RODE's phases count these).
+    pub steps_seen: u64,
+    /// RODE: the role selector's mixer (`q.role_mixer.*`) and its target, and the forward model
+    /// that learns the actions' representations, with an optimiser of its own (`rode.*`).
+    roles: Option<RoleLearning>,
+}
+
+struct RoleLearning {
+    mixer: QMixer,
+    target_mixer: QMixer,
+    encoder: ActionEncoder,
+    encoder_opt: Adam,
 }
 
 /// What the update of one rollout measured, averaged over its gradient steps.
@@ -43,6 +56,10 @@ struct StepStats {
     grad_norm: f64,
     role_ce: f64,
     role_dis: f64,
+    role_td: f64,
+    action_model: f64,
+    /// Gradient steps of the forward model (RODE's first phase).
+    action_model_steps: f64,
 }
 
 impl std::ops::Add for StepStats {
@@ -56,6 +73,9 @@ impl std::ops::Add for StepStats {
             grad_norm: self.grad_norm + o.grad_norm,
             role_ce: self.role_ce + o.role_ce,
             role_dis: self.role_dis + o.role_dis,
+            role_td: self.role_td + o.role_td,
+            action_model: self.action_model + o.action_model,
+            action_model_steps: self.action_model_steps + o.action_model_steps,
         }
     }
 }
@@ -68,6 +88,18 @@ impl QLearner {
         let mut target_vs = VarStore::new(vs.device());
         let target_agent = QAgent::for_run(target_vs.root() / "q" / "agent", info, config);
         let target_mixer = mixer(target_vs.root() / "q" / "mixer", config.variant, n, s, config);
+        let roles = (config.variant == crate::config::Variant::Rode).then(|| {
+            let (embed, hypernet) = (config.mixer_embed as i64, config.hypernet_hidden as i64);
+            let ActionSpace::Discrete { n: actions } = info.action_space else { unreachable!("RODE acts on discrete actions") };
+            let shape = crate::model::rode::RodeShape::of(config);
+            let encoder = ActionEncoder::new(vs.root() / "rode" / "encoder", info.obs_dim as i64, n, actions as i64, shape);
+            RoleLearning {
+                mixer: QMixer::new(vs.root() / "q" / "role_mixer", n, s, embed, hypernet),
+                target_mixer: QMixer::new(target_vs.root() / "q" / "role_mixer", n, s, embed, hypernet),
+                encoder,
+                encoder_opt: Adam::new(vs, "rode", config.q_lr, 1e-8, 0.0),
+            }
+        });
         target_vs.copy(vs).expect("the target networks have the online networks' names");
         target_vs.freeze();
         QLearner {
@@ -79,6 +111,8 @@ impl QLearner {
             assembler: EpisodeAssembler::default(),
             buffer: ReplayBuffer::new(config.buffer_episodes),
             episodes_seen: 0,
+            steps_seen: 0,
+            roles,
         }
     }
 
@@ -94,6 +128,7 @@ impl QLearner {
         let agent = policy.q.as_ref().context("a value-based learner needs the agent Q-network")?;
         let mut sums = StepStats::default();
         let mut steps = 0usize;
+        self.steps_seen += (rollout.steps * rollout.envs) as u64;
         for episode in self.assembler.absorb(rollout)? {
             self.buffer.push(episode);
             self.episodes_seen += 1;
@@ -107,7 +142,16 @@ impl QLearner {
                 self.update_targets(vs);
             }
         }
+        // RODE's first phase ends: the actions are clustered into the roles' spaces once, and
+        // the targets take them at once (as the authors' learner does).
+        if let (Some(rode), Some(roles)) = (agent.rode(), &self.roles) {
+            if !rode.is_clustered() && self.steps_seen >= config.rode_pretrain_steps {
+                rode.cluster(&tch::no_grad(|| roles.encoder.representations(vs.device())));
+                self.update_targets(vs);
+            }
+        }
         let mean = |x: f64| (steps > 0).then(|| x / steps as f64);
+        let rode = agent.rode().is_some();
         Ok(UpdateStats {
             td_error: mean(sums.td_error),
             q_taken_mean: mean(sums.q_taken),
@@ -116,6 +160,8 @@ impl QLearner {
             grad_norm_q: mean(sums.grad_norm),
             role_ce_loss: mean(sums.role_ce).filter(|_| agent.roma().is_some()),
             role_dis_loss: mean(sums.role_dis).filter(|_| agent.roma().is_some()),
+            role_td_loss: mean(sums.role_td).filter(|_| rode),
+            action_model_loss: (sums.action_model_steps > 0.0).then(|| sums.action_model / sums.action_model_steps),
             gradient_steps: steps as u64,
             buffer_episodes: self.buffer.len() as u64,
             ..UpdateStats::default()
@@ -128,6 +174,7 @@ impl QLearner {
     }
 
     fn gradient_step(&mut self, agent: &QAgent, batch: &Batch, config: &TrainConfig) -> StepStats {
+        let action_model = self.action_model_step(agent, batch, config);
         let (l, m) = (batch.steps, batch.episodes);
         let n = agent.n_agents;
         // Every episode starts at step 0, so the agents' memory starts from zero there; the
@@ -137,12 +184,13 @@ impl QLearner {
         let previous = batch.actions.roll([1], [0]);
         let inputs = agent.inputs(&batch.obs, &previous, &started);
         let no_resets = started.ones_like();
-        let unrolled = agent.unroll_with_roles(&inputs, &no_resets);
+        let taken = batch.roles.as_ref();
+        let unrolled = agent.unroll_with_roles(&inputs, &no_resets, taken);
         let q = unrolled.q;
         let q_taken = q.gather(-1, &batch.actions.unsqueeze(-1), false).squeeze_dim(-1);
+        let target = tch::no_grad(|| self.target_agent.unroll_with_roles(&inputs, &no_resets, taken));
         let q_tot_next = tch::no_grad(|| {
-            let target_q = self.target_agent.unroll(&inputs, &no_resets);
-            let next = next_action_values(&q.detach().roll([-1], [0]), &target_q.roll([-1], [0]), config.double_q);
+            let next = next_action_values(&q.detach().roll([-1], [0]), &target.q.roll([-1], [0]), config.double_q);
             let next_state = batch.state.roll([-1], [0]);
             self.target_mixer.mix(&next.view([l * m, n]), &next_state.view([l * m, -1])).view([l, m])
         });
@@ -158,10 +206,19 @@ impl QLearner {
             }
             _ => None,
         };
-        let loss = match &roles {
+        let role_td = match (agent.rode(), &self.roles, &unrolled.role_q, &target.role_q, taken) {
+            (Some(rode), Some(learning), Some(online), Some(target), Some(taken)) => {
+                Some(role_td_loss(rode, learning, online, target, taken, batch, n, config))
+            }
+            _ => None,
+        };
+        let mut loss = match &roles {
             Some(r) => &td_loss + &r.ce + &r.dis,
             None => td_loss.shallow_clone(),
         };
+        if let Some(role_td) = &role_td {
+            loss = loss + role_td;
+        }
         self.opt.zero_grad();
         loss.backward();
         let grad_norm = self.opt.clip_and_step(config.max_grad_norm);
@@ -176,7 +233,30 @@ impl QLearner {
             grad_norm,
             role_ce: value(roles.as_ref().map(|r| &r.ce)),
             role_dis: value(roles.as_ref().map(|r| &r.dis)),
+            role_td: value(role_td.as_ref()),
+            action_model: action_model.unwrap_or(0.0),
+            action_model_steps: f64::from(u8::from(action_model.is_some())),
         }
+    }
+
+    /// RODE's first phase: one gradient step of the forward model on the batch (none once the
+    /// actions are clustered, as in the authors' learner). Returns its loss.
+    fn action_model_step(&mut self, agent: &QAgent, batch: &Batch, config: &TrainConfig) -> Option<f64> {
+        let (rode, learning) = (agent.rode()?, self.roles.as_mut()?);
+        if rode.is_clustered() {
+            return None;
+        }
+        let (l, m) = (batch.steps, batch.episodes);
+        // A step's next observation is in the buffer where the next step exists.
+        let next_exists = Tensor::cat(
+            &[batch.valid.narrow(0, 1, l - 1), Tensor::zeros([1, m], (Kind::Float, batch.valid.device()))],
+            0,
+        );
+        let loss = learning.encoder.loss(&batch.obs, &batch.actions, &batch.rewards, &next_exists);
+        learning.encoder_opt.zero_grad();
+        loss.backward();
+        learning.encoder_opt.clip_and_step(config.max_grad_norm);
+        Some(loss.double_value(&[]))
     }
 
     /// The target networks' parameters, the optimiser and the schedules' episode count, for a
@@ -185,6 +265,10 @@ impl QLearner {
         let mut out = super::checkpoint::target_state(&self.target_vs);
         out.extend(self.opt.state());
         out.push(("q.episodes_seen".into(), Tensor::from_slice(&[self.episodes_seen as i64])));
+        out.push(("q.steps_seen".into(), Tensor::from_slice(&[self.steps_seen as i64])));
+        if let Some(roles) = &self.roles {
+            out.extend(roles.encoder_opt.state());
+        }
         out
     }
 
@@ -193,8 +277,61 @@ impl QLearner {
         self.opt.load_state(saved)?;
         let seen = saved.get("q.episodes_seen").context("checkpoint lacks q.episodes_seen")?;
         self.episodes_seen = seen.int64_value(&[0]) as u64;
+        // Checkpoints written before it was counted lack it; only RODE's phases read it.
+        self.steps_seen = saved.get("q.steps_seen").map_or(0, |t| t.int64_value(&[0]) as u64);
+        if let Some(roles) = &mut self.roles {
+            roles.encoder_opt.load_state(saved)?;
+        }
         Ok(())
     }
+}
+
+/// RODE's role selector's TD loss, on the coarser time scale: the role steps are every `c`-th
+/// step of an episode (where the roles were chosen), a role step's reward the sum over its `c`
+/// steps, its target `r + gamma (1 - terminal) Q'_tot(next role step)` from the target selector
+/// and the target role mixer (double Q-learning as the actions'; one-step, as the authors').
+/// `online`, `target` `[L, M * N, K]`, `taken [L, M * N]`.
+#[allow(clippy::too_many_arguments)]
+fn role_td_loss(
+    rode: &Rode,
+    learning: &RoleLearning,
+    online: &Tensor,
+    target: &Tensor,
+    taken: &Tensor,
+    batch: &Batch,
+    n: i64,
+    config: &TrainConfig,
+) -> Tensor {
+    let (l, m, c) = (batch.steps, batch.episodes, rode.shape.interval);
+    let device = online.device();
+    let lr = (l + c - 1) / c;
+    let at = Tensor::arange_start_step(0, l, c, (Kind::Int64, device));
+    // `[L, M]` -> `[Lr, c, M]`, padded with zeros past the last step.
+    let intervals = |t: &Tensor| Tensor::cat(&[t.shallow_clone(), Tensor::zeros([lr * c - l, m], (t.kind(), device))], 0).view([lr, c, m]);
+    let rewards = intervals(&batch.rewards).sum_dim_intlist(1i64, false, Kind::Float);
+    let terminal = intervals(&batch.terminated).amax([1], false);
+    let valid = batch.valid.index_select(0, &at);
+    let next_valid = Tensor::cat(&[valid.narrow(0, 1, lr - 1), Tensor::zeros([1, m], (Kind::Float, device))], 0);
+    let q = online.index_select(0, &at);
+    let chosen = q.gather(-1, &taken.index_select(0, &at).unsqueeze(-1), false).squeeze_dim(-1);
+    let state = batch.state.index_select(0, &at);
+    let q_tot = learning.mixer.mix(&chosen.view([lr * m, n]), &state.view([lr * m, -1])).view([lr, m]);
+    let next = tch::no_grad(|| {
+        let values = next_action_values(
+            &q.detach().roll([-1], [0]),
+            &target.index_select(0, &at).roll([-1], [0]),
+            config.double_q,
+        );
+        let next_state = state.roll([-1], [0]);
+        learning.target_mixer.mix(&values.view([lr * m, n]), &next_state.view([lr * m, -1])).view([lr, m])
+            * &next_valid
+    });
+    let targets = rewards + (1.0 - &terminal) * next * config.gamma;
+    // A role step counts where it exists and its interval ends in the episode's end or in the
+    // next role step (a cut episode's last interval has no target).
+    let counted = valid * next_valid.maximum(&terminal);
+    let td: Tensor = (q_tot - targets) * &counted;
+    td.square().sum(Kind::Float) / counted.sum(Kind::Float).clamp_min(1.0)
 }
 
 /// The value of the next step's action under the target network: the online network's greedy

@@ -20,6 +20,8 @@ pub struct Episode {
     pub state: Vec<f32>,
     /// `[L, N]`
     pub actions: Vec<i64>,
+    /// `[L, N]` the role each agent held (RODE; empty otherwise)
+    pub roles: Vec<i64>,
     /// `[L]` the team reward of each step
     pub rewards: Vec<f32>,
     /// The last step reached a terminal state (or a limit that is part of the task). Otherwise
@@ -39,7 +41,7 @@ impl Episode {
 
     /// Bytes its numbers take.
     pub fn bytes(&self) -> usize {
-        4 * (self.obs.len() + self.state.len() + self.rewards.len()) + 8 * self.actions.len()
+        4 * (self.obs.len() + self.state.len() + self.rewards.len()) + 8 * (self.actions.len() + self.roles.len())
     }
 }
 
@@ -59,6 +61,10 @@ impl EpisodeAssembler {
         let obs = Vec::<f32>::try_from(rollout.obs.flatten(0, -1).to_device(Device::Cpu))?;
         let state = Vec::<f32>::try_from(rollout.state.flatten(0, -1).to_device(Device::Cpu))?;
         let actions = Vec::<i64>::try_from(rollout.actions.flatten(0, -1).to_device(Device::Cpu))?;
+        let roles = match &rollout.group_index {
+            Some(roles) => Vec::<i64>::try_from(roles.flatten(0, -1).to_device(Device::Cpu))?,
+            None => Vec::new(),
+        };
         let (obs_row, state_row) = (obs.len() / (steps * envs), state.len() / (steps * envs));
         let mut finished = Vec::new();
         for t in 0..steps {
@@ -67,6 +73,9 @@ impl EpisodeAssembler {
                 episode.obs.extend_from_slice(&obs[k * obs_row..(k + 1) * obs_row]);
                 episode.state.extend_from_slice(&state[k * state_row..(k + 1) * state_row]);
                 episode.actions.extend_from_slice(&actions[k * n..(k + 1) * n]);
+                if !roles.is_empty() {
+                    episode.roles.extend_from_slice(&roles[k * n..(k + 1) * n]);
+                }
                 episode.rewards.push(rollout.rewards[k]);
                 if rollout.dones[k] {
                     episode.terminated = rollout.terminated[k];
@@ -163,6 +172,8 @@ pub struct Batch {
     pub state: Tensor,
     /// `[L, M * N]` (0 past an episode's end)
     pub actions: Tensor,
+    /// `[L, M * N]` the roles held (RODE; 0 past an episode's end)
+    pub roles: Option<Tensor>,
     /// `[L, M]`
     pub rewards: Tensor,
     /// `[L, M]` 1 at the step where an episode reached a terminal state
@@ -181,6 +192,8 @@ impl Batch {
         let mut obs = vec![0.0f32; l * m * obs_row];
         let mut state = vec![0.0f32; l * m * state_row];
         let mut actions = vec![0i64; l * m * n];
+        let with_roles = episodes.first().is_some_and(|e| !e.roles.is_empty());
+        let mut roles = vec![0i64; if with_roles { l * m * n } else { 0 }];
         let (mut rewards, mut terminated, mut valid) = (vec![0.0f32; l * m], vec![0.0f32; l * m], vec![0.0f32; l * m]);
         for (j, episode) in episodes.iter().enumerate() {
             let len = episode.len();
@@ -190,6 +203,9 @@ impl Batch {
                 state[k * state_row..(k + 1) * state_row]
                     .copy_from_slice(&episode.state[t * state_row..(t + 1) * state_row]);
                 actions[k * n..(k + 1) * n].copy_from_slice(&episode.actions[t * n..(t + 1) * n]);
+                if with_roles {
+                    roles[k * n..(k + 1) * n].copy_from_slice(&episode.roles[t * n..(t + 1) * n]);
+                }
                 rewards[k] = episode.rewards[t];
                 let last = t + 1 == len;
                 terminated[k] = f32::from(u8::from(last && episode.terminated));
@@ -204,6 +220,7 @@ impl Batch {
             obs: on(Tensor::from_slice(&obs).view([l, m * n as i64, (obs_row / n.max(1)) as i64])),
             state: on(Tensor::from_slice(&state).view([l, m, state_row as i64])),
             actions: on(Tensor::from_slice(&actions).view([l, m * n as i64])),
+            roles: with_roles.then(|| on(Tensor::from_slice(&roles).view([l, m * n as i64]))),
             rewards: on(Tensor::from_slice(&rewards).view([l, m])),
             terminated: on(Tensor::from_slice(&terminated).view([l, m])),
             valid: on(Tensor::from_slice(&valid).view([l, m])),

@@ -189,7 +189,10 @@ impl<E: VecEnv> Runner<E> {
         let masked = &hidden_in * masks.unsqueeze(-1);
         let previous = policy.reads_previous_action().then(|| rows.take(&self.last_actions));
         let previous = previous.as_ref().map(|p| (p, &masks));
-        let (dist, hidden) = policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, previous, acting);
+        let (dist, hidden, roles) =
+            policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, previous, acting);
+        // RODE's roles stand where CoS's groups do: kept in the rollout, drawn in traces.
+        let group_index = group_index.or(roles);
         let actions = match noise {
             Some(noise) => dist.sample_from(noise),
             None => dist.mode(),
@@ -357,8 +360,10 @@ impl<E: VecEnv> Runner<E> {
                     if self.keeps_history {
                         store.put(Field::Tokens, at, start, &step.window.narrow(0, row, len));
                     }
-                    if let (Some(g), Some(i)) = (&step.group, &step.group_index) {
+                    if let Some(g) = &step.group {
                         store.put(Field::Group, at, start, &g.narrow(0, row, len));
+                    }
+                    if let Some(i) = &step.group_index {
                         store.put(Field::GroupIndex, at, start, &i.narrow(0, row, len));
                     }
                     for (k, e) in r.clone().enumerate() {
@@ -415,7 +420,7 @@ impl<E: VecEnv> Runner<E> {
                 state: store.take(Field::State),
                 tokens: vq.then(|| store.take(Field::Tokens)),
                 group: vq.then(|| store.take(Field::Group)),
-                group_index: vq.then(|| store.take(Field::GroupIndex)),
+                group_index: (vq || policy.chooses_roles()).then(|| store.take(Field::GroupIndex)),
                 hidden: store.take(Field::Hidden),
                 masks: store.take(Field::Masks),
                 actions: store.take(Field::Actions),
