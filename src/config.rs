@@ -934,12 +934,8 @@ mod tests {
         assert!(close(config.epsilon(0), 1.0) && close(config.epsilon(500), 0.525), "{}", config.epsilon(500));
         assert!(close(config.epsilon(1000), 0.05) && close(config.epsilon(10_000_000), 0.05));
         // RODE: its own anneal, from the start again when its first phase ends.
-        let rode = TrainConfig {
-            variant: Variant::Rode,
-            rode_pretrain_steps: 600,
-            rode_epsilon_anneal_steps: 400,
-            ..config
-        };
+        let rode =
+            TrainConfig { variant: Variant::Rode, rode_pretrain_steps: 600, rode_epsilon_anneal_steps: 400, ..config };
         assert!(close(rode.epsilon(200), 0.525) && close(rode.epsilon(599), 0.05));
         assert!(close(rode.epsilon(600), 1.0) && close(rode.epsilon(800), 0.525) && close(rode.epsilon(5000), 0.05));
     }

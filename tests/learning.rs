@@ -249,6 +249,58 @@ fn a_roma_run_logs_its_role_losses_checkpoints_its_roles_and_resumes() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// RODE on the Q-learner: its forward model trains in the first phase, the actions are then
+/// clustered into role spaces once, its roles are kept with the episodes and drawn in the traced
+/// episode, and everything (spaces, representations, both optimisers, the step count) is
+/// checkpointed and resumed.
+#[test]
+fn a_rode_run_clusters_its_actions_checkpoints_its_roles_and_resumes() {
+    let dir = temp_dir("rode-resume");
+    let mut run = tiny(Variant::Rode, 5);
+    run.train.batch_episodes = 2;
+    let per_update = run.train.steps_per_update();
+    // The first phase ends after update 3.
+    run.train.rode_pretrain_steps = 3 * per_update;
+    let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
+    let rows: Vec<train::TrainRow> =
+        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let model: Vec<bool> = rows.iter().map(|r| r.action_model_loss.is_some()).collect();
+    // Episodes (25 steps) first end in update 2; the model learns until the clustering.
+    assert_eq!(model, vec![false, true, true, false, false], "{rows:?}");
+    assert!(rows[4].role_td_loss.is_some_and(f64::is_finite) && rows[4].td_error.is_some(), "{:?}", rows[4]);
+    // Exploration starts again with the second phase.
+    assert!(rows[3].epsilon.unwrap() > rows[2].epsilon.unwrap(), "{rows:?}");
+    let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
+    for key in
+        ["optim.rode.steps", "q.steps_seen", "target.q.role_mixer.hyper_b1.weight", "target.q.agent.rode.role_spaces"]
+    {
+        assert!(state.contains_key(key), "{key} is saved");
+    }
+    let saved: std::collections::HashMap<_, _> =
+        tch::Tensor::read_safetensors(checkpoint::tensors_path(&dir)).unwrap().into_iter().collect();
+    assert_eq!(saved["param.q.agent.rode.clustered"].double_value(&[0]), 1.0, "clustered once");
+    assert!(saved["target.q.agent.rode.role_spaces"].equal(&saved["param.q.agent.rode.role_spaces"]));
+    // Every action in exactly one role's space.
+    let spaces = &saved["param.q.agent.rode.role_spaces"];
+    assert_eq!(Vec::<f32>::try_from(spaces.sum_dim_intlist(0i64, false, tch::Kind::Float)).unwrap(), vec![1.0; 5]);
+    let roles = read_rows(&dir.join("role_actions.csv"));
+    assert_eq!(roles.len(), run.train.rode_role_clusters);
+    // The traced episode colours the agents by role.
+    let trace = read_rows(&dir.join("final_episode").join("groups.csv"));
+    let header = read_header(&dir.join("final_episode").join("groups.csv"));
+    let (kind, group) =
+        (header.iter().position(|h| h == "kind").unwrap(), header.iter().position(|h| h == "group").unwrap());
+    assert!(trace.iter().filter(|r| r[kind] == "agent").all(|r| r[group].parse::<usize>().is_ok_and(|g| g < 3)));
+    let resumed =
+        train::train(Start::Resume { dir: dir.clone(), total_steps: Some(7 * per_update), device: None }, true)
+            .unwrap();
+    assert_eq!(resumed.meta.step, 7 * per_update);
+    let rows: Vec<train::TrainRow> =
+        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    assert!(rows[5..].iter().all(|r| r.action_model_loss.is_none()), "the clustering is not redone");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The deterministic actor-critic family keeps its checkpointed state whole (target networks,
 /// both optimisers, the schedules' counts), resumes with a buffer it refills, and a discrete
 /// scenario is refused.

@@ -5,9 +5,9 @@
 
 use tch::{nn, nn::Module, Kind, Tensor};
 
+use super::dist::ActionDist;
 use super::gru::GruCell;
 use super::layers::Layers;
-use super::dist::ActionDist;
 use super::rode::{Rode, RodeShape};
 use super::roma::{RoleDist, Roma, RomaShape};
 use crate::config::{Activation, Init, TrainConfig, Variant};
@@ -69,14 +69,7 @@ pub struct Unrolled {
 }
 
 impl QAgent {
-    pub fn new(
-        p: nn::Path,
-        obs_dim: i64,
-        n_actions: i64,
-        n_agents: i64,
-        hidden: i64,
-        roles: Roles,
-    ) -> QAgent {
+    pub fn new(p: nn::Path, obs_dim: i64, n_actions: i64, n_agents: i64, hidden: i64, roles: Roles) -> QAgent {
         let layers = Layers { init: Init::Default, activation: Activation::Relu, input_norm: false, layer_norm: false };
         let in_dim = obs_dim + n_actions + n_agents;
         let head = match roles {
@@ -349,6 +342,77 @@ mod tests {
         // The same with a leading time dimension.
         let seq = agent.inputs(&obs.unsqueeze(0).repeat([3, 1, 1]), &previous.repeat([3, 1]), &started.repeat([3, 1]));
         assert!(seq.get(2).equal(&want));
+    }
+
+    /// A RODE agent of 4 actions in two roles ({0, 1}, {2, 3}; the third role without actions).
+    fn rode_agent(vs: &nn::VarStore) -> QAgent {
+        let shape = RodeShape { roles: 3, interval: 3, action_latent: 4, state_latent: 8 };
+        let agent = QAgent::new(vs.root(), 2, 4, 2, 8, Roles::Rode(shape));
+        // Two distinct effects: k-means finds two clusters however many it may use.
+        let repr =
+            Tensor::from_slice(&[0.0f32, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0])
+                .view([4, 4]);
+        agent.rode().unwrap().cluster(&repr);
+        agent
+    }
+
+    #[test]
+    fn rodes_roles_are_chosen_every_c_steps_only() {
+        tch::manual_seed(5);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let agent = rode_agent(&vs);
+        assert_eq!(agent.state_width(), 2 * 8 + 2);
+        let rows = 64;
+        let mut state = Tensor::zeros([rows, agent.state_width()], (Kind::Float, Device::Cpu));
+        let mut roles = Vec::new();
+        for t in 0..9 {
+            let obs = Tensor::randn([rows, 2], (Kind::Float, Device::Cpu));
+            let previous = Tensor::zeros([rows], (Kind::Int64, Device::Cpu));
+            let started = Tensor::full([rows], if t == 0 { 0.0 } else { 1.0 }, (Kind::Float, Device::Cpu));
+            // Every role drawn at random where a choice is due.
+            let (_, next, role) = agent.act(&agent.inputs(&obs, &previous, &started), &state, 1.0);
+            roles.push(Vec::<i64>::try_from(role.unwrap()).unwrap());
+            state = next;
+        }
+        for t in 0..9 {
+            if t % 3 != 0 {
+                assert_eq!(roles[t], roles[t - 1], "step {t}: a role is held between choices");
+            }
+        }
+        assert!((0..rows as usize).any(|r| roles[3][r] != roles[2][r]), "roles are chosen again at step 3");
+        assert!(roles.iter().flatten().all(|&r| r < 2), "the role without actions is never chosen");
+        // A new episode (the runner zeroes the state) chooses at once.
+        let fresh = state.zeros_like();
+        let obs = Tensor::randn([rows, 2], (Kind::Float, Device::Cpu));
+        let inputs = agent.inputs(&obs, &Tensor::zeros([rows], (Kind::Int64, Device::Cpu)), &fresh.select(1, 0));
+        let (_, next, _) = agent.act(&inputs, &fresh, 0.0);
+        assert_eq!(
+            Vec::<f32>::try_from(next.select(1, 2 * 8 + 1)).unwrap(),
+            vec![1.0; rows as usize],
+            "t counts steps"
+        );
+    }
+
+    #[test]
+    fn a_rode_role_policy_never_picks_an_action_outside_its_space() {
+        tch::manual_seed(6);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let agent = rode_agent(&vs);
+        let rows = 256;
+        for epsilon in [0.0, 0.3, 1.0] {
+            let state = Tensor::zeros([rows, agent.state_width()], (Kind::Float, Device::Cpu));
+            let obs = Tensor::randn([rows, 2], (Kind::Float, Device::Cpu));
+            let zero = Tensor::zeros([rows], (Kind::Float, Device::Cpu));
+            let inputs = agent.inputs(&obs, &Tensor::zeros([rows], (Kind::Int64, Device::Cpu)), &zero);
+            let (dist, _, role) = agent.act(&inputs, &state, epsilon);
+            let (actions, role) =
+                (Vec::<i64>::try_from(dist.sample()).unwrap(), Vec::<i64>::try_from(role.unwrap()).unwrap());
+            for (a, r) in actions.iter().zip(&role) {
+                assert_eq!(a / 2, *r, "epsilon {epsilon}: action {a} outside role {r}'s space");
+            }
+            let greedy = Vec::<i64>::try_from(dist.mode()).unwrap();
+            assert!(greedy.iter().zip(&role).all(|(a, r)| a / 2 == *r), "epsilon {epsilon}: greedy actions too");
+        }
     }
 
     #[test]

@@ -154,7 +154,8 @@ impl Rode {
     pub fn choose_roles(&self, role_q: &Tensor, epsilon: f64) -> Tensor {
         let b = role_q.size()[0];
         let greedy = role_q.argmax(-1, false);
-        let random = self.roles_in_use.unsqueeze(0).expand([b, self.shape.roles], false).multinomial(1, true).squeeze_dim(-1);
+        let random =
+            self.roles_in_use.unsqueeze(0).expand([b, self.shape.roles], false).multinomial(1, true).squeeze_dim(-1);
         let explore = Tensor::rand([b], (Kind::Float, role_q.device())).lt(epsilon);
         random.where_self(&explore, &greedy)
     }
@@ -328,8 +329,10 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let rode = Rode::new(vs.root(), 6, 8, 5, shape(3));
         assert!(!rode.is_clustered());
-        let repr = Tensor::from_slice(&[0.0f32, 0.0, 0.0, 0.0, 5.0, 5.0, 5.0, 5.0, 0.0, 0.0, 0.0, 0.0, 5.0, 5.0, 5.0, 5.0, 0.0, 0.0, 0.0, 1.0])
-            .view([5, 4]);
+        let repr = Tensor::from_slice(&[
+            0.0f32, 0.0, 0.0, 0.0, 5.0, 5.0, 5.0, 5.0, 0.0, 0.0, 0.0, 0.0, 5.0, 5.0, 5.0, 5.0, 0.0, 0.0, 0.0, 1.0,
+        ])
+        .view([5, 4]);
         rode.cluster(&repr);
         assert!(rode.is_clustered());
         let spaces = Vec::<f32>::try_from(rode.role_spaces.flatten(0, -1)).unwrap();
@@ -338,7 +341,8 @@ mod tests {
         assert_eq!(latent, vec![5.0; 4], "a role's representation is its actions' mean");
         assert!(rode.action_repr.equal(&repr));
         // The buffers are in the store, not among the parameters that learn.
-        let names: Vec<String> = vs.variables().into_iter().filter(|(_, t)| !t.requires_grad()).map(|(n, _)| n).collect();
+        let names: Vec<String> =
+            vs.variables().into_iter().filter(|(_, t)| !t.requires_grad()).map(|(n, _)| n).collect();
         for name in ["action_repr", "role_spaces", "role_latent", "roles_in_use", "clustered"] {
             assert!(names.contains(&name.to_string()), "{name} in {names:?}");
         }
@@ -350,7 +354,9 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let rode = Rode::new(vs.root(), 6, 8, 4, shape(3));
         // Two clusters of four actions: role 2 is left without actions.
-        let repr = Tensor::from_slice(&[0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0]).view([4, 4]);
+        let repr =
+            Tensor::from_slice(&[0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0])
+                .view([4, 4]);
         rode.cluster(&repr);
         assert_eq!(Vec::<f32>::try_from(&rode.roles_in_use).unwrap(), vec![1.0, 1.0, 0.0]);
         let h = Tensor::randn([64, 8], (Kind::Float, Device::Cpu));

@@ -107,7 +107,8 @@ fn write_role_spaces(dir: &Path, policy: &Policy) -> Result<()> {
     let mut text = String::from("role,in_use,actions\n");
     for (k, used) in in_use.iter().enumerate() {
         let row = Vec::<f32>::try_from(spaces.get(k as i64))?;
-        let actions: Vec<String> = row.iter().enumerate().filter(|(_, &x)| x > 0.5).map(|(a, _)| a.to_string()).collect();
+        let actions: Vec<String> =
+            row.iter().enumerate().filter(|(_, &x)| x > 0.5).map(|(a, _)| a.to_string()).collect();
         text += &format!("{k},{},{}\n", *used > 0.5, actions.join(" "));
     }
     crate::io::write_atomic(&dir.join("role_actions.csv"), text.as_bytes())

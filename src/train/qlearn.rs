@@ -90,9 +90,12 @@ impl QLearner {
         let target_mixer = mixer(target_vs.root() / "q" / "mixer", config.variant, n, s, config);
         let roles = (config.variant == crate::config::Variant::Rode).then(|| {
             let (embed, hypernet) = (config.mixer_embed as i64, config.hypernet_hidden as i64);
-            let ActionSpace::Discrete { n: actions } = info.action_space else { unreachable!("RODE acts on discrete actions") };
+            let ActionSpace::Discrete { n: actions } = info.action_space else {
+                unreachable!("RODE acts on discrete actions")
+            };
             let shape = crate::model::rode::RodeShape::of(config);
-            let encoder = ActionEncoder::new(vs.root() / "rode" / "encoder", info.obs_dim as i64, n, actions as i64, shape);
+            let encoder =
+                ActionEncoder::new(vs.root() / "rode" / "encoder", info.obs_dim as i64, n, actions as i64, shape);
             RoleLearning {
                 mixer: QMixer::new(vs.root() / "q" / "role_mixer", n, s, embed, hypernet),
                 target_mixer: QMixer::new(target_vs.root() / "q" / "role_mixer", n, s, embed, hypernet),
@@ -249,7 +252,7 @@ impl QLearner {
         let (l, m) = (batch.steps, batch.episodes);
         // A step's next observation is in the buffer where the next step exists.
         let next_exists = Tensor::cat(
-            &[batch.valid.narrow(0, 1, l - 1), Tensor::zeros([1, m], (Kind::Float, batch.valid.device()))],
+            &[batch.present.narrow(0, 1, l - 1), Tensor::zeros([1, m], (Kind::Float, batch.valid.device()))],
             0,
         );
         let loss = learning.encoder.loss(&batch.obs, &batch.actions, &batch.rewards, &next_exists);
@@ -302,16 +305,10 @@ fn role_td_loss(
     n: i64,
     config: &TrainConfig,
 ) -> Tensor {
-    let (l, m, c) = (batch.steps, batch.episodes, rode.shape.interval);
-    let device = online.device();
-    let lr = (l + c - 1) / c;
-    let at = Tensor::arange_start_step(0, l, c, (Kind::Int64, device));
-    // `[L, M]` -> `[Lr, c, M]`, padded with zeros past the last step.
-    let intervals = |t: &Tensor| Tensor::cat(&[t.shallow_clone(), Tensor::zeros([lr * c - l, m], (t.kind(), device))], 0).view([lr, c, m]);
-    let rewards = intervals(&batch.rewards).sum_dim_intlist(1i64, false, Kind::Float);
-    let terminal = intervals(&batch.terminated).amax([1], false);
-    let valid = batch.valid.index_select(0, &at);
-    let next_valid = Tensor::cat(&[valid.narrow(0, 1, lr - 1), Tensor::zeros([1, m], (Kind::Float, device))], 0);
+    let m = batch.episodes;
+    let RoleSteps { at, rewards, terminal, next_valid, counted } =
+        role_steps(&batch.rewards, &batch.terminated, &batch.valid, &batch.present, rode.shape.interval);
+    let lr = at.size()[0];
     let q = online.index_select(0, &at);
     let chosen = q.gather(-1, &taken.index_select(0, &at).unsqueeze(-1), false).squeeze_dim(-1);
     let state = batch.state.index_select(0, &at);
@@ -323,15 +320,45 @@ fn role_td_loss(
             config.double_q,
         );
         let next_state = state.roll([-1], [0]);
-        learning.target_mixer.mix(&values.view([lr * m, n]), &next_state.view([lr * m, -1])).view([lr, m])
-            * &next_valid
+        learning.target_mixer.mix(&values.view([lr * m, n]), &next_state.view([lr * m, -1])).view([lr, m]) * &next_valid
     });
     let targets = rewards + (1.0 - &terminal) * next * config.gamma;
-    // A role step counts where it exists and its interval ends in the episode's end or in the
-    // next role step (a cut episode's last interval has no target).
-    let counted = valid * next_valid.maximum(&terminal);
     let td: Tensor = (q_tot - targets) * &counted;
     td.square().sum(Kind::Float) / counted.sum(Kind::Float).clamp_min(1.0)
+}
+
+/// The role steps of `[L, M]` replayed steps, every `c`-th (`at [Lr]`), with their intervals'
+/// summed rewards, whether the episode ended in a terminal state inside the interval, whether
+/// the next role step exists (`present`), and whether the role step counts: it has a target
+/// (`valid`) and its interval ends in a terminal state or in the next role step (a cut
+/// episode's last interval has no target). All `[Lr, M]`.
+struct RoleSteps {
+    at: Tensor,
+    rewards: Tensor,
+    terminal: Tensor,
+    next_valid: Tensor,
+    counted: Tensor,
+}
+
+fn role_steps(rewards: &Tensor, terminated: &Tensor, valid: &Tensor, present: &Tensor, c: i64) -> RoleSteps {
+    let (l, m) = (rewards.size()[0], rewards.size()[1]);
+    let device = rewards.device();
+    let lr = (l + c - 1) / c;
+    let at = Tensor::arange_start_step(0, l, c, (Kind::Int64, device));
+    // `[L, M]` -> `[Lr, c, M]`, padded with zeros past the last step.
+    let intervals = |t: &Tensor| {
+        Tensor::cat(&[t.shallow_clone(), Tensor::zeros([lr * c - l, m], (t.kind(), device))], 0).view([lr, c, m])
+    };
+    let present_at = present.index_select(0, &at);
+    let next_valid = Tensor::cat(&[present_at.narrow(0, 1, lr - 1), Tensor::zeros([1, m], (Kind::Float, device))], 0);
+    let terminal = intervals(terminated).amax([1], false);
+    RoleSteps {
+        rewards: intervals(rewards).sum_dim_intlist(1i64, false, Kind::Float),
+        counted: valid.index_select(0, &at) * next_valid.maximum(&terminal),
+        terminal,
+        next_valid,
+        at,
+    }
 }
 
 /// The value of the next step's action under the target network: the online network's greedy
@@ -387,6 +414,30 @@ mod tests {
             episode_limit: 6,
             limit_ends_task: true,
         }
+    }
+
+    #[test]
+    fn role_steps_sum_their_intervals_and_count_where_a_target_exists() {
+        // Two episodes over 7 steps, c = 3: the first terminal at step 6, the second cut after
+        // step 3 (its last step, 3, has no target; steps 4-6 are padding).
+        let col = |a: [f32; 7], b: [f32; 7]| {
+            let v: Vec<f32> = (0..7).flat_map(|t| [a[t], b[t]]).collect();
+            Tensor::from_slice(&v).view([7, 2])
+        };
+        let rewards = col([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0], [1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
+        let terminated = col([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], [0.0; 7]);
+        let valid = col([1.0; 7], [1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+        let present = col([1.0; 7], [1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
+        let r = role_steps(&rewards, &terminated, &valid, &present, 3);
+        assert_eq!(Vec::<i64>::try_from(&r.at).unwrap(), vec![0, 3, 6]);
+        let rows = |t: &Tensor| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+        assert_eq!(rows(&r.rewards), vec![6.0, 3.0, 15.0, 1.0, 7.0, 0.0]);
+        assert_eq!(rows(&r.terminal), vec![0.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+        assert_eq!(rows(&r.next_valid), vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
+        // Episode 1: all three role steps (the last ends terminal); episode 2: only the first,
+        // whose target is the value at step 3 (the cut episode's last step: present, without a
+        // target of its own).
+        assert_eq!(rows(&r.counted), vec![1.0, 1.0, 1.0, 0.0, 1.0, 0.0]);
     }
 
     #[test]

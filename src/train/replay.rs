@@ -180,6 +180,8 @@ pub struct Batch {
     pub terminated: Tensor,
     /// `[L, M]` 1 where a step exists and has a target (a cut episode's last step has none)
     pub valid: Tensor,
+    /// `[L, M]` 1 where a step exists (0 in the padding)
+    pub present: Tensor,
 }
 
 impl Batch {
@@ -195,6 +197,7 @@ impl Batch {
         let with_roles = episodes.first().is_some_and(|e| !e.roles.is_empty());
         let mut roles = vec![0i64; if with_roles { l * m * n } else { 0 }];
         let (mut rewards, mut terminated, mut valid) = (vec![0.0f32; l * m], vec![0.0f32; l * m], vec![0.0f32; l * m]);
+        let mut present = vec![0.0f32; l * m];
         for (j, episode) in episodes.iter().enumerate() {
             let len = episode.len();
             for t in 0..len {
@@ -210,6 +213,7 @@ impl Batch {
                 let last = t + 1 == len;
                 terminated[k] = f32::from(u8::from(last && episode.terminated));
                 valid[k] = f32::from(u8::from(!last || episode.terminated));
+                present[k] = 1.0;
             }
         }
         let (l, m) = (l as i64, m as i64);
@@ -224,6 +228,7 @@ impl Batch {
             rewards: on(Tensor::from_slice(&rewards).view([l, m])),
             terminated: on(Tensor::from_slice(&terminated).view([l, m])),
             valid: on(Tensor::from_slice(&valid).view([l, m])),
+            present: on(Tensor::from_slice(&present).view([l, m])),
         }
     }
 }
@@ -303,6 +308,10 @@ pub(crate) mod tests {
         // The cut episode: its last step has no target and nothing is terminal.
         assert_eq!(column(&batch.valid, 2), vec![1.0, 1.0, 0.0, 0.0]);
         assert_eq!(column(&batch.terminated, 2), vec![0.0; 4]);
+        // ...though it exists, and it is not padding.
+        assert_eq!(column(&batch.present, 2), vec![1.0, 1.0, 1.0, 0.0]);
+        assert_eq!(column(&batch.present, 0), vec![1.0, 1.0, 0.0, 0.0]);
+        assert!(batch.roles.is_none(), "no roles without RODE");
         assert_eq!(column(&batch.obs.squeeze_dim(-1), 2), vec![4.0, 6.0, 8.0, 0.0]);
         assert_eq!(column(&batch.rewards, 1), vec![-1.0, -3.0, -5.0, -7.0]);
     }
@@ -328,8 +337,14 @@ pub(crate) mod tests {
     #[test]
     fn the_buffer_keeps_the_newest_episodes_and_samples_distinct_ones() {
         let mut buffer = ReplayBuffer::new(3);
-        let episode =
-            |x: f32| Episode { obs: vec![x], state: vec![x], actions: vec![0], rewards: vec![x], terminated: true };
+        let episode = |x: f32| Episode {
+            obs: vec![x],
+            state: vec![x],
+            actions: vec![0],
+            rewards: vec![x],
+            terminated: true,
+            roles: Vec::new(),
+        };
         for x in 0..5 {
             buffer.push(episode(x as f32));
         }
