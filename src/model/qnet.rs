@@ -45,8 +45,8 @@ pub struct QAgent {
 #[derive(Debug)]
 enum Head {
     Shared(nn::Linear),
-    Roles(Roma),
-    RoleSpaces(Rode),
+    Roles(Box<Roma>),
+    RoleSpaces(Box<Rode>),
 }
 
 /// What kind of roles an agent network has, for its constructor.
@@ -73,8 +73,8 @@ impl QAgent {
         let layers = Layers { init: Init::Default, activation: Activation::Relu, input_norm: false, layer_norm: false };
         let in_dim = obs_dim + n_actions + n_agents;
         let head = match roles {
-            Roles::Roma(shape) => Head::Roles(Roma::new(&p / "roma", in_dim, hidden, n_actions, shape)),
-            Roles::Rode(shape) => Head::RoleSpaces(Rode::new(&p / "rode", in_dim, hidden, n_actions, shape)),
+            Roles::Roma(shape) => Head::Roles(Box::new(Roma::new(&p / "roma", in_dim, hidden, n_actions, shape))),
+            Roles::Rode(shape) => Head::RoleSpaces(Box::new(Rode::new(&p / "rode", in_dim, hidden, n_actions, shape))),
             Roles::None => Head::Shared(linear(&p / "head", hidden, n_actions)),
         };
         QAgent {

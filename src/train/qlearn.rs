@@ -220,7 +220,7 @@ impl QLearner {
             None => td_loss.shallow_clone(),
         };
         if let Some(role_td) = &role_td {
-            loss = loss + role_td;
+            loss += role_td;
         }
         self.opt.zero_grad();
         loss.backward();
