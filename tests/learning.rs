@@ -170,8 +170,7 @@ fn a_value_based_run_checkpoints_its_targets_and_resumes() {
     let per_update = run.train.steps_per_update();
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
     assert_eq!(first.meta.step, 6 * per_update);
-    let rows: Vec<train::TrainRow> =
-        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let rows = train_rows(&dir);
     // 4 environments x 20 steps an update, 25-step episodes: the first episodes end in update 2,
     // the last ones in update 5.
     assert_eq!((rows[0].gradient_steps, rows[0].buffer_episodes, rows[0].td_error), (0, 0, None));
@@ -192,8 +191,7 @@ fn a_value_based_run_checkpoints_its_targets_and_resumes() {
         train::train(Start::Resume { dir: dir.clone(), total_steps: Some(9 * per_update), device: None }, true)
             .unwrap();
     assert_eq!(resumed.meta.step, 9 * per_update);
-    let rows: Vec<train::TrainRow> =
-        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let rows = train_rows(&dir);
     assert_eq!(rows.len(), 9);
     assert_eq!(rows[6].buffer_episodes, 0, "the buffer is not checkpointed: {:?}", rows[6]);
     assert!(rows[8].gradient_steps > 0, "{:?}", rows[8]);
@@ -220,8 +218,7 @@ fn a_roma_run_logs_its_role_losses_checkpoints_its_roles_and_resumes() {
     run.train.batch_episodes = 2;
     let per_update = run.train.steps_per_update();
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
-    let rows: Vec<train::TrainRow> =
-        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let rows = train_rows(&dir);
     assert_eq!((rows[0].role_ce_loss, rows[0].role_dis_loss), (None, None), "no gradient step yet: {:?}", rows[0]);
     let last = &rows[4];
     assert!(last.gradient_steps > 0, "{last:?}");
@@ -262,8 +259,7 @@ fn a_rode_run_clusters_its_actions_checkpoints_its_roles_and_resumes() {
     // The first phase ends after update 3.
     run.train.rode_pretrain_steps = 3 * per_update;
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
-    let rows: Vec<train::TrainRow> =
-        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let rows = train_rows(&dir);
     let model: Vec<bool> = rows.iter().map(|r| r.action_model_loss.is_some()).collect();
     // Episodes (25 steps) first end in update 2; the model learns until the clustering.
     assert_eq!(model, vec![false, true, true, false, false], "{rows:?}");
@@ -295,8 +291,7 @@ fn a_rode_run_clusters_its_actions_checkpoints_its_roles_and_resumes() {
         train::train(Start::Resume { dir: dir.clone(), total_steps: Some(7 * per_update), device: None }, true)
             .unwrap();
     assert_eq!(resumed.meta.step, 7 * per_update);
-    let rows: Vec<train::TrainRow> =
-        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let rows = train_rows(&dir);
     assert!(rows[5..].iter().all(|r| r.action_model_loss.is_none()), "the clustering is not redone");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -311,8 +306,7 @@ fn a_deterministic_actor_critic_run_checkpoints_its_targets_and_resumes() {
     run.train = TrainConfig { ddpg_batch: 16, ddpg_warmup_steps: 150, ddpg_train_every_steps: 10, ..run.train };
     let per_update = run.train.steps_per_update();
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
-    let rows: Vec<train::TrainRow> =
-        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let rows = train_rows(&dir);
     // 4 environments x 20 steps an update; the last step of each rollout waits for the next.
     let buffered: Vec<u64> = rows.iter().map(|r| r.buffer_steps).collect();
     assert_eq!(buffered, vec![76, 156, 236, 316]);
@@ -337,8 +331,7 @@ fn a_deterministic_actor_critic_run_checkpoints_its_targets_and_resumes() {
         train::train(Start::Resume { dir: dir.clone(), total_steps: Some(7 * per_update), device: None }, true)
             .unwrap();
     assert_eq!(resumed.meta.step, 7 * per_update);
-    let rows: Vec<train::TrainRow> =
-        csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect();
+    let rows = train_rows(&dir);
     let after: Vec<(u64, u64)> = rows[4..].iter().map(|r| (r.buffer_steps, r.gradient_steps)).collect();
     // The buffer starts empty again (76 transitions, then 156: past the warm-up), while the
     // schedule goes on counting from 316.
@@ -375,6 +368,10 @@ fn checkpoint_round_trips(
         assert!(value.equal(&saved[name]), "{name} differs after loading");
     }
     state
+}
+
+fn train_rows(dir: &Path) -> Vec<train::TrainRow> {
+    csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect()
 }
 
 fn read_rows(path: &Path) -> Vec<Vec<String>> {

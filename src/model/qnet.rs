@@ -16,7 +16,7 @@ use crate::env::{ActionSpace, EnvInfo};
 /// A linear layer as PyTorch initialises one (weights and biases uniform in +-1/sqrt(fan-in)),
 /// which PyMARL's networks keep: tch's default draws the weights sqrt(6) times wider, and through
 /// the mixer's two hypernetwork layers that starts `Q_tot` some fifty times too large.
-fn linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
+pub(crate) fn linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
     let init = pytorch_uniform(in_dim);
     nn::linear(p, in_dim, out_dim, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true })
 }

@@ -17,7 +17,7 @@ use tch::{nn, nn::Module, Kind, Tensor};
 
 use super::gru::GruCell;
 use super::layers::Layers;
-use super::qnet::pytorch_uniform;
+use super::qnet::linear;
 use crate::config::{Activation, Init, TrainConfig};
 
 /// RODE's sizes (`TrainConfig`'s `rode_*`).
@@ -40,11 +40,6 @@ impl RodeShape {
             state_latent: config.rode_state_latent as i64,
         }
     }
-}
-
-fn linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
-    let init = pytorch_uniform(in_dim);
-    nn::linear(p, in_dim, out_dim, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true })
 }
 
 fn two_layers(p: nn::Path, in_dim: i64, hidden: i64, out_dim: i64) -> nn::Sequential {

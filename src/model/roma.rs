@@ -17,7 +17,7 @@
 
 use tch::{nn, Kind, Tensor};
 
-use super::qnet::pytorch_uniform;
+use super::qnet::linear;
 use crate::config::TrainConfig;
 
 /// ROMA's sizes and loss weights (`TrainConfig`'s `roma_*`).
@@ -89,11 +89,6 @@ impl NormedLayer {
     fn forward(&self, x: &Tensor) -> Tensor {
         x.apply(&self.linear).apply(&self.norm).leaky_relu()
     }
-}
-
-fn linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
-    let init = pytorch_uniform(in_dim);
-    nn::linear(p, in_dim, out_dim, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true })
 }
 
 /// A role network's two layers: `in -> hidden -> out`.
