@@ -141,6 +141,22 @@ fn roma_learns_to_reach_the_landmark() {
     learns_on("dcn-2", Variant::Roma, 200_000, &sets);
 }
 
+/// As QMIX, with a CI-sized first phase: 20k steps of action-representation learning and
+/// epsilon annealed over 50k in each phase (measured, seed 0: 41% solved at 200k, end step
+/// 21.62). At the authors' 50k and 70k it had solved 9% at 200k and 13% at 300k.
+#[test]
+fn rode_learns_to_reach_the_landmark() {
+    let sets = [
+        "td_lambda=0.6",
+        "rollout_length=25",
+        "chunk_length=5",
+        "update_threads=1",
+        "rode_pretrain_steps=20000",
+        "rode_epsilon_anneal_steps=50000",
+    ];
+    learns_on("dcn-2", Variant::Rode, 200_000, &sets);
+}
+
 /// On the continuous twin of dcn-2 at the defaults. This run (seed 0, one update thread, an
 /// evaluation only at the end) measured 78% solved, end step 13.31. The sweep of seeds 0-2 with
 /// evaluations every 100k (which draw from the same generator, so their runs differ from this

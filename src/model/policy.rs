@@ -202,7 +202,8 @@ impl Policy {
     /// The acting distribution of either family for a batch of agent rows: [`Policy::act`], or
     /// epsilon-greedy over the agent Q-network's values. `previous` (the previous actions and 1
     /// inside an episode, 0 at its start, both `[B]`) is what the Q-network reads besides `obs`.
-    /// The third part is each row's role where the roles are chosen (RODE).
+    /// The third part is each row's role where the roles are chosen (RODE). `draws [B,
+    /// draw_width]` (uniform) are the policy's own random numbers; none: drawn here.
     pub fn act_agents(
         &self,
         obs: &Tensor,
@@ -211,6 +212,7 @@ impl Policy {
         hidden: &Tensor,
         previous: Option<(&Tensor, &Tensor)>,
         acting: Acting,
+        draws: Option<&Tensor>,
     ) -> (ActionDist, Tensor, Option<Tensor>) {
         if let Some(actor) = &self.deterministic {
             let (low, high) = (actor.low, actor.high);
@@ -218,13 +220,21 @@ impl Policy {
             return (dist, hidden.shallow_clone(), None);
         }
         match (&self.q, previous) {
-            (Some(q), Some((previous, started))) => q.act(&q.inputs(obs, previous, started), hidden, acting.epsilon),
+            (Some(q), Some((previous, started))) => {
+                q.act(&q.inputs(obs, previous, started), hidden, acting.epsilon, draws)
+            }
             (Some(_), None) => panic!("the agent Q-network reads the previous actions"),
             (None, _) => {
                 let (dist, hidden) = self.act(obs, group, group_index, hidden, acting.gcp_weight);
                 (dist, hidden, None)
             }
         }
+    }
+
+    /// Uniform numbers per agent row that acting draws besides the action's noise (ROMA's role
+    /// samples, RODE's role choices; 0 for every other variant).
+    pub fn draw_width(&self) -> i64 {
+        self.q.as_ref().map_or(0, |q| q.draw_width())
     }
 
     /// Whether acting chooses a role per agent that the rollout keeps (RODE).

@@ -116,6 +116,16 @@ impl QAgent {
         }
     }
 
+    /// Uniform numbers per row that acting draws: a role sample's (ROMA), an exploration test and
+    /// a random role's (RODE).
+    pub fn draw_width(&self) -> i64 {
+        match &self.head {
+            Head::Shared(_) => 0,
+            Head::Roles(roma) => roma.shape.latent_dim,
+            Head::RoleSpaces(_) => 2,
+        }
+    }
+
     /// Width of the state the agent carries from step to step: the GRU's; under RODE also the
     /// role selector's GRU, the role held and the steps since the episode began
     /// (`[h, h_role, role, t]`), so that the runner resets all of it where an episode starts.
@@ -129,18 +139,38 @@ impl QAgent {
     /// The acting distribution for agent rows `inputs [B, in]` and their carried state
     /// `[B, state_width]`: epsilon-greedy over the Q-values (under RODE among the actions of
     /// each agent's role, chosen again every `c` steps, also epsilon-greedily). Returns the
-    /// distribution, the next state and, under RODE, each row's role.
-    pub fn act(&self, inputs: &Tensor, state: &Tensor, epsilon: f64) -> (ActionDist, Tensor, Option<Tensor>) {
-        let Head::RoleSpaces(rode) = &self.head else {
-            let (q, h) = self.step(inputs, state);
-            return (ActionDist::epsilon_greedy(&q, epsilon), h, None);
+    /// distribution, the next state and, under RODE, each row's role. `draws [B, draw_width]`,
+    /// uniform, are the random numbers of the roles (drawn here when not given).
+    pub fn act(
+        &self,
+        inputs: &Tensor,
+        state: &Tensor,
+        epsilon: f64,
+        draws: Option<&Tensor>,
+    ) -> (ActionDist, Tensor, Option<Tensor>) {
+        let rows = inputs.size()[0];
+        let draws = match draws {
+            Some(d) => d.shallow_clone(),
+            None => Tensor::rand([rows, self.draw_width()], (Kind::Float, inputs.device())),
+        };
+        let rode = match &self.head {
+            Head::RoleSpaces(rode) => rode,
+            Head::Roles(roma) => {
+                let h = self.gru.step(&inputs.apply(&self.input).relu(), state);
+                let rho = roma.role(inputs).sample_from(&draws);
+                return (ActionDist::epsilon_greedy(&roma.q(&h, &rho), epsilon), h, None);
+            }
+            Head::Shared(_) => {
+                let (q, h) = self.step(inputs, state);
+                return (ActionDist::epsilon_greedy(&q, epsilon), h, None);
+            }
         };
         let hd = self.hidden_dim;
         let h = self.gru.step(&inputs.apply(&self.input).relu(), &state.narrow(1, 0, hd));
         let h_role = rode.role_step(inputs, &state.narrow(1, hd, hd));
         let (held, t) = (state.select(1, 2 * hd).to_kind(Kind::Int64), state.select(1, 2 * hd + 1));
         let due = t.fmod(rode.shape.interval as f64).eq(0.0);
-        let chosen = rode.choose_roles(&rode.role_values(&h_role), epsilon);
+        let chosen = rode.choose_roles(&rode.role_values(&h_role), epsilon, &draws);
         let roles = chosen.where_self(&due, &held);
         let q = rode.values_of(&h, &roles);
         let dist = ActionDist::epsilon_greedy_within(&q, &rode.allowed(&roles), epsilon);
@@ -370,7 +400,7 @@ mod tests {
             let previous = Tensor::zeros([rows], (Kind::Int64, Device::Cpu));
             let started = Tensor::full([rows], if t == 0 { 0.0 } else { 1.0 }, (Kind::Float, Device::Cpu));
             // Every role drawn at random where a choice is due.
-            let (_, next, role) = agent.act(&agent.inputs(&obs, &previous, &started), &state, 1.0);
+            let (_, next, role) = agent.act(&agent.inputs(&obs, &previous, &started), &state, 1.0, None);
             roles.push(Vec::<i64>::try_from(role.unwrap()).unwrap());
             state = next;
         }
@@ -385,7 +415,7 @@ mod tests {
         let fresh = state.zeros_like();
         let obs = Tensor::randn([rows, 2], (Kind::Float, Device::Cpu));
         let inputs = agent.inputs(&obs, &Tensor::zeros([rows], (Kind::Int64, Device::Cpu)), &fresh.select(1, 0));
-        let (_, next, _) = agent.act(&inputs, &fresh, 0.0);
+        let (_, next, _) = agent.act(&inputs, &fresh, 0.0, None);
         assert_eq!(
             Vec::<f32>::try_from(next.select(1, 2 * 8 + 1)).unwrap(),
             vec![1.0; rows as usize],
@@ -404,7 +434,7 @@ mod tests {
             let obs = Tensor::randn([rows, 2], (Kind::Float, Device::Cpu));
             let zero = Tensor::zeros([rows], (Kind::Float, Device::Cpu));
             let inputs = agent.inputs(&obs, &Tensor::zeros([rows], (Kind::Int64, Device::Cpu)), &zero);
-            let (dist, _, role) = agent.act(&inputs, &state, epsilon);
+            let (dist, _, role) = agent.act(&inputs, &state, epsilon, None);
             let (actions, role) =
                 (Vec::<i64>::try_from(dist.sample()).unwrap(), Vec::<i64>::try_from(role.unwrap()).unwrap());
             for (a, r) in actions.iter().zip(&role) {

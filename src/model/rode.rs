@@ -145,13 +145,16 @@ impl Rode {
     }
 
     /// Epsilon-greedy role choices from `role_q [B, K]`: the best role in use, or with
-    /// probability `epsilon` one of the roles in use drawn uniformly.
-    pub fn choose_roles(&self, role_q: &Tensor, epsilon: f64) -> Tensor {
-        let b = role_q.size()[0];
+    /// probability `epsilon` one of the roles in use drawn uniformly; `draws [B, 2]` uniform
+    /// numbers decide (the first whether to explore, the second which role).
+    pub fn choose_roles(&self, role_q: &Tensor, epsilon: f64, draws: &Tensor) -> Tensor {
         let greedy = role_q.argmax(-1, false);
-        let random =
-            self.roles_in_use.unsqueeze(0).expand([b, self.shape.roles], false).multinomial(1, true).squeeze_dim(-1);
-        let explore = Tensor::rand([b], (Kind::Float, role_q.device())).lt(epsilon);
+        // The k-th role in use, k = floor(u * roles in use): the first whose count of roles in
+        // use up to it exceeds k.
+        let in_use = self.roles_in_use.cumsum(0, Kind::Float);
+        let k = (draws.select(1, 1) * in_use.get(-1)).floor().unsqueeze(-1);
+        let random = in_use.unsqueeze(0).gt_tensor(&k).to_kind(Kind::Int64).argmax(-1, false);
+        let explore = draws.select(1, 0).lt(epsilon);
         random.where_self(&explore, &greedy)
     }
 
@@ -357,7 +360,7 @@ mod tests {
         let h = Tensor::randn([64, 8], (Kind::Float, Device::Cpu));
         let role_q = rode.role_values(&h);
         for epsilon in [0.0, 0.5, 1.0] {
-            let roles = rode.choose_roles(&role_q, epsilon);
+            let roles = rode.choose_roles(&role_q, epsilon, &Tensor::rand([64, 2], (Kind::Float, Device::Cpu)));
             assert!(Vec::<i64>::try_from(&roles).unwrap().iter().all(|&r| r < 2), "epsilon {epsilon}: {roles}");
         }
         let roles = Tensor::from_slice(&[0i64, 1, 0, 1]).repeat([16]);

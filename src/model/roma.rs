@@ -52,6 +52,13 @@ impl RoleDist {
         &self.mean + self.var.sqrt() * self.mean.randn_like()
     }
 
+    /// The sample that uniform numbers `u [.., D]` select: the inverse CDF at `u` in each
+    /// dimension (how acting draws its roles from the rollout's noise).
+    pub fn sample_from(&self, u: &Tensor) -> Tensor {
+        let normal = (u.clamp(1e-7, 1.0 - 1e-7) * 2.0 - 1.0).erfinv() * std::f64::consts::SQRT_2;
+        &self.mean + self.var.sqrt() * normal
+    }
+
     /// Entropy summed over the role's dimensions, `[..]`.
     pub fn entropy(&self) -> Tensor {
         let per_dim = self.var.log() * 0.5 + 0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln());
@@ -281,6 +288,12 @@ mod tests {
         let kl = p.kl(&q).double_value(&[0]);
         assert!((kl - want).abs() < 1e-5, "{kl} against {want}");
         assert!(q.kl(&q).double_value(&[0]).abs() < 1e-6, "KL(q || q) = 0");
+        // Acting's samples: the inverse CDF of uniform numbers (the median is the mean; u =
+        // 0.8413 is one standard deviation above it).
+        let at =
+            |u: f32| Vec::<f32>::try_from(p.sample_from(&Tensor::from_slice(&[u, u]).view([1, 2])).view([-1])).unwrap();
+        assert!(at(0.5).iter().zip([0.0f32, 1.0]).all(|(x, m)| (x - m).abs() < 1e-5), "{:?}", at(0.5));
+        assert!(at(0.841_344_7).iter().zip([1.0f32, 3.0]).all(|(x, m)| (x - m).abs() < 1e-3), "{:?}", at(0.841_344_7));
         let lp = Vec::<f32>::try_from(p.log_prob(&Tensor::from_slice(&[1.0f32, 1.0]).view([1, 2])).view([-1])).unwrap();
         let half_log_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
         assert!((lp[0] as f64 - (-0.5 - half_log_2pi)).abs() < 1e-5, "{lp:?}");

@@ -172,6 +172,7 @@ impl<E: VecEnv> Runner<E> {
         rows: &Rows,
         acting: Acting,
         noise: Option<&Tensor>,
+        draws: Option<&Tensor>,
     ) -> StepOut {
         if self.keeps_history {
             self.advance_window(obs, rows);
@@ -190,7 +191,7 @@ impl<E: VecEnv> Runner<E> {
         let previous = policy.reads_previous_action().then(|| rows.take(&self.last_actions));
         let previous = previous.as_ref().map(|p| (p, &masks));
         let (dist, hidden, roles) =
-            policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, previous, acting);
+            policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, previous, acting, draws);
         // RODE's roles stand where CoS's groups do: kept in the rollout, drawn in traces.
         let group_index = group_index.or(roles);
         let actions = match noise {
@@ -321,8 +322,11 @@ impl<E: VecEnv> Runner<E> {
         let bootstrap_truncated = bootstrap_truncated && !self.info.limit_ends_task;
         let parts = self.parts.clone();
         let mut t = vec![0usize; parts.len()];
-        // Drawn at the first step (not before a stop request can end the collection).
-        let mut noise: Option<Tensor> = None;
+        // Drawn at the first step (not before a stop request can end the collection): the
+        // actions' noise, and the noise of the policy's own draws (ROMA's roles, RODE's role
+        // choices), so that these too are the same whatever order the parts answer in.
+        let mut noise: Option<(Tensor, Option<Tensor>)> = None;
+        let aux_width = policy.draw_width();
         let mut ready: Vec<usize> = (0..parts.len()).collect();
         while t.iter().any(|&t| t < steps) {
             if crate::stop::requested().is_some() {
@@ -337,15 +341,21 @@ impl<E: VecEnv> Runner<E> {
                 let env_rows = Rows::of(&ranges, 1, envs, self.device);
                 let (obs, state) = self.observe();
                 let (obs, state) = (rows.take(&obs), env_rows.take(&state));
-                let dist_noise = {
-                    let noise = noise.get_or_insert_with(|| self.action_noise(&[steps as i64]));
+                let (action_noise, draws) = noise.get_or_insert_with(|| {
+                    let rows = self.rows();
+                    let draws = (aux_width > 0)
+                        .then(|| Tensor::rand([steps as i64, rows, aux_width], (Kind::Float, self.device)));
+                    (self.action_noise(&[steps as i64]), draws)
+                });
+                let of_parts = |noise: &Tensor| {
                     let pieces: Vec<Tensor> = stepping
                         .iter()
                         .map(|(p, r)| noise.get(t[*p] as i64).narrow(0, (r.start * n) as i64, (r.len() * n) as i64))
                         .collect();
                     Tensor::cat(&pieces, 0)
                 };
-                let step = self.policy_step(policy, &obs, &rows, acting, Some(&dist_noise));
+                let (dist_noise, draws) = (of_parts(action_noise), draws.as_ref().map(of_parts));
+                let step = self.policy_step(policy, &obs, &rows, acting, Some(&dist_noise), draws.as_ref());
                 let values = Vec::<f32>::try_from(policy.value(&state))?;
                 let (mut row, mut env_row) = (0i64, 0usize);
                 for (p, r) in &stepping {
@@ -459,7 +469,7 @@ impl<E: VecEnv> Runner<E> {
             while !quota.full() {
                 let (obs, _) = self.observe();
                 let noise = (!greedy).then(|| self.action_noise(&[]));
-                let step = self.policy_step(policy, &obs, &Rows::All, acting, noise.as_ref());
+                let step = self.policy_step(policy, &obs, &Rows::All, acting, noise.as_ref(), None);
                 if let Some(scene) = scene {
                     let per_agent = |t: Option<&Tensor>| -> Result<Vec<i64>> {
                         Ok(match t {
@@ -888,7 +898,8 @@ mod tests {
 
     #[test]
     fn parts_that_answer_in_any_order_make_the_lockstep_rollout() {
-        for variant in [Variant::Mappo, Variant::Cos] {
+        // ROMA and RODE draw roles while acting: from the rollout's noise too.
+        for variant in [Variant::Mappo, Variant::Cos, Variant::Roma, Variant::Rode] {
             let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
             let lockstep = crate::env::cn::CnVecEnv::with_first_index(
                 match scenario.env {
@@ -901,7 +912,7 @@ mod tests {
                 crate::seeding::Stream::Env,
             )
             .unwrap();
-            let config = TrainConfig { variant, context_length: 2, ..Default::default() };
+            let config = TrainConfig { variant, context_length: 2, rode_role_interval: 2, ..Default::default() };
             let vs = VarStore::new(tch::Device::Cpu);
             let policy = Policy::new(&vs.root(), lockstep.info(), &config);
             let mut rollouts = Vec::new();
@@ -909,11 +920,10 @@ mod tests {
             let mut b = Runner::new(Starving::new(&[2, 1, 2]), &policy, 2).unwrap();
             for _ in 0..2 {
                 tch::manual_seed(11);
-                let (r, ep_a) =
-                    a.collect(&policy, 30, Acting { gcp_weight: 1.0, ..Acting::default() }, None, true).unwrap();
+                let acting = Acting { gcp_weight: 1.0, epsilon: 0.5, ..Acting::default() };
+                let (r, ep_a) = a.collect(&policy, 30, acting, None, true).unwrap();
                 tch::manual_seed(11);
-                let (s, ep_b) =
-                    b.collect(&policy, 30, Acting { gcp_weight: 1.0, ..Acting::default() }, None, true).unwrap();
+                let (s, ep_b) = b.collect(&policy, 30, acting, None, true).unwrap();
                 let (mut ep_a, mut ep_b) = (ep_a, ep_b);
                 ep_a.sort_by_key(|e| (e.env_index, e.length));
                 ep_b.sort_by_key(|e| (e.env_index, e.length));
@@ -932,6 +942,7 @@ mod tests {
                 assert_eq!(r.dones, s.dones, "{name}: dones");
                 let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| (a - b).abs() < 1e-4);
                 assert!(close(&r.values, &s.values) && close(&r.next_values, &s.next_values), "{name}: values");
+                assert_eq!(r.group_index, s.group_index, "{name}: groups or roles");
                 if let (Some(x), Some(y)) = (&r.tokens, &s.tokens) {
                     assert!(x.allclose(y, 1e-6, 1e-6, false), "{name}: history tokens");
                     assert_eq!(r.group_index, s.group_index, "{name}: groups");
