@@ -134,7 +134,7 @@ fn qmix_learns_to_reach_the_landmark() {
     learns_on("dcn-2", Variant::Qmix, 200_000, &sets);
 }
 
-/// As QMIX (measured: 100% solved, end step 11.68 at 200k steps, seed 0).
+/// As QMIX (measured: 100% solved, end step 11.62 at 200k steps, seed 0).
 #[test]
 fn roma_learns_to_reach_the_landmark() {
     let sets = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
@@ -142,8 +142,9 @@ fn roma_learns_to_reach_the_landmark() {
 }
 
 /// As QMIX, with a CI-sized first phase: 20k steps of action-representation learning and
-/// epsilon annealed over 50k in each phase (measured, seed 0: 41% solved at 200k, end step
-/// 21.62). At the authors' 50k and 70k it had solved 9% at 200k and 13% at 300k.
+/// epsilon annealed over 50k in each phase (measured, seed 0: 45% solved at 200k, end step
+/// 20.82). At the authors' 50k and 70k it had solved 9% at 200k and 13% at 300k (an earlier
+/// build, whose role choices drew from libtorch's generator step by step).
 #[test]
 fn rode_learns_to_reach_the_landmark() {
     let sets = [
