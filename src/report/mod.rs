@@ -503,7 +503,8 @@ fn draw_groups(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
         let trace = run.dir.join("final_episode").join("groups.csv");
         if trace.exists() {
             let path = out.join(format!("{name}_episode.png"));
-            draw_episode(&trace, &path, &name, &run.config.scenario.env)?;
+            let legend = if run.config.train.variant == Variant::Rode { "role" } else { "group" };
+            draw_episode(&trace, &path, &name, &run.config.scenario.env, legend)?;
             written.push(path);
         }
     }
@@ -547,11 +548,11 @@ pub fn draw_embeddings(dir: &Path, path: &Path, name: &str, roles: bool) -> Resu
     } else {
         format!("{name}: group embeddings z_e (PCA), {} agent-steps", points.len())
     };
-    plot::scatter(path, &title, &points, &centres)
+    plot::scatter(path, &title, &points, &centres, if roles { "agent" } else { "group" })
 }
 
 /// The final traced episode: paths coloured by group, landmarks or the ball in black.
-pub fn draw_episode(trace: &Path, path: &Path, name: &str, env: &EnvConfig) -> Result<()> {
+pub fn draw_episode(trace: &Path, path: &Path, name: &str, env: &EnvConfig, legend: &'static str) -> Result<()> {
     let rows: Vec<GroupRow> = read_csv(trace)?;
     let episode = rows.first().map_or(0, |r| r.episode);
     let rows: Vec<&GroupRow> = rows.iter().filter(|r| r.episode == episode).collect();
@@ -571,6 +572,7 @@ pub fn draw_episode(trace: &Path, path: &Path, name: &str, env: &EnvConfig) -> R
         agents: vec![Vec::new(); agents],
         marks: vec![Vec::new(); marks],
         marks_move: matches!(env, EnvConfig::Grf(_)),
+        legend,
     };
     for r in &rows {
         let (x, y) = (f64::from(r.x), f64::from(r.y));
@@ -581,6 +583,6 @@ pub fn draw_episode(trace: &Path, path: &Path, name: &str, env: &EnvConfig) -> R
         }
     }
     let steps = picture.agents.first().map_or(0, Vec::len);
-    picture.title = format!("{name}: final evaluation episode ({steps} steps), agents coloured by group");
+    picture.title = format!("{name}: final evaluation episode ({steps} steps), agents coloured by {legend}");
     plot::episode(path, &picture)
 }

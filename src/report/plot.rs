@@ -184,7 +184,15 @@ pub fn curves(
 }
 
 /// A scatter of points coloured by group, with larger outlined markers for `centres`.
-pub fn scatter(path: &Path, title: &str, points: &[(f64, f64, usize)], centres: &[(f64, f64, usize)]) -> Result<()> {
+/// A scatter of points coloured by their group, the groups' centres marked and named
+/// `"{legend} {g}"` in the legend (`legend`: what a group is, e.g. "group", "agent").
+pub fn scatter(
+    path: &Path,
+    title: &str,
+    points: &[(f64, f64, usize)],
+    centres: &[(f64, f64, usize)],
+    legend: &str,
+) -> Result<()> {
     if points.is_empty() {
         bail!("no points to draw for {title}");
     }
@@ -215,7 +223,7 @@ pub fn scatter(path: &Path, title: &str, points: &[(f64, f64, usize)], centres: 
                     Circle::new((x, y), 9, BLACK.stroke_width(2)),
                 ])
                 .map_err(plot_error)?
-                .label(format!("group {g}"))
+                .label(format!("{legend} {g}"))
                 .legend(move |(x, y)| Circle::new((x + 8, y), 5, colour(g).filled()));
         }
         if !centres.is_empty() {
@@ -238,6 +246,8 @@ pub struct EpisodePicture {
     pub marks: Vec<Vec<(f64, f64)>>,
     /// Landmarks are fixed (crosses); the ball moves (a path).
     pub marks_move: bool,
+    /// What the agents' colours are: "group" (CoS), "role" (RODE).
+    pub legend: &'static str,
 }
 
 pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
@@ -284,7 +294,7 @@ pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
             chart
                 .draw_series(std::iter::empty::<Circle<(f64, f64), i32>>())
                 .map_err(plot_error)?
-                .label(format!("group {g}"))
+                .label(format!("{} {g}", picture.legend))
                 .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
         }
         if !groups.is_empty() {
