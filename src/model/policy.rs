@@ -71,6 +71,16 @@ impl Acting {
     }
 }
 
+/// What the agent Q-network reads at a step besides the observation, for `B` agent rows: the
+/// previous actions and 1 inside an episode (0 at its start), both `[B]`, and the uniform
+/// numbers `[B, draw_width]` its roles draw from (none: drawn from libtorch's generator).
+#[derive(Clone, Copy)]
+pub struct QStep<'a> {
+    pub previous: &'a Tensor,
+    pub started: &'a Tensor,
+    pub draws: Option<&'a Tensor>,
+}
+
 /// One history token: the observation, the previous action (one-hot when discrete) and the
 /// previous reward.
 pub fn token_dim(info: &EnvInfo) -> i64 {
@@ -200,27 +210,24 @@ impl Policy {
     }
 
     /// The acting distribution of either family for a batch of agent rows: [`Policy::act`], or
-    /// epsilon-greedy over the agent Q-network's values. `previous` (the previous actions and 1
-    /// inside an episode, 0 at its start, both `[B]`) is what the Q-network reads besides `obs`.
-    /// The third part is each row's role where the roles are chosen (RODE). `draws [B,
-    /// draw_width]` (uniform) are the policy's own random numbers; none: drawn here.
+    /// epsilon-greedy over the agent Q-network's values (`q_step`: what it reads besides `obs`).
+    /// The third part is each row's role where the roles are chosen (RODE).
     pub fn act_agents(
         &self,
         obs: &Tensor,
         group: Option<&Tensor>,
         group_index: Option<&Tensor>,
         hidden: &Tensor,
-        previous: Option<(&Tensor, &Tensor)>,
+        q_step: Option<QStep<'_>>,
         acting: Acting,
-        draws: Option<&Tensor>,
     ) -> (ActionDist, Tensor, Option<Tensor>) {
         if let Some(actor) = &self.deterministic {
             let (low, high) = (actor.low, actor.high);
             let dist = ActionDist::Deterministic { action: actor.act(obs), noise_std: acting.noise_std, low, high };
             return (dist, hidden.shallow_clone(), None);
         }
-        match (&self.q, previous) {
-            (Some(q), Some((previous, started))) => {
+        match (&self.q, q_step) {
+            (Some(q), Some(QStep { previous, started, draws })) => {
                 q.act(&q.inputs(obs, previous, started), hidden, acting.epsilon, draws)
             }
             (Some(_), None) => panic!("the agent Q-network reads the previous actions"),

@@ -12,7 +12,7 @@ use crate::env::{
     Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv,
 };
 use crate::model::dist::action_noise;
-use crate::model::policy::{token_dim, Acting, Policy};
+use crate::model::policy::{token_dim, Acting, Policy, QStep};
 use crate::train::gae::ValueNorm;
 
 /// One rollout of T steps of E environments of N agents (B = E * N agent rows).
@@ -189,9 +189,9 @@ impl<E: VecEnv> Runner<E> {
         let masks = rows.take(&self.masks);
         let masked = &hidden_in * masks.unsqueeze(-1);
         let previous = policy.reads_previous_action().then(|| rows.take(&self.last_actions));
-        let previous = previous.as_ref().map(|p| (p, &masks));
+        let q_step = previous.as_ref().map(|previous| QStep { previous, started: &masks, draws });
         let (dist, hidden, roles) =
-            policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, previous, acting, draws);
+            policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, q_step, acting);
         // RODE's roles stand where CoS's groups do: kept in the rollout, drawn in traces.
         let group_index = group_index.or(roles);
         let actions = match noise {
