@@ -148,16 +148,15 @@ impl QAgent {
         epsilon: f64,
         draws: Option<&Tensor>,
     ) -> (ActionDist, Tensor, Option<Tensor>) {
-        let rows = inputs.size()[0];
-        let draws = match draws {
+        let draws = || match draws {
             Some(d) => d.shallow_clone(),
-            None => Tensor::rand([rows, self.draw_width()], (Kind::Float, inputs.device())),
+            None => Tensor::rand([inputs.size()[0], self.draw_width()], (Kind::Float, inputs.device())),
         };
         let rode = match &self.head {
             Head::RoleSpaces(rode) => rode,
             Head::Roles(roma) => {
-                let h = self.gru.step(&inputs.apply(&self.input).relu(), state);
-                let rho = roma.role(inputs).sample_from(&draws);
+                let h = self.recur(inputs, state);
+                let rho = roma.role(inputs).sample_from(&draws());
                 return (ActionDist::epsilon_greedy(&roma.q(&h, &rho), epsilon), h, None);
             }
             Head::Shared(_) => {
@@ -166,11 +165,11 @@ impl QAgent {
             }
         };
         let hd = self.hidden_dim;
-        let h = self.gru.step(&inputs.apply(&self.input).relu(), &state.narrow(1, 0, hd));
+        let h = self.recur(inputs, &state.narrow(1, 0, hd));
         let h_role = rode.role_step(inputs, &state.narrow(1, hd, hd));
         let (held, t) = (state.select(1, 2 * hd).to_kind(Kind::Int64), state.select(1, 2 * hd + 1));
         let due = t.fmod(rode.shape.interval as f64).eq(0.0);
-        let chosen = rode.choose_roles(&rode.role_values(&h_role), epsilon, &draws);
+        let chosen = rode.choose_roles(&rode.role_values(&h_role), epsilon, &draws());
         let roles = chosen.where_self(&due, &held);
         let q = rode.values_of(&h, &roles);
         let dist = ActionDist::epsilon_greedy_within(&q, &rode.allowed(&roles), epsilon);
@@ -210,8 +209,13 @@ impl QAgent {
 
     /// One step: `inputs [B, in]`, `hidden [B, H]` -> `(Q [B, A], hidden' [B, H])`.
     pub fn step(&self, inputs: &Tensor, hidden: &Tensor) -> (Tensor, Tensor) {
-        let h = self.gru.step(&inputs.apply(&self.input).relu(), hidden);
+        let h = self.recur(inputs, hidden);
         (self.values(&h, inputs, None).0, h)
+    }
+
+    /// The GRU's next state from `inputs [B, in]` and its state `hidden [B, H]`.
+    fn recur(&self, inputs: &Tensor, hidden: &Tensor) -> Tensor {
+        self.gru.step(&inputs.apply(&self.input).relu(), hidden)
     }
 
     /// Q-values along whole sequences from a zero state: `inputs [L, B, in]`, `masks [L, B]`

@@ -249,12 +249,8 @@ impl QLearner {
         if rode.is_clustered() {
             return None;
         }
-        let (l, m) = (batch.steps, batch.episodes);
         // A step's next observation is in the buffer where the next step exists.
-        let next_exists = Tensor::cat(
-            &[batch.present.narrow(0, 1, l - 1), Tensor::zeros([1, m], (Kind::Float, batch.valid.device()))],
-            0,
-        );
+        let next_exists = of_next_step(&batch.present);
         let loss = learning.encoder.loss(&batch.obs, &batch.actions, &batch.rewards, &next_exists);
         learning.encoder_opt.zero_grad();
         loss.backward();
@@ -349,8 +345,7 @@ fn role_steps(rewards: &Tensor, terminated: &Tensor, valid: &Tensor, present: &T
     let intervals = |t: &Tensor| {
         Tensor::cat(&[t.shallow_clone(), Tensor::zeros([lr * c - l, m], (t.kind(), device))], 0).view([lr, c, m])
     };
-    let present_at = present.index_select(0, &at);
-    let next_valid = Tensor::cat(&[present_at.narrow(0, 1, lr - 1), Tensor::zeros([1, m], (Kind::Float, device))], 0);
+    let next_valid = of_next_step(&present.index_select(0, &at));
     let terminal = intervals(terminated).amax([1], false);
     RoleSteps {
         rewards: intervals(rewards).sum_dim_intlist(1i64, false, Kind::Float),
@@ -359,6 +354,14 @@ fn role_steps(rewards: &Tensor, terminated: &Tensor, valid: &Tensor, present: &T
         next_valid,
         at,
     }
+}
+
+/// `mask [L, ..]` one step on: row t is row t + 1's, the last row 0 (no step follows it).
+fn of_next_step(mask: &Tensor) -> Tensor {
+    let l = mask.size()[0];
+    let mut last = mask.size();
+    last[0] = 1;
+    Tensor::cat(&[mask.narrow(0, 1, l - 1), Tensor::zeros(last.as_slice(), (mask.kind(), mask.device()))], 0)
 }
 
 /// The value of the next step's action under the target network: the online network's greedy
