@@ -205,7 +205,8 @@ impl QLearner {
         let roles = match (agent.roma(), &unrolled.roles) {
             (Some(roma), Some((role, rho, entering))) => {
                 let inferred = roma.inferred(entering, &inputs);
-                Some(roma.losses(role, &inferred, rho, &batch.valid, n, config))
+                // Over every step that exists: a cut episode's last step has a role, not a target.
+                Some(roma.losses(role, &inferred, rho, &batch.present, n, config))
             }
             _ => None,
         };
