@@ -914,7 +914,14 @@ mod tests {
             .unwrap();
             let config = TrainConfig { variant, context_length: 2, rode_role_interval: 2, ..Default::default() };
             let vs = VarStore::new(tch::Device::Cpu);
+            tch::manual_seed(5);
             let policy = Policy::new(&vs.root(), lockstep.info(), &config);
+            if let Some(rode) = policy.q.as_ref().and_then(|q| q.rode()) {
+                // Until the clustering every action (and every role) has the same value: exact
+                // ties that rounding breaks, and differently for batches of different sizes. The
+                // order of the parts may only change what the draws do, so the draws must decide.
+                rode.cluster(&Tensor::randn(rode.action_repr.size(), (Kind::Float, tch::Device::Cpu)));
+            }
             let mut rollouts = Vec::new();
             let mut a = Runner::new(lockstep, &policy, 2).unwrap();
             let mut b = Runner::new(Starving::new(&[2, 1, 2]), &policy, 2).unwrap();
