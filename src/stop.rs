@@ -48,6 +48,22 @@ pub fn requested() -> Option<i32> {
     }
 }
 
+/// `SIGINT` or `SIGTERM`, the stop signals' names.
+pub fn name(signal: i32) -> &'static str {
+    if signal == libc::SIGTERM {
+        "SIGTERM"
+    } else {
+        "SIGINT"
+    }
+}
+
+/// Whether a child `cos-grf` process ended on a stop signal: at its last update, as its
+/// handler ends it (130, 143), or killed by one before the handler was installed.
+pub fn ended_by_stop(status: &std::process::ExitStatus) -> bool {
+    use std::os::unix::process::ExitStatusExt;
+    matches!(status.code(), Some(130 | 143)) || matches!(status.signal(), Some(libc::SIGINT | libc::SIGTERM))
+}
+
 /// What collecting returns when a stop was asked for midway (the partial rollout is dropped: the
 /// learner is as the last finished update left it).
 #[derive(Debug)]

@@ -2,13 +2,17 @@
 //! sweeps that complete an interrupted grid, real PNG files, and CSV columns as the README
 //! documents them.
 
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
 
 use cos_grf::config::Variant;
 use cos_grf::report::{self, plot};
 use cos_grf::scenario::Scenario;
 use cos_grf::train::{checkpoint::CheckpointMeta, EvalRow, RunConfig};
+
+mod common;
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("cos-grf-report-{name}-{}", std::process::id()));
@@ -249,6 +253,78 @@ fn an_interrupted_sweep_runs_only_what_is_missing() {
     ]);
     assert!(!ok && text.contains("eval_episodes = 4 there, 5 here"), "{text}");
     std::fs::remove_dir_all(root).unwrap();
+}
+
+/// A stop signal stops a sweep's running run at its last update, starts no other, and says how
+/// to resume; the same sweep then resumes the run. The signal reaches the sweep alone (`kill
+/// -INT`, as a scheduler or a script sends it) or its whole process group (a terminal's Ctrl-C):
+/// a run that got the SIGINT itself ignores the SIGTERM the sweep passes on.
+#[test]
+fn a_signalled_sweep_stops_its_runs_at_their_last_update_and_resumes_them() {
+    for to_group in [false, true] {
+        let root = temp_dir(&format!("sweep-stop-{to_group}"));
+        let out = root.to_str().unwrap();
+        let sweep = |steps: &str| {
+            let args = ["sweep", "dcn-2", "--variants", "mappo", "--seeds", "0,1", "--parallel", "1", "--steps", steps];
+            Command::new(env!("CARGO_BIN_EXE_cos-grf"))
+                .args(args)
+                .args(["--set", "eval_interval=100000000", "--set", "eval_episodes=4", "--out", out])
+                .process_group(0)
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        };
+        let seed0 = root.join("dcn-2/mappo/seed0");
+        let mut child = sweep("100000000");
+        let started = Instant::now();
+        while common::csv_rows(&seed0.join("train.csv")).len() < 2 {
+            assert!(child.try_wait().unwrap().is_none(), "the sweep ended before its run logged two updates");
+            assert!(started.elapsed() < Duration::from_secs(120), "no two rows in {} after 120 s", seed0.display());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let runs = common::children_of(child.id());
+        assert_eq!(runs.len(), 1, "one run at a time");
+        let pid = child.id() as i32;
+        // SAFETY: signalling the sweep we started (or its process group, which we created).
+        unsafe { libc::kill(if to_group { -pid } else { pid }, libc::SIGINT) };
+        let waited = Instant::now();
+        while child.try_wait().unwrap().is_none() {
+            if waited.elapsed() > Duration::from_secs(120) {
+                let _ = child.kill();
+                panic!("the sweep did not stop within 120 s of the signal");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let output = child.wait_with_output().unwrap();
+        let text = format!("{}{}", String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
+        assert_eq!(output.status.code(), Some(130), "{text}");
+        assert!(!common::alive(runs[0]), "the run ended with the sweep");
+        assert!(text.contains(&format!("stopped {}", seed0.display())), "{text}");
+        let said = "1 runs stopped at their last update, 1 not started; run the same sweep again";
+        assert!(text.contains(said), "{text}");
+        assert!(!root.join("dcn-2/mappo/seed1").exists(), "no run started after the signal");
+        let log = std::fs::read_to_string(seed0.join("train.log")).unwrap();
+        let by = if to_group { "stopped by SIGINT" } else { "stopped by SIGTERM" };
+        assert!(log.contains(by) && log.contains("checkpoint written"), "{log}");
+        let meta = std::fs::read_to_string(seed0.join("checkpoints/latest.toml")).unwrap();
+        let meta: toml::Table = toml::from_str(&meta).unwrap();
+        let step = meta["step"].as_integer().unwrap() as u64;
+        let last_row: u64 = common::csv_rows(&seed0.join("train.csv")).last().unwrap()[0].parse().unwrap();
+        assert_eq!(step, last_row, "the checkpoint is the last logged update");
+        assert!(!meta["finished"].as_bool().unwrap());
+
+        // The same sweep, to one more update of seed 0 (16 environments x 100 steps), resumes it.
+        let per_update = Scenario::load("dcn-2").unwrap().train.unwrap().steps_per_update();
+        let output = sweep(&(step + per_update).to_string()).wait_with_output().unwrap();
+        let text = format!("{}{}", String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
+        assert!(output.status.success(), "{text}");
+        assert!(text.contains(&format!("resume  {}", seed0.display())), "{text}");
+        let steps: Vec<u64> =
+            common::csv_rows(&seed0.join("train.csv")).iter().map(|r| r[0].parse().unwrap()).collect();
+        assert_eq!(steps.last(), Some(&(step + per_update)), "{steps:?}");
+        std::fs::remove_dir_all(root).unwrap();
+    }
 }
 
 /// The column lists the README documents, by file name: the backticked list after the list item

@@ -1,8 +1,9 @@
 //! `cos-grf sweep`: the grid of variants x seeds of one scenario, one run folder each
 //! (`OUT/SCENARIO/VARIANT/seedS`, as `train` makes them), run as `cos-grf train` child processes,
 //! at most P at a time. Finished runs are skipped, unfinished ones resumed, so a sweep that was
-//! interrupted is completed by starting it again. With `--ray` the same runs go to a Ray
-//! cluster as jobs (`ray.rs`).
+//! interrupted is completed by starting it again. A stop signal (Ctrl-C, SIGTERM) stops every
+//! running run at its last update, as `train` stops, and starts no more. With `--ray` the same
+//! runs go to a Ray cluster as jobs (`ray.rs`).
 
 pub mod ray;
 
@@ -105,12 +106,25 @@ impl SweepSpec {
         let exe = std::env::current_exe().context("cannot find the cos-grf executable")?;
         let todo: Vec<&Cell> = cells.iter().filter(|c| c.todo != Todo::Skip).collect();
         announce_skips(&cells);
+        crate::stop::install();
         let (total, started) = (todo.len(), Instant::now());
         let mut queue = todo.into_iter();
         let mut running: Vec<(&Cell, Child)> = Vec::new();
-        let (mut done, mut failed) = (0, Vec::new());
+        let (mut done, mut failed, mut stopped) = (0, Vec::new(), Vec::new());
+        let mut forwarded = false;
         loop {
-            while running.len() < self.parallel {
+            let signal = crate::stop::requested();
+            if let (Some(_), false) = (signal, forwarded) {
+                // SIGTERM, whatever the sweep received: a run that got the terminal's Ctrl-C
+                // already ignores it (only a second SIGINT ends a run at once), and any other
+                // run stops at its last update.
+                for (_, child) in &running {
+                    // SAFETY: signalling a child this sweep started and has not reaped.
+                    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+                }
+                forwarded = true;
+            }
+            while running.len() < self.parallel && signal.is_none() {
                 let Some(cell) = queue.next() else { break };
                 let child = self.spawn(&exe, cell)?;
                 let how = if cell.todo == Todo::Fresh { "train " } else { "resume" };
@@ -131,6 +145,12 @@ impl SweepSpec {
                         let elapsed = started.elapsed().as_secs_f64();
                         if status.success() {
                             println!("done    {} [{done}/{total}, {elapsed:.0} s]", cell.dir.display());
+                        } else if crate::stop::ended_by_stop(&status) {
+                            println!(
+                                "stopped {} ({status}; resumable from its last checkpoint) [{done}/{total}]",
+                                cell.dir.display()
+                            );
+                            stopped.push(cell.dir.display().to_string());
                         } else {
                             println!("FAILED  {} ({status}; see its log) [{done}/{total}]", cell.dir.display());
                             failed.push(cell.dir.display().to_string());
@@ -139,8 +159,29 @@ impl SweepSpec {
                 }
             }
         }
+        let unstarted = total - done;
         if !failed.is_empty() {
             bail!("{} of {total} runs failed: {}", failed.len(), failed.join(", "));
+        }
+        if let Some(signal) = crate::stop::requested() {
+            return Err(crate::stop::Stopped {
+                signal,
+                message: format!(
+                    "sweep stopped by {}: {} runs stopped at their last update, {unstarted} not started; run the same \
+                     sweep again to resume them",
+                    crate::stop::name(signal),
+                    stopped.len()
+                ),
+            }
+            .into());
+        }
+        if !stopped.is_empty() {
+            bail!(
+                "{} of {total} runs were stopped by a signal before their budget ({}): run the same sweep again to \
+                 resume them",
+                stopped.len(),
+                stopped.join(", ")
+            );
         }
         Ok(())
     }

@@ -600,7 +600,7 @@ fn stop_run(
     signal: i32,
 ) -> anyhow::Error {
     progress.finish_and_clear();
-    let name = if signal == libc::SIGTERM { "SIGTERM" } else { "SIGINT" };
+    let name = crate::stop::name(signal);
     let meta = CheckpointMeta { finished: false, ..meta.clone() };
     if let Err(e) = checkpoint::save(dir, &learner.vs, learner.extra_state(), &meta) {
         return e.context(format!("stopped by {name}, but the checkpoint could not be written"));
