@@ -83,7 +83,7 @@ impl ActionDist {
     /// best allowed action, or with probability `epsilon` one of them uniformly (RODE's roles).
     pub fn epsilon_greedy_within(q: &Tensor, allowed: &Tensor, epsilon: f64) -> ActionDist {
         let actions = q.size()[1];
-        let masked: Tensor = q + (allowed - 1.0) * 1e9;
+        let masked = only_allowed(q, allowed);
         let greedy = masked.argmax(-1, false).one_hot(actions).to_kind(Kind::Float);
         let uniform = allowed / allowed.sum_dim_intlist(-1i64, true, Kind::Float);
         let probs = greedy * (1.0 - epsilon) + uniform * epsilon;
@@ -167,6 +167,16 @@ impl ActionDist {
     }
 }
 
+/// A value for actions (or roles) that may not be chosen: far below any real value, finite so
+/// that no arithmetic turns it into NaN.
+pub const EXCLUDED: f64 = -1e9;
+
+/// `values [.., K]` where `allowed [.., K]` (1 or 0, broadcast) is 1, [`EXCLUDED`] added where it
+/// is 0, so that a maximum over them is one among the allowed.
+pub fn only_allowed(values: &Tensor, allowed: &Tensor) -> Tensor {
+    values + (1.0 - allowed) * EXCLUDED
+}
+
 /// The noise of [`ActionDist::sample_from`] for `rows` rows behind the `lead` dimensions:
 /// uniform for categorical actions (`dim` none), standard normal `[.., rows, dim]` for Gaussian.
 pub fn action_noise(dim: Option<i64>, lead: &[i64], rows: i64, device: tch::Device) -> Tensor {
@@ -202,6 +212,22 @@ mod tests {
         // With epsilon = 1 every action is as likely.
         let ActionDist::Categorical { log_probs } = ActionDist::epsilon_greedy(&q, 1.0) else { unreachable!() };
         assert!(log_probs.exp().allclose(&Tensor::full([2, 4], 0.25, (Kind::Float, Device::Cpu)), 1e-6, 1e-6, false));
+    }
+
+    #[test]
+    fn epsilon_greedy_within_chooses_only_among_the_allowed_actions() {
+        // The best action (1) is not allowed in the first row: the best allowed (2) is greedy,
+        // and exploration spreads over the three allowed only.
+        let q = Tensor::from_slice(&[1.0f32, 5.0, 3.0, 2.0, 1.0, 5.0, 3.0, 2.0]).view([2, 4]);
+        let allowed = Tensor::from_slice(&[1.0f32, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]).view([2, 4]);
+        let dist = ActionDist::epsilon_greedy_within(&q, &allowed, 0.3);
+        let ActionDist::Categorical { log_probs } = &dist else { unreachable!() };
+        let want = Tensor::from_slice(&[0.1f32, 0.0, 0.8, 0.1, 0.075, 0.775, 0.075, 0.075]).view([2, 4]);
+        assert!(log_probs.exp().allclose(&want, 1e-6, 1e-6, false), "{}", log_probs.exp());
+        assert_eq!(Vec::<i64>::try_from(dist.mode()).unwrap(), vec![2, 1]);
+        let masked = only_allowed(&q, &allowed);
+        assert!(masked.double_value(&[0, 1]) < EXCLUDED / 2.0, "{masked}");
+        assert_eq!(masked.double_value(&[0, 2]), 3.0);
     }
 
     #[test]

@@ -15,6 +15,7 @@
 
 use tch::{nn, nn::Module, Kind, Tensor};
 
+use super::dist::only_allowed;
 use super::gru::GruCell;
 use super::layers::Layers;
 use super::qnet::linear;
@@ -69,10 +70,6 @@ pub struct Rode {
     hidden: i64,
     n_actions: i64,
 }
-
-/// A value for roles and actions that may not be chosen: far below any real value, finite so
-/// that no arithmetic turns it into NaN.
-const EXCLUDED: f64 = -1e9;
 
 impl Rode {
     pub fn new(p: nn::Path, input_dim: i64, hidden: i64, n_actions: i64, shape: RodeShape) -> Rode {
@@ -129,11 +126,10 @@ impl Rode {
     }
 
     /// The role values from the selector's state `h_role [.., H]`: `[.., K]`, roles without
-    /// actions at [`EXCLUDED`].
+    /// actions excluded ([`only_allowed`]).
     pub fn role_values(&self, h_role: &Tensor) -> Tensor {
         let q = self.selector.forward(h_role).matmul(&self.role_latent.tr());
-        let unused = (1.0 - &self.roles_in_use) * EXCLUDED;
-        q + unused
+        only_allowed(&q, &self.roles_in_use)
     }
 
     /// `[.., A]` 1 where an action is in the space of each row's role `roles [..]`.
@@ -144,12 +140,13 @@ impl Rode {
         flat.view(shape.as_slice())
     }
 
-    /// `q [.., A]` with the actions outside each row's role `roles [..]` at [`EXCLUDED`], so
-    /// that a maximum over them is one within the role (a role without actions keeps all).
+    /// `q [.., A]` with the actions outside each row's role `roles [..]` excluded
+    /// ([`only_allowed`]), so that a maximum over them is one within the role (a role without
+    /// actions keeps all).
     pub fn within_roles(&self, q: &Tensor, roles: &Tensor) -> Tensor {
         let allowed = self.allowed(roles);
         let none = allowed.sum_dim_intlist(-1i64, true, Kind::Float).eq(0.0).to_kind(Kind::Float);
-        q + (1.0 - allowed.maximum(&none)) * EXCLUDED
+        only_allowed(q, &allowed.maximum(&none))
     }
 
     /// Epsilon-greedy role choices from `role_q [B, K]`: the best role in use, or with
