@@ -213,3 +213,19 @@ fn eval_without_a_scenario_uses_the_one_the_checkpoint_records() {
     assert!(!random.status.success(), "--random without a scenario is refused");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_quiet_resumed_value_based_run_says_its_replay_buffer_starts_empty() {
+    let dir = std::env::temp_dir().join(format!("cos-grf-cli-buffer-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let run_dir = dir.to_str().unwrap();
+    // One update of dcn-2 (16 environments x 100 steps), then one more after a resume.
+    let fresh = cos_grf(&["train", "dcn-2", "--variant", "vdn", "--steps", "1600", "--quiet", "--run-dir", run_dir]);
+    assert!(fresh.status.success(), "{}", text(&fresh.stderr));
+    assert!(!text(&fresh.stderr).contains("replay buffer"), "a quiet fresh run prints nothing of it");
+    let resumed = cos_grf(&["train", "--resume", run_dir, "--steps", "3200", "--quiet"]);
+    let err = text(&resumed.stderr);
+    assert!(resumed.status.success(), "{err}");
+    assert!(err.contains("replay buffer: up to 5000 episodes") && err.contains("this resumed run refills it"), "{err}");
+    std::fs::remove_dir_all(dir).unwrap();
+}

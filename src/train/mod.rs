@@ -500,10 +500,14 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         eval_rows = read_csv::<EvalRow>(&eval_csv)?.into_iter().filter(|r| r.step <= saved.step).collect();
         meta = CheckpointMeta { segments: saved.segments + 1, finished: false, ..saved };
     }
-    match (&learner.trainer, quiet) {
-        (Trainer::Q(_), false) => eprintln!("{}", replay::describe_buffer(&info, config, segment > 0)),
-        (Trainer::Ddpg(_), false) => eprintln!("{}", transitions::describe_buffer(&info, config, segment > 0)),
-        _ => {}
+    // A resumed run says that its buffer starts empty even when quiet: a sweep's runs are, and
+    // their logs are where the loss of the buffer is looked for.
+    if !quiet || segment > 0 {
+        match &learner.trainer {
+            Trainer::Q(_) => eprintln!("{}", replay::describe_buffer(&info, config, segment > 0)),
+            Trainer::Ddpg(_) => eprintln!("{}", transitions::describe_buffer(&info, config, segment > 0)),
+            _ => {}
+        }
     }
     let mut runner = Runner::new(env, &learner.policy, config.context_length as i64)?;
     let total_updates = config.total_updates();
