@@ -307,12 +307,7 @@ fn a_signalled_sweep_stops_its_runs_at_their_last_update_and_resumes_them() {
         let log = std::fs::read_to_string(seed0.join("train.log")).unwrap();
         let by = if to_group { "stopped by SIGINT" } else { "stopped by SIGTERM" };
         assert!(log.contains(by) && log.contains("checkpoint written"), "{log}");
-        let meta = std::fs::read_to_string(seed0.join("checkpoints/latest.toml")).unwrap();
-        let meta: toml::Table = toml::from_str(&meta).unwrap();
-        let step = meta["step"].as_integer().unwrap() as u64;
-        let last_row: u64 = common::csv_rows(&seed0.join("train.csv")).last().unwrap()[0].parse().unwrap();
-        assert_eq!(step, last_row, "the checkpoint is the last logged update");
-        assert!(!meta["finished"].as_bool().unwrap());
+        let step = common::unfinished_checkpoint_at_last_row(&seed0);
 
         // The same sweep, to one more update of seed 0 (16 environments x 100 steps), resumes it.
         let per_update = Scenario::load("dcn-2").unwrap().train.unwrap().steps_per_update();

@@ -89,6 +89,12 @@ pub fn assert_stopped_cleanly(out: &Output, dir: &Path, code: i32) -> u64 {
     assert_eq!(out.status.code(), Some(code), "{stderr}");
     let resume = format!("cos-grf train --resume {}", dir.display());
     assert!(stderr.contains("checkpoint written") && stderr.contains(&resume), "{stderr}");
+    unfinished_checkpoint_at_last_row(dir)
+}
+
+/// Checks that `dir`'s checkpoint is unfinished and at the step of its last `train.csv` row;
+/// returns that step.
+pub fn unfinished_checkpoint_at_last_row(dir: &Path) -> u64 {
     let meta = std::fs::read_to_string(dir.join("checkpoints/latest.toml")).unwrap();
     let meta: toml::Table = toml::from_str(&meta).unwrap();
     let checkpoint_step = meta["step"].as_integer().unwrap() as u64;
