@@ -218,24 +218,26 @@ impl QAgent {
         self.gru.step(&inputs.apply(&self.input).relu(), hidden)
     }
 
-    /// Q-values along whole sequences from a zero state: `inputs [L, B, in]`, `masks [L, B]`
-    /// (0 where an episode starts) -> `[L, B, A]`. The input layer runs on every step at once;
-    /// only the recurrence goes step by step.
-    pub fn unroll(&self, inputs: &Tensor, masks: &Tensor) -> Tensor {
-        self.unroll_with_roles(inputs, masks, None).q
+    /// Q-values along replayed episodes from a zero state: `inputs [L, B, in]`, row `b` inside
+    /// its episode for its first `lengths[b]` steps, longest first -> `[L, B, A]` (past a row's
+    /// length, the values of a zero state). The input layer runs on every step at once; only the
+    /// recurrence goes step by step, over the rows still inside.
+    pub fn unroll(&self, inputs: &Tensor, lengths: &[i64]) -> Tensor {
+        self.unroll_with_roles(inputs, lengths, None).q
     }
 
     /// As [`QAgent::unroll`], with the roles behind the Q-values (ROMA), or with the roles
     /// `taken [L, B]` and the role selector's values (RODE; its recurrence starts from zero at
     /// step 0, as every replayed episode does).
-    pub fn unroll_with_roles(&self, inputs: &Tensor, masks: &Tensor, taken: Option<&Tensor>) -> Unrolled {
+    pub fn unroll_with_roles(&self, inputs: &Tensor, lengths: &[i64], taken: Option<&Tensor>) -> Unrolled {
         let b = inputs.size()[1];
         let x = inputs.apply(&self.input).relu();
         let h0 = Tensor::zeros([b, self.hidden_dim], (Kind::Float, inputs.device()));
-        let (outs, entering) = self.gru.unroll(&x, &h0, Some(masks));
+        let (outs, entering) = self.gru.unroll_ragged(&x, &h0, lengths, self.roma().is_some());
         let (q, roles) = self.values(&outs, inputs, taken);
         let role_q = self.rode().map(|rode| rode.role_values(&rode.role_unroll(inputs)));
-        Unrolled { q, roles: roles.map(|(role, rho)| (role, rho, Tensor::stack(&entering, 0))), role_q }
+        let roles = roles.map(|(role, rho)| (role, rho, entering.expect("asked for ROMA")));
+        Unrolled { q, roles, role_q }
     }
 }
 
@@ -448,13 +450,15 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let agent = QAgent::new(vs.root(), 4, 3, 2, 8, Roles::None);
         let inputs = Tensor::randn([5, 6, 9], (Kind::Float, Device::Cpu));
-        let masks = Tensor::ones([5, 6], (Kind::Float, Device::Cpu));
-        let _ = masks.get(3).narrow(0, 0, 2).fill_(0.0);
-        let unrolled = agent.unroll(&inputs, &masks);
+        let lengths = [5, 5, 3, 3, 1, 1];
+        let unrolled = agent.unroll(&inputs, &lengths);
         let mut h = Tensor::zeros([6, 8], (Kind::Float, Device::Cpu));
         for t in 0..5 {
-            let (q, h2) = agent.step(&inputs.get(t), &(&h * masks.get(t).unsqueeze(-1)));
-            assert!(q.allclose(&unrolled.get(t), 1e-5, 1e-6, false), "step {t}");
+            let (q, h2) = agent.step(&inputs.get(t), &h);
+            for (row, &len) in lengths.iter().enumerate().filter(|(_, &len)| t < len) {
+                let got = unrolled.get(t).get(row as i64);
+                assert!(q.get(row as i64).allclose(&got, 1e-5, 1e-6, false), "step {t} row {row} (length {len})");
+            }
             h = h2;
         }
     }

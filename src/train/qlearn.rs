@@ -186,12 +186,12 @@ impl QLearner {
         let _ = started.get(0).fill_(0.0);
         let previous = batch.actions.roll([1], [0]);
         let inputs = agent.inputs(&batch.obs, &previous, &started);
-        let no_resets = started.ones_like();
+        let rows: Vec<i64> = batch.lengths.iter().flat_map(|&len| std::iter::repeat_n(len, n as usize)).collect();
         let taken = batch.roles.as_ref();
-        let unrolled = agent.unroll_with_roles(&inputs, &no_resets, taken);
+        let unrolled = agent.unroll_with_roles(&inputs, &rows, taken);
         let q = unrolled.q;
         let q_taken = q.gather(-1, &batch.actions.unsqueeze(-1), false).squeeze_dim(-1);
-        let target = tch::no_grad(|| self.target_agent.unroll_with_roles(&inputs, &no_resets, taken));
+        let target = tch::no_grad(|| self.target_agent.unroll_with_roles(&inputs, &rows, taken));
         let q_tot_next = tch::no_grad(|| {
             let (online, target) = match (agent.rode(), taken) {
                 (Some(rode), Some(taken)) if config.rode_target_actions == RodeTargets::Role => {
@@ -459,10 +459,9 @@ mod tests {
         let mut learner = QLearner::new(&vs, &info(), &config);
         let agent = policy.q.as_ref().unwrap();
         let inputs = Tensor::randn([6, 4, 5 + 4 + 2], (Kind::Float, Device::Cpu));
-        let masks = Tensor::ones([6, 4], (Kind::Float, Device::Cpu));
         let state = Tensor::randn([6 * 2, 11], (Kind::Float, Device::Cpu));
         let tot = |a: &QAgent, m: &dyn Mixer| {
-            tch::no_grad(|| m.mix(&a.unroll(&inputs, &masks).amax([-1], false).view([12, 2]), &state))
+            tch::no_grad(|| m.mix(&a.unroll(&inputs, &[6; 4]).amax([-1], false).view([12, 2]), &state))
         };
         let online = tot(agent, learner.mixer.as_ref());
         assert!(online.equal(&tot(&learner.target_agent, learner.target_mixer.as_ref())));

@@ -155,7 +155,9 @@ impl ReplayBuffer {
         }
         let order = Tensor::randperm(self.episodes.len() as i64, (Kind::Int64, Device::Cpu));
         let picked = Vec::<i64>::try_from(order.narrow(0, 0, batch as i64)).expect("indices");
-        let episodes: Vec<&Episode> = picked.iter().map(|&i| &self.episodes[i as usize]).collect();
+        let mut episodes: Vec<&Episode> = picked.iter().map(|&i| &self.episodes[i as usize]).collect();
+        // Longest first, so that the recurrence over the batch can drop the finished ones.
+        episodes.sort_by_key(|e| std::cmp::Reverse(e.len()));
         Some(Batch::of(&episodes, device))
     }
 }
@@ -182,6 +184,8 @@ pub struct Batch {
     pub valid: Tensor,
     /// `[L, M]` 1 where a step exists (0 in the padding)
     pub present: Tensor,
+    /// Each episode's steps, `M` of them (the steps `present` marks)
+    pub lengths: Vec<i64>,
 }
 
 impl Batch {
@@ -229,6 +233,7 @@ impl Batch {
             terminated: on(Tensor::from_slice(&terminated).view([l, m])),
             valid: on(Tensor::from_slice(&valid).view([l, m])),
             present: on(Tensor::from_slice(&present).view([l, m])),
+            lengths: episodes.iter().map(|e| e.len() as i64).collect(),
         }
     }
 }
@@ -314,6 +319,21 @@ pub(crate) mod tests {
         assert!(batch.roles.is_none(), "no roles without RODE");
         assert_eq!(column(&batch.obs.squeeze_dim(-1), 2), vec![4.0, 6.0, 8.0, 0.0]);
         assert_eq!(column(&batch.rewards, 1), vec![-1.0, -3.0, -5.0, -7.0]);
+        assert_eq!(batch.lengths, vec![2, 4, 3]);
+    }
+
+    #[test]
+    fn a_sampled_batch_puts_the_longest_episodes_first() {
+        let mut buffer = ReplayBuffer::new(3);
+        for episode in EpisodeAssembler::default().absorb(&rollout()).unwrap() {
+            buffer.push(episode);
+        }
+        for _ in 0..5 {
+            let batch = buffer.sample(3, Device::Cpu).unwrap();
+            assert_eq!(batch.lengths, vec![4, 3, 2]);
+            let present = Vec::<f32>::try_from(batch.present.sum_dim_intlist([0i64].as_slice(), false, Kind::Float));
+            assert_eq!(present.unwrap(), vec![4.0, 3.0, 2.0], "the lengths are the steps that exist");
+        }
     }
 
     #[test]
