@@ -75,6 +75,10 @@ pub enum Command {
         /// for watching a study. The table then says at which step each cell stands.
         #[arg(long)]
         include_unfinished: bool,
+        /// Report the runs' greedy evaluations: `eval_greedy.csv` (written by runs trained with
+        /// `--set eval_both=true`), or `eval.csv` for runs trained with `eval_greedy = true`.
+        #[arg(long)]
+        greedy: bool,
     },
     /// Benchmarks that print figures and ratios against peers measured in the same run.
     #[command(subcommand)]
@@ -309,8 +313,8 @@ pub fn run(cli: Cli) -> Result<()> {
             let ray = ray.map(|address| crate::sweep::ray::RayOptions { address, retries });
             crate::sweep::SweepSpec { scenario, variants, seeds, parallel, steps, sets: set, out, device, ray }.run()
         }
-        Command::Report { dirs, out, vs, include_unfinished } => {
-            for path in crate::report::write(&dirs, &out, vs.as_deref(), include_unfinished)? {
+        Command::Report { dirs, out, vs, include_unfinished, greedy } => {
+            for path in crate::report::write(&dirs, &out, vs.as_deref(), include_unfinished, greedy)? {
                 println!("wrote {}", path.display());
             }
             Ok(())
@@ -418,7 +422,7 @@ fn run_train(args: TrainArgs) -> Result<()> {
         "steps: {}  updates: {}  training episodes: {}  wall: {:.1} s",
         summary.meta.step, summary.meta.update, summary.meta.episodes, summary.meta.wall_s
     );
-    if let Some(eval) = summary.last_eval {
+    for eval in summary.last_evals {
         let actions = if eval.greedy { "greedy" } else { "sampled" };
         println!("final evaluation ({} episodes, {actions}): {}", eval.episodes, eval.describe());
     }

@@ -342,6 +342,11 @@ pub struct TrainConfig {
     pub eval_episodes: usize,
     /// Greedy (most likely action, or the mean) instead of sampled actions in evaluation.
     pub eval_greedy: bool,
+    /// Also evaluate with the other actions (greedy when `eval_greedy` is false, sampled when it
+    /// is set), on the same episodes, into `eval_greedy.csv` (or `eval_sampled.csv`): on GRF the
+    /// two differ by much (CoS on 3vs1 at 2.5M: 15% sampled, 51% greedy) and published figures
+    /// are greedy. A greedy evaluation draws no random numbers, so training is unchanged by it.
+    pub eval_both: bool,
     /// The seed of the evaluation episodes (their own stream, apart from every training one):
     /// the same for every run and variant by default, so all are tested on the same episodes.
     pub eval_seed: u64,
@@ -449,6 +454,7 @@ impl Default for TrainConfig {
             eval_interval: 200_000,
             eval_episodes: 100,
             eval_greedy: false,
+            eval_both: false,
             eval_seed: 0,
             group_window: 25,
             checkpoint_interval: 20,
@@ -500,12 +506,12 @@ impl TrainConfig {
     }
 
     /// The settings that decide what a run learns, as a table: everything but how it is run
-    /// (threads, device, workers, timeouts, checkpoint spacing) and the options its variant
+    /// (threads, device, workers, timeouts, checkpoint spacing, `eval_both`) and the options its variant
     /// never reads (MAPPO has no codebook and no GCP, so their settings, and their defaults of
     /// other versions, say nothing about it). Runs that agree here are comparable.
     pub fn learning_settings(&self) -> Result<toml::Table> {
-        const HOW_IT_RUNS: [&str; 6] =
-            ["threads", "update_threads", "device", "workers", "worker_timeout_s", "checkpoint_interval"];
+        const HOW_IT_RUNS: [&str; 7] =
+            ["threads", "update_threads", "device", "workers", "worker_timeout_s", "checkpoint_interval", "eval_both"];
         const VQ_ONLY: [&str; 12] = [
             "vq_lr",
             "vq_weight_decay",
@@ -802,7 +808,15 @@ mod tests {
         };
         let same = |variant, set| with(variant, set) == with(variant, "seed=0");
         // MAPPO reads no codebook and no GCP: their settings do not make MAPPO runs differ.
-        for set in ["combine=mixture", "jump=0.5", "codebook_size=8", "vq_lr=0.1", "gcp_hidden=7", "device=cpu"] {
+        for set in [
+            "combine=mixture",
+            "jump=0.5",
+            "codebook_size=8",
+            "vq_lr=0.1",
+            "gcp_hidden=7",
+            "device=cpu",
+            "eval_both=true",
+        ] {
             assert!(same(Variant::Mappo, set), "mappo with {set}");
         }
         for set in ["combine=mixture", "jump=0.5", "codebook_size=8", "vq_lr=0.1", "gcp_hidden=7", "actor_lr=0.1"] {

@@ -467,29 +467,32 @@ fn tiny_scenario_file(dir: &Path, train: &str) -> PathBuf {
 }
 
 /// Each run in its own process, as users run them (libtorch's generator is process-wide, so
-/// runs sharing a process would draw from one stream).
+/// runs sharing a process would draw from one stream). A run that also evaluates greedily after
+/// every update (`eval_both`) is the same run with one more file.
 #[test]
 fn the_same_seed_on_one_thread_reproduces_the_run() {
     let dir = temp_dir("repro");
     let scenario =
-        tiny_scenario_file(&dir, "epochs = 2\neval_episodes = 8\ntotal_steps = 240\neval_interval = 240\nthreads = 1");
-    let run = |name: &str, seed: &str| {
+        tiny_scenario_file(&dir, "epochs = 2\neval_episodes = 8\ntotal_steps = 240\neval_interval = 80\nthreads = 1");
+    let run_with = |name: &str, seed: &str, sets: &[&str]| {
         let out_dir = dir.join(name);
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf"))
-            .args([
-                "train",
-                scenario.to_str().unwrap(),
-                "--seed",
-                seed,
-                "--quiet",
-                "--run-dir",
-                out_dir.to_str().unwrap(),
-            ])
-            .output()
-            .unwrap();
+        let mut args = vec![
+            "train",
+            scenario.to_str().unwrap(),
+            "--seed",
+            seed,
+            "--quiet",
+            "--run-dir",
+            out_dir.to_str().unwrap(),
+        ];
+        for set in sets {
+            args.extend(["--set", *set]);
+        }
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf")).args(&args).output().unwrap();
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         out_dir
     };
+    let run = |name: &str, seed: &str| run_with(name, seed, &[]);
     let columns_without_timing = |dir: &Path| {
         let header = read_header(&dir.join("train.csv"));
         const TIMING: [&str; 6] = ["steps_per_s", "collect_s", "env_s", "update_s", "vq_update_s", "wall_s"];
@@ -508,6 +511,23 @@ fn the_same_seed_on_one_thread_reproduces_the_run() {
         std::fs::read(checkpoint::tensors_path(&b)).unwrap()
     );
     assert_ne!(columns_without_timing(&a), columns_without_timing(&other), "another seed gives another run");
+    assert!(!a.join("eval_greedy.csv").exists());
+    let both = run_with("d", "0", &["eval_both=true"]);
+    assert_eq!(columns_without_timing(&both), columns_without_timing(&a));
+    assert_eq!(std::fs::read(both.join("eval.csv")).unwrap(), std::fs::read(a.join("eval.csv")).unwrap());
+    assert_eq!(
+        std::fs::read(checkpoint::tensors_path(&both)).unwrap(),
+        std::fs::read(checkpoint::tensors_path(&a)).unwrap()
+    );
+    let greedy: Vec<train::EvalRow> =
+        csv::Reader::from_path(both.join("eval_greedy.csv")).unwrap().deserialize().map(Result::unwrap).collect();
+    assert_eq!(
+        greedy.iter().map(|e| (e.step, e.episodes, e.greedy)).collect::<Vec<_>>(),
+        [80u64, 160, 240].map(|s| (s, 8u64, true))
+    );
+    let sampled: Vec<train::EvalRow> =
+        csv::Reader::from_path(a.join("eval.csv")).unwrap().deserialize().map(Result::unwrap).collect();
+    assert!(sampled.iter().all(|e| !e.greedy) && sampled.len() == 3);
     std::fs::remove_dir_all(dir).unwrap();
 }
 
@@ -670,7 +690,7 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
         let run_variant = run.train.variant;
         let summary = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true)
             .unwrap_or_else(|e| panic!("{name}: {e:#}"));
-        let eval = summary.last_eval.unwrap();
+        let eval = summary.last_evals[0].clone();
         assert_eq!(eval.episodes, 8, "{name}");
         assert!(eval.return_mean.is_finite() && (1.0..=25.0).contains(&eval.end_step_mean), "{name}: {eval:?}");
         check_log(&name, run_variant, &dir);

@@ -44,7 +44,12 @@ fn fake_run(dir: &Path, variant: Variant, seed: u64, end_steps: [f64; 2], finish
         finished,
     };
     std::fs::write(dir.join("checkpoints/latest.toml"), toml::to_string(&meta).unwrap()).unwrap();
-    let mut writer = csv::Writer::from_path(dir.join("eval.csv")).unwrap();
+    write_evals(&dir.join("eval.csv"), end_steps, false);
+}
+
+/// Evaluations at steps 100 and 200 with these end steps (returns ten times as large).
+fn write_evals(path: &Path, end_steps: [f64; 2], greedy: bool) {
+    let mut writer = csv::Writer::from_path(path).unwrap();
     for (k, end_step) in end_steps.iter().enumerate() {
         let row = EvalRow {
             step: 100 * (k as u64 + 1),
@@ -52,6 +57,7 @@ fn fake_run(dir: &Path, variant: Variant, seed: u64, end_steps: [f64; 2], finish
             return_mean: 10.0 * end_step,
             end_step_mean: *end_step,
             success_rate: 0.5,
+            greedy,
             ..EvalRow::default()
         };
         writer.serialize(row).unwrap();
@@ -80,7 +86,7 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     fake_run(&root.join("copy/seed0"), Variant::Cos, 0, [25.0, 10.0], true, 7e-4);
 
     let roots = [root.join("runs"), root.join("copy")];
-    let (runs, problems) = report::find_runs(&roots, None).unwrap();
+    let (runs, problems) = report::find_runs(&roots, None, false).unwrap();
     assert_eq!(runs.len(), 8);
     let aggregate = report::aggregate(runs, problems, None, false).unwrap();
     let cell = |variant: &str| aggregate.cells.iter().find(|c| c.variant == variant).unwrap();
@@ -109,7 +115,7 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
 
     // The files: table, Markdown with what was left out, and real PNGs of the right size.
     let out = root.join("report");
-    let written = report::write(&roots, &out, None, false).unwrap();
+    let written = report::write(&roots, &out, None, false, false).unwrap();
     let md = std::fs::read_to_string(out.join("end_steps.md")).unwrap();
     // The first table: end step with its 95% interval across seeds (t(2) = 4.303 times the sample
     // std 2 over sqrt 3; t(1) = 12.706 times sqrt 2 over sqrt 2), the success rate and the return.
@@ -134,7 +140,7 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     );
     assert_eq!(header(&out.join("comparison.csv")), documented_columns("comparison.csv"));
     // With --include-unfinished the unfinished seed 3 counts too (its end step 10).
-    let (runs, problems) = report::find_runs(&roots, None).unwrap();
+    let (runs, problems) = report::find_runs(&roots, None, false).unwrap();
     let with_unfinished = report::aggregate(runs, problems, None, true).unwrap();
     let cos_cell = with_unfinished.cells.iter().find(|c| c.variant == "cos").unwrap();
     assert_eq!((cos_cell.runs, cos_cell.seeds.as_str()), (4, "0 1 2 3"));
@@ -143,18 +149,19 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     // A run still going, alone: left out by default, drawn with --include-unfinished.
     let going = temp_dir("going");
     fake_run(&going.join("dcn-4/cos/seed0"), Variant::Cos, 0, [25.0, 18.0], false, 7e-4);
-    let left_out = report::write(std::slice::from_ref(&going), &going.join("report"), None, false).unwrap();
+    let left_out = report::write(std::slice::from_ref(&going), &going.join("report"), None, false, false).unwrap();
     assert!(!left_out.iter().any(|p| p.extension().is_some_and(|e| e == "png")), "{left_out:?}");
     let md = std::fs::read_to_string(going.join("report/end_steps.md")).unwrap();
     assert!(md.contains("## Left out") && md.contains("unfinished"), "{md}");
     // A `--vs` key whose values are not numbers makes every run unreadable: the error says why.
-    let err = report::write(std::slice::from_ref(&going), &going.join("report"), Some("combine"), true).unwrap_err();
+    let err =
+        report::write(std::slice::from_ref(&going), &going.join("report"), Some("combine"), true, false).unwrap_err();
     let err = format!("{err:#}");
     assert!(
         err.contains("no run could be read") && err.contains("--vs combine") && err.contains("not numbers"),
         "{err}"
     );
-    let drawn = report::write(std::slice::from_ref(&going), &going.join("report"), None, true).unwrap();
+    let drawn = report::write(std::slice::from_ref(&going), &going.join("report"), None, true, false).unwrap();
     assert!(drawn.iter().any(|p| p.ends_with("curves_dcn-4_end_step.png")), "{drawn:?}");
     let md = std::fs::read_to_string(going.join("report/end_steps.md")).unwrap();
     assert!(md.contains("| dcn-4 | 18.00; "), "{md}");
@@ -163,6 +170,39 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
         assert_eq!(plot::png_size(png).unwrap(), (plot::WIDTH, plot::HEIGHT));
     }
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+#[test]
+fn the_greedy_report_reads_the_greedy_evaluations_and_leaves_out_runs_without_them() {
+    let root = temp_dir("greedy");
+    let cos = |seed: u64| root.join("dcn-4/cos").join(format!("seed{seed}"));
+    for (seed, greedy_end) in [(0, Some(12.0)), (1, Some(14.0)), (2, None)] {
+        fake_run(&cos(seed), Variant::Cos, seed, [25.0, 20.0], true, 7e-4);
+        if let Some(end) = greedy_end {
+            // As `eval_both` writes them, beside the sampled ones.
+            write_evals(&cos(seed).join("eval_greedy.csv"), [25.0, end], true);
+        }
+    }
+    let roots = [root.clone()];
+    let (runs, problems) = report::find_runs(&roots, None, true).unwrap();
+    assert_eq!(runs.len(), 2, "{problems:?}");
+    assert!(runs.iter().all(|r| r.evals.iter().all(|e| e.greedy)), "{runs:?}");
+    assert_eq!(problems.len(), 1);
+    assert_eq!(problems[0].dir, cos(2));
+    assert!(
+        problems[0].why.contains("no greedy evaluations") && problems[0].why.contains("eval_both=true"),
+        "{problems:?}"
+    );
+    let aggregate = report::aggregate(runs, problems, None, false).unwrap();
+    assert_eq!((aggregate.cells[0].runs, aggregate.cells[0].end_step_mean), (2, 13.0));
+    // Without --greedy, the same folders give the sampled figures of all three.
+    let (runs, _) = report::find_runs(&roots, None, false).unwrap();
+    let aggregate = report::aggregate(runs, Vec::new(), None, false).unwrap();
+    assert_eq!((aggregate.cells[0].runs, aggregate.cells[0].end_step_mean), (3, 20.0));
+    // A switch can be the `--vs` key: off reads 0.
+    let (runs, _) = report::find_runs(&roots, Some("eval_greedy"), false).unwrap();
+    assert!(runs.iter().all(|r| r.vs == Some(0.0)), "{runs:?}");
     std::fs::remove_dir_all(root).unwrap();
 }
 

@@ -6,7 +6,10 @@
 //! settings that do not change what is learned: threads, workers, timeouts). A run that is
 //! unfinished, has no evaluation, repeats a seed, or differs in its settings is reported and left
 //! out, never averaged in. With `--vs KEY`, KEY may differ too and becomes the x axis of a
-//! study (final return against KEY).
+//! study (final return against KEY). Each run's `eval.csv` is read; with `--greedy`, its greedy
+//! evaluations instead: `eval.csv` for a run trained with `eval_greedy`, otherwise
+//! `eval_greedy.csv` (written with `eval_both`, or put together from `eval --greedy --out`
+//! summaries); a run with neither is left out, and said so.
 //!
 //! Files written into the output folder (atomically):
 //! - `end_steps.csv`: `scenario, variant, vs, runs, seeds, step, end_step_mean, end_step_std,
@@ -103,7 +106,7 @@ fn comparable(config: &TrainConfig, vs: Option<&str>) -> Result<toml::Table> {
 }
 
 /// The numeric value of `key` in a run's configuration (`codebook_size = 0` reads as the number
-/// of agents it stands for).
+/// of agents it stands for, a switch as 0 or 1).
 fn key_value(run: &RunConfig, key: &str, n_agents: usize) -> Result<f64> {
     if key == "codebook_size" {
         return Ok(run.train.codebook_entries(n_agents) as f64);
@@ -112,6 +115,8 @@ fn key_value(run: &RunConfig, key: &str, n_agents: usize) -> Result<f64> {
     match table.get(key) {
         Some(toml::Value::Integer(i)) => Ok(*i as f64),
         Some(toml::Value::Float(f)) => Ok(*f),
+        // A switch (`layer_norm`, `input_norm`) is a study of two cells: 0 off, 1 on.
+        Some(toml::Value::Boolean(on)) => Ok(f64::from(u8::from(*on))),
         Some(other) => bail!("--vs {key}: its values ({other}) are not numbers"),
         None => bail!("--vs {key}: not a training option"),
     }
@@ -119,7 +124,7 @@ fn key_value(run: &RunConfig, key: &str, n_agents: usize) -> Result<f64> {
 
 /// Finds every run folder under `roots`, root by root (in order; sorted within each), so that
 /// where a seed appears twice in a cell, the first root given wins.
-pub fn find_runs(roots: &[PathBuf], vs: Option<&str>) -> Result<(Vec<Run>, Vec<Problem>)> {
+pub fn find_runs(roots: &[PathBuf], vs: Option<&str>, greedy: bool) -> Result<(Vec<Run>, Vec<Problem>)> {
     let mut dirs = Vec::new();
     for root in roots {
         if !root.exists() {
@@ -132,7 +137,7 @@ pub fn find_runs(roots: &[PathBuf], vs: Option<&str>) -> Result<(Vec<Run>, Vec<P
     }
     let (mut runs, mut problems) = (Vec::new(), Vec::new());
     for dir in dirs {
-        match read_run(&dir, vs) {
+        match read_run(&dir, vs, greedy) {
             Ok(run) => runs.push(run),
             Err(e) => problems.push(Problem { dir, why: format!("unreadable: {e:#}") }),
         }
@@ -154,10 +159,10 @@ fn walk(dir: &Path, found: &mut Vec<PathBuf>) -> Result<()> {
     Ok(())
 }
 
-fn read_run(dir: &Path, vs: Option<&str>) -> Result<Run> {
+fn read_run(dir: &Path, vs: Option<&str>, greedy: bool) -> Result<Run> {
     let config = RunConfig::read(dir)?;
     let meta = checkpoint::meta_path(dir).exists().then(|| checkpoint::load_meta(dir)).transpose()?;
-    let evals = read_csv::<EvalRow>(&dir.join("eval.csv"))?;
+    let evals = read_csv::<EvalRow>(&dir.join(eval_file(dir, &config.train, greedy)?))?;
     let n_agents = config.scenario.env.info().n_agents;
     let vs = vs.map(|key| key_value(&config, key, n_agents)).transpose()?;
     Ok(Run {
@@ -168,6 +173,21 @@ fn read_run(dir: &Path, vs: Option<&str>) -> Result<Run> {
         evals,
         vs,
     })
+}
+
+/// The file of a run's evaluations to report: `eval.csv`, or with `greedy` the one that holds
+/// its greedy evaluations.
+fn eval_file(dir: &Path, config: &TrainConfig, greedy: bool) -> Result<&'static str> {
+    if !greedy || config.eval_greedy {
+        return Ok("eval.csv");
+    }
+    if !dir.join("eval_greedy.csv").exists() {
+        bail!(
+            "no greedy evaluations (eval_greedy.csv): train with `--set eval_both=true`, or evaluate \
+             its checkpoints with `cos-grf eval --checkpoint DIR --greedy --out OUT`"
+        );
+    }
+    Ok("eval_greedy.csv")
 }
 
 /// Groups runs into cells, leaving out (and reporting) what does not belong.
@@ -357,7 +377,8 @@ pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
         text += &line;
         text.push('\n');
     }
-    text += "\nEach cell: the runs' final evaluations (their `eval.csv` last row), averaged across seeds: the end ";
+    text += "\nEach cell: the runs' final evaluations (the last row of their `eval.csv`, or of `eval_greedy.csv` \
+             with `--greedy`), averaged across seeds: the end ";
     text += "step and the solved (CN) or won (GRF) share of the episodes, each with its 95% interval across seeds ";
     text += "(Student t, as the curves' bands; none for one seed), and the mean return; `n` the number of seeds. ";
     text += "Below, `+/-` is the population standard deviation.\n";
@@ -388,8 +409,15 @@ pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
 }
 
 /// Writes the whole report into `out`; returns the files written.
-pub fn write(roots: &[PathBuf], out: &Path, vs: Option<&str>, include_unfinished: bool) -> Result<Vec<PathBuf>> {
-    let (runs, problems) = find_runs(roots, vs)?;
+/// With `greedy`, the runs' greedy evaluations (see the module's note).
+pub fn write(
+    roots: &[PathBuf],
+    out: &Path,
+    vs: Option<&str>,
+    include_unfinished: bool,
+    greedy: bool,
+) -> Result<Vec<PathBuf>> {
+    let (runs, problems) = find_runs(roots, vs, greedy)?;
     if runs.is_empty() && !problems.is_empty() {
         // Say why each was unreadable (a `--vs` key that is not a number, a torn file), not
         // that there were none.
@@ -418,7 +446,7 @@ pub fn write(roots: &[PathBuf], out: &Path, vs: Option<&str>, include_unfinished
     crate::io::write_atomic(&md, text.as_bytes())?;
     written.push(md);
     print!("{}{}", compare::markdown(&comparisons), compare::paper_markdown(&aggregate));
-    written.extend(draw_curves(&aggregate, out, vs)?);
+    written.extend(draw_curves(&aggregate, out, vs, if greedy { "greedy evaluation" } else { "evaluation" })?);
     written.extend(draw_groups(&aggregate, &out.join("groups"), vs)?);
     for p in &aggregate.problems {
         eprintln!("left out {}: {}", p.dir.display(), p.why);
@@ -430,7 +458,8 @@ fn is_grf(runs: &[Run]) -> bool {
     runs.first().is_some_and(|r| matches!(r.config.scenario.env, EnvConfig::Grf(_)))
 }
 
-fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Vec<PathBuf>> {
+/// The curves of each scenario; `evaluation` names the evaluations in the titles.
+fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>, evaluation: &str) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     let mut scenarios: Vec<&str> = aggregate.cells.iter().map(|c| c.scenario.as_str()).collect();
     scenarios.dedup();
@@ -459,7 +488,7 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
                 })
                 .collect();
             let path = out.join(format!("curves_{scenario}_{name}.png"));
-            let title = format!("{scenario}: evaluation {label}, mean and 95% CI across seeds");
+            let title = format!("{scenario}: {evaluation} {label}, mean and 95% CI across seeds");
             plot::curves(&path, &title, (plot::STEPS, label), &series, y_range)?;
             written.push(path);
         }

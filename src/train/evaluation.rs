@@ -3,7 +3,8 @@
 //! from every training stream, so every evaluation of every run and variant meets the same
 //! starting states. Each environment contributes a fixed share of the episodes, in order.
 //! Actions are sampled by default: that is the policy that was trained (and the one whose
-//! returns the training log shows); `greedy` takes the most likely actions instead.
+//! returns the training log shows); `greedy` takes the most likely actions instead. A run with
+//! `eval_both` evaluates both ways at each evaluation, on the same episodes.
 //!
 //! Files (written atomically): `episodes.csv`, one row per episode; `summary.csv`, one row;
 //! `groups.csv` (optional), one row per agent per step, and with it (discrete actions)
@@ -22,10 +23,28 @@ use crate::model::policy::Policy;
 use crate::scenario::Scenario;
 use crate::seeding::{self, Stream};
 
-/// Evaluates `policy` at `step` with the run's evaluation settings.
-pub fn evaluate(scenario: &Scenario, policy: &Policy, config: &TrainConfig, step: u64) -> Result<EvalRow> {
-    let episodes = run_episodes(scenario, policy, config, config.eval_episodes, config.eval_greedy, step, false)?;
-    Ok(summarise(step, &stats(&episodes), config.eval_greedy))
+/// Evaluates `policy` at `step` with the run's evaluation settings, greedily or not.
+pub fn evaluate(
+    scenario: &Scenario,
+    policy: &Policy,
+    config: &TrainConfig,
+    step: u64,
+    greedy: bool,
+) -> Result<EvalRow> {
+    let episodes = run_episodes(scenario, policy, config, config.eval_episodes, greedy, step, false)?;
+    Ok(summarise(step, &stats(&episodes), greedy))
+}
+
+/// The evaluation files of a run: `eval.csv` with the run's own actions (`eval_greedy`) and,
+/// with `eval_both`, the other actions' file.
+pub fn eval_files(config: &TrainConfig) -> Vec<(&'static str, bool)> {
+    let main = ("eval.csv", config.eval_greedy);
+    let other = if config.eval_greedy { ("eval_sampled.csv", false) } else { ("eval_greedy.csv", true) };
+    if config.eval_both {
+        vec![main, other]
+    } else {
+        vec![main]
+    }
 }
 
 /// The evaluation environments of `seed`: up to 32 stepped together, whatever policy acts.

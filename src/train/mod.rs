@@ -425,12 +425,20 @@ pub enum Start {
     },
 }
 
+/// One evaluation file of a run and its rows so far.
+struct EvalLog {
+    path: PathBuf,
+    greedy: bool,
+    rows: Vec<EvalRow>,
+}
+
 /// What a finished (or stopped) run reports.
 #[derive(Debug)]
 pub struct RunSummary {
     pub dir: PathBuf,
     pub meta: CheckpointMeta,
-    pub last_eval: Option<EvalRow>,
+    /// The last evaluation of each evaluation file (`eval.csv` first; see `eval_both`).
+    pub last_evals: Vec<EvalRow>,
 }
 
 /// Trains until the run's total, writing the run folder as it goes. `quiet` hides the progress.
@@ -488,8 +496,12 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         segments: 1,
         finished: false,
     };
-    let (train_csv, eval_csv) = (dir.join("train.csv"), dir.join("eval.csv"));
-    let (mut train_rows, mut eval_rows): (Vec<TrainRow>, Vec<EvalRow>) = (Vec::new(), Vec::new());
+    let train_csv = dir.join("train.csv");
+    let mut train_rows: Vec<TrainRow> = Vec::new();
+    let mut evals: Vec<EvalLog> = evaluation::eval_files(config)
+        .into_iter()
+        .map(|(name, greedy)| EvalLog { path: dir.join(name), greedy, rows: Vec::new() })
+        .collect();
     if let Some(saved) = resumed {
         if saved.env_info != info || saved.variant != config.variant {
             bail!("the checkpoint in {} does not match its config.toml", dir.display());
@@ -497,7 +509,9 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         learner.load(&dir, true)?;
         // Rows written after the checkpoint are redone.
         train_rows = read_csv::<TrainRow>(&train_csv)?.into_iter().filter(|r| r.step <= saved.step).collect();
-        eval_rows = read_csv::<EvalRow>(&eval_csv)?.into_iter().filter(|r| r.step <= saved.step).collect();
+        for log in &mut evals {
+            log.rows = read_csv::<EvalRow>(&log.path)?.into_iter().filter(|r| r.step <= saved.step).collect();
+        }
         meta = CheckpointMeta { segments: saved.segments + 1, finished: false, ..saved };
     }
     // A resumed run says that its buffer starts empty even when quiet: a sweep's runs are, and
@@ -570,16 +584,19 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         write_csv(&train_csv, &train_rows)?;
         let last = meta.update == total_updates;
         if meta.step >= next_eval || last {
-            let eval = evaluate(&run.scenario, &learner.policy, config, meta.step)?;
-            let line = format!("step {:>9}  eval: {}", eval.step, eval.describe());
-            // Off a terminal the bar hides itself; the evaluation lines still belong in the log.
-            match (progress.is_hidden(), quiet) {
-                (false, _) => progress.println(line),
-                (true, false) => eprintln!("{line}"),
-                (true, true) => {}
+            for log in &mut evals {
+                let eval = evaluate(&run.scenario, &learner.policy, config, meta.step, log.greedy)?;
+                let actions = if log.greedy { "greedy" } else { "sampled" };
+                let line = format!("step {:>9}  eval ({actions}): {}", eval.step, eval.describe());
+                // Off a terminal the bar hides itself; the evaluation lines still belong in the log.
+                match (progress.is_hidden(), quiet) {
+                    (false, _) => progress.println(line),
+                    (true, false) => eprintln!("{line}"),
+                    (true, true) => {}
+                }
+                log.rows.push(eval);
+                write_csv(&log.path, &log.rows)?;
             }
-            eval_rows.push(eval);
-            write_csv(&eval_csv, &eval_rows)?;
             next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
         }
         if last {
@@ -591,7 +608,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         }
     }
     progress.finish_and_clear();
-    Ok(RunSummary { dir, meta, last_eval: eval_rows.last().cloned() })
+    Ok(RunSummary { dir, meta, last_evals: evals.iter().filter_map(|log| log.rows.last().cloned()).collect() })
 }
 
 /// Ends a run on a stop signal: the checkpoint of the last finished update (its CSV rows are
