@@ -345,7 +345,10 @@ pub struct TrainConfig {
     /// Also evaluate with the other actions (greedy when `eval_greedy` is false, sampled when it
     /// is set), on the same episodes, into `eval_greedy.csv` (or `eval_sampled.csv`): on GRF the
     /// two differ by much (CoS on 3vs1 at 2.5M: 15% sampled, 51% greedy) and published figures
-    /// are greedy. A greedy evaluation draws no random numbers, so training is unchanged by it.
+    /// are greedy. A greedy evaluation draws no random numbers, so with the default (sampled
+    /// `eval.csv`) training is unchanged by it; with `eval_greedy`, the extra sampled
+    /// evaluations draw from libtorch's generator, as a sampled `eval.csv` always does, so that
+    /// run's training differs from the one without them (and is as reproducible).
     pub eval_both: bool,
     /// The seed of the evaluation episodes (their own stream, apart from every training one):
     /// the same for every run and variant by default, so all are tested on the same episodes.

@@ -178,16 +178,15 @@ fn read_run(dir: &Path, vs: Option<&str>, greedy: bool) -> Result<Run> {
 /// The file of a run's evaluations to report: `eval.csv`, or with `greedy` the one that holds
 /// its greedy evaluations.
 fn eval_file(dir: &Path, config: &TrainConfig, greedy: bool) -> Result<&'static str> {
-    if !greedy || config.eval_greedy {
-        return Ok("eval.csv");
-    }
-    if !dir.join("eval_greedy.csv").exists() {
+    let greedy = greedy || config.eval_greedy;
+    let name = crate::train::evaluation::eval_file(config, greedy);
+    if greedy != config.eval_greedy && !dir.join(name).exists() {
         bail!(
-            "no greedy evaluations (eval_greedy.csv): train with `--set eval_both=true`, or evaluate \
+            "no greedy evaluations ({name}): train with `--set eval_both=true`, or evaluate \
              its checkpoints with `cos-grf eval --checkpoint DIR --greedy --out OUT`"
         );
     }
-    Ok("eval_greedy.csv")
+    Ok(name)
 }
 
 /// Groups runs into cells, leaving out (and reporting) what does not belong.

@@ -35,16 +35,25 @@ pub fn evaluate(
     Ok(summarise(step, &stats(&episodes), greedy))
 }
 
-/// The evaluation files of a run: `eval.csv` with the run's own actions (`eval_greedy`) and,
-/// with `eval_both`, the other actions' file.
-pub fn eval_files(config: &TrainConfig) -> Vec<(&'static str, bool)> {
-    let main = ("eval.csv", config.eval_greedy);
-    let other = if config.eval_greedy { ("eval_sampled.csv", false) } else { ("eval_greedy.csv", true) };
-    if config.eval_both {
-        vec![main, other]
-    } else {
-        vec![main]
+/// The file of a run's evaluations with greedy (or sampled) actions: `eval.csv` for the run's
+/// own actions (`eval_greedy`), and for the other ones (written with `eval_both`)
+/// `eval_greedy.csv` or `eval_sampled.csv`.
+pub fn eval_file(config: &TrainConfig, greedy: bool) -> &'static str {
+    match (greedy == config.eval_greedy, greedy) {
+        (true, _) => "eval.csv",
+        (false, true) => "eval_greedy.csv",
+        (false, false) => "eval_sampled.csv",
     }
+}
+
+/// The evaluation files a run writes, each with whether its actions are greedy: `eval.csv`
+/// and, with `eval_both`, the other actions' file.
+pub fn eval_files(config: &TrainConfig) -> Vec<(&'static str, bool)> {
+    let mut modes = vec![config.eval_greedy];
+    if config.eval_both {
+        modes.push(!config.eval_greedy);
+    }
+    modes.into_iter().map(|greedy| (eval_file(config, greedy), greedy)).collect()
 }
 
 /// The evaluation environments of `seed`: up to 32 stepped together, whatever policy acts.
@@ -257,4 +266,21 @@ pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated]) -> 
         }
     }
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eval_csv_holds_the_runs_own_actions_and_eval_both_adds_the_others() {
+        let files = |eval_greedy, eval_both| {
+            let config = TrainConfig { eval_greedy, eval_both, ..TrainConfig::default() };
+            (eval_files(&config), eval_file(&config, true), eval_file(&config, false))
+        };
+        assert_eq!(files(false, false), (vec![("eval.csv", false)], "eval_greedy.csv", "eval.csv"));
+        assert_eq!(files(false, true).0, vec![("eval.csv", false), ("eval_greedy.csv", true)]);
+        assert_eq!(files(true, false), (vec![("eval.csv", true)], "eval.csv", "eval_sampled.csv"));
+        assert_eq!(files(true, true).0, vec![("eval.csv", true), ("eval_sampled.csv", false)]);
+    }
 }
