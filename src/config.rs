@@ -151,7 +151,7 @@ pub struct TrainConfig {
     /// repeatable, and the engines keep the other cores.
     pub threads: usize,
     /// libtorch threads for the PPO and VQ epochs, while the environments wait (0: one per
-    /// core). More than one makes runs no longer bit-for-bit repeatable.
+    /// core). The run's numbers depend on how many: another number gives another run.
     pub update_threads: usize,
     /// Where the networks, the optimisers and the rollout live: `auto` (the first CUDA device
     /// when libtorch sees one, else the CPU), `cpu`, `cuda` or `cuda:N`. Where a run goes

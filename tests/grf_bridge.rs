@@ -376,9 +376,12 @@ fn asynchronous_workers_collect_the_rollout_of_lockstep_engines() {
     assert!(ended > 0, "the rollout crosses an episode end");
     let (there, ended_there) = rollout(workers(3, Duration::from_secs(30)));
     assert_eq!(ended, ended_there, "the same episodes end");
+    // To the bit: the policy acts on the whole batch whichever workers have answered.
     assert_eq!(here.actions, there.actions, "actions");
-    assert!(here.obs.allclose(&there.obs, 1e-6, 1e-6, false), "observations");
+    assert_eq!(here.obs, there.obs, "observations");
     assert_eq!(here.rewards, there.rewards, "rewards");
     assert_eq!(here.dones, there.dones, "episode ends");
-    assert!(here.log_probs.allclose(&there.log_probs, 1e-5, 1e-5, false), "log-probs");
+    assert_eq!(here.hidden, there.hidden, "recurrent states");
+    assert_eq!(here.log_probs, there.log_probs, "log-probs");
+    assert_eq!(here.values, there.values, "values");
 }

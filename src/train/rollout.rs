@@ -149,22 +149,27 @@ impl<E: VecEnv> Runner<E> {
         Tensor::from_slice(values).to_device(self.device).repeat_interleave_self_int(n, 0, None)
     }
 
-    /// Shifts this step's token into the windows of the agents in `rows` (cleared where an
-    /// episode starts).
-    fn advance_window(&mut self, obs: &Tensor, rows: &Rows) {
+    /// Every agent's window with this step's token shifted in (cleared where an episode starts),
+    /// for `obs` of every row; [`policy_step`](Self::policy_step) keeps the rows that act.
+    fn advanced_window(&self, obs: &Tensor) -> Tensor {
         let c = self.window.size()[1];
-        let masks = rows.take(&self.masks);
-        let previous = rows.take(&self.previous) * masks.unsqueeze(-1);
+        let previous = &self.previous * self.masks.unsqueeze(-1);
         let token = Tensor::cat(&[obs, &previous], -1).unsqueeze(1);
-        let old = rows.take(&self.window) * masks.view([-1, 1, 1]);
-        let window = if c == 1 { token } else { Tensor::cat(&[old.narrow(1, 1, c - 1), token], 1) };
-        rows.put(&mut self.window, window);
+        let old = &self.window * self.masks.view([-1, 1, 1]);
+        if c == 1 {
+            token
+        } else {
+            Tensor::cat(&[old.narrow(1, 1, c - 1), token], 1)
+        }
     }
 
-    /// One policy step of the agents in `rows` (their observations `obs`): the actions, their
-    /// log-probs, `e^j` and j, and the state that entered the step (window and recurrent state,
-    /// before `masks`). `noise` draws the actions (see `ActionDist::sample_from`); none: the
-    /// most likely actions.
+    /// One policy step of the agents in `rows`: the actions, their log-probs, `e^j` and j, and
+    /// the state that entered the step (window and recurrent state, before `masks`), for those
+    /// rows. `obs` holds every row's observation, and `noise` (see `ActionDist::sample_from`;
+    /// none: the most likely actions) and `draws` every row's numbers. The networks see the
+    /// whole batch every time and only `rows` keep what came out: a row's result then does not
+    /// depend on which other rows acted with it (a matrix product's rounding depends on the
+    /// batch's size), so a run is the same to the bit whatever order its workers answer in.
     fn policy_step(
         &mut self,
         policy: &Policy,
@@ -174,10 +179,7 @@ impl<E: VecEnv> Runner<E> {
         noise: Option<&Tensor>,
         draws: Option<&Tensor>,
     ) -> StepOut {
-        if self.keeps_history {
-            self.advance_window(obs, rows);
-        }
-        let window = rows.take(&self.window);
+        let window = if self.keeps_history { self.advanced_window(obs) } else { self.window.shallow_clone() };
         let (group, group_index) = match &policy.vq {
             Some(vq) => {
                 let q = vq.forward(&window);
@@ -185,10 +187,9 @@ impl<E: VecEnv> Runner<E> {
             }
             None => (None, None),
         };
-        let hidden_in = rows.take(&self.hidden);
-        let masks = rows.take(&self.masks);
+        let (hidden_in, masks) = (self.hidden.shallow_clone(), self.masks.shallow_clone());
         let masked = &hidden_in * masks.unsqueeze(-1);
-        let previous = policy.reads_previous_action().then(|| rows.take(&self.last_actions));
+        let previous = policy.reads_previous_action().then(|| self.last_actions.shallow_clone());
         let q_step = previous.as_ref().map(|previous| QStep { previous, started: &masks, draws });
         let (dist, hidden, roles) =
             policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, q_step, acting);
@@ -199,9 +200,21 @@ impl<E: VecEnv> Runner<E> {
             None => dist.mode(),
         };
         let log_probs = dist.log_prob(&actions);
-        rows.put(&mut self.hidden, hidden);
+        let (actions, window) = (rows.take(&actions), rows.take(&window));
+        if self.keeps_history {
+            rows.put(&mut self.window, window.shallow_clone());
+        }
+        rows.put(&mut self.hidden, rows.take(&hidden));
         rows.put(&mut self.last_actions, actions.shallow_clone());
-        StepOut { actions, log_probs, group, group_index, hidden_in, masks, window }
+        StepOut {
+            actions,
+            log_probs: rows.take(&log_probs),
+            group: group.map(|g| rows.take(&g)),
+            group_index: group_index.map(|j| rows.take(&j)),
+            hidden_in: rows.take(&hidden_in),
+            masks: rows.take(&masks),
+            window,
+        }
     }
 
     /// Sends each part in `parts` its agents' rows of `actions` (the rows of `parts`, in order).
@@ -339,24 +352,29 @@ impl<E: VecEnv> Runner<E> {
                 let ranges: Vec<Range<usize>> = stepping.iter().map(|(_, r)| r.clone()).collect();
                 let rows = Rows::of(&ranges, n, envs, self.device);
                 let env_rows = Rows::of(&ranges, 1, envs, self.device);
-                let (obs, state) = self.observe();
-                let (obs, state) = (rows.take(&obs), env_rows.take(&state));
+                // The networks see every row (see `policy_step`); the rollout keeps the rows
+                // that act.
+                let (every_obs, every_state) = self.observe();
+                let (obs, state) = (rows.take(&every_obs), env_rows.take(&every_state));
                 let (action_noise, draws) = noise.get_or_insert_with(|| {
                     let rows = self.rows();
                     let draws = (aux_width > 0)
                         .then(|| Tensor::rand([steps as i64, rows, aux_width], (Kind::Float, self.device)));
                     (self.action_noise(&[steps as i64]), draws)
                 });
-                let of_parts = |noise: &Tensor| {
-                    let pieces: Vec<Tensor> = stepping
-                        .iter()
-                        .map(|(p, r)| noise.get(t[*p] as i64).narrow(0, (r.start * n) as i64, (r.len() * n) as i64))
-                        .collect();
-                    Tensor::cat(&pieces, 0)
-                };
-                let (dist_noise, draws) = (of_parts(action_noise), draws.as_ref().map(of_parts));
-                let step = self.policy_step(policy, &obs, &rows, acting, Some(&dist_noise), draws.as_ref());
-                let values = Vec::<f32>::try_from(policy.value(&state))?;
+                // Each row's numbers at its own part's step (a part that has finished reads the
+                // last step's: its rows act for nothing).
+                let mut env_steps = vec![0i64; envs];
+                for (r, &at) in parts.iter().zip(&t) {
+                    env_steps[r.clone()].fill(at.min(steps - 1) as i64);
+                }
+                let row_steps: Vec<i64> = env_steps.iter().flat_map(|&at| std::iter::repeat_n(at, n)).collect();
+                let row_steps = Tensor::from_slice(&row_steps).to_device(self.device);
+                let every_row = Tensor::arange(self.rows(), (Kind::Int64, self.device));
+                let at_row_steps = |noise: &Tensor| noise.index(&[Some(&row_steps), Some(&every_row)]);
+                let (dist_noise, draws) = (at_row_steps(action_noise), draws.as_ref().map(at_row_steps));
+                let step = self.policy_step(policy, &every_obs, &rows, acting, Some(&dist_noise), draws.as_ref());
+                let values = Vec::<f32>::try_from(env_rows.take(&policy.value(&every_state)))?;
                 let (mut row, mut env_row) = (0i64, 0usize);
                 for (p, r) in &stepping {
                     let (at, len) = (t[*p], (r.len() * n) as i64);
@@ -897,7 +915,7 @@ mod tests {
     }
 
     #[test]
-    fn parts_that_answer_in_any_order_make_the_lockstep_rollout() {
+    fn parts_that_answer_in_any_order_make_the_lockstep_rollout_to_the_bit() {
         // ROMA and RODE draw roles while acting: from the rollout's noise too.
         for variant in [Variant::Mappo, Variant::Cos, Variant::Roma, Variant::Rode] {
             let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
@@ -939,21 +957,19 @@ mod tests {
             }
             for (r, s) in &rollouts {
                 let name = variant.name();
+                // To the bit: the networks see the whole batch whichever parts act.
                 assert_eq!(r.actions, s.actions, "{name}: actions");
-                assert!(r.obs.allclose(&s.obs, 1e-6, 1e-6, false), "{name}: observations");
-                assert!(r.state.allclose(&s.state, 1e-6, 1e-6, false), "{name}: states");
-                assert!(r.hidden.allclose(&s.hidden, 1e-5, 1e-5, false), "{name}: recurrent states");
-                assert!(r.log_probs.allclose(&s.log_probs, 1e-5, 1e-5, false), "{name}: log-probs");
+                assert_eq!(r.obs, s.obs, "{name}: observations");
+                assert_eq!(r.state, s.state, "{name}: states");
+                assert_eq!(r.hidden, s.hidden, "{name}: recurrent states");
+                assert_eq!(r.log_probs, s.log_probs, "{name}: log-probs");
                 assert_eq!(r.masks, s.masks, "{name}: masks");
                 assert_eq!(r.rewards, s.rewards, "{name}: rewards");
                 assert_eq!(r.dones, s.dones, "{name}: dones");
-                let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| (a - b).abs() < 1e-4);
-                assert!(close(&r.values, &s.values) && close(&r.next_values, &s.next_values), "{name}: values");
+                assert_eq!((&r.values, &r.next_values), (&s.values, &s.next_values), "{name}: values");
                 assert_eq!(r.group_index, s.group_index, "{name}: groups or roles");
-                if let (Some(x), Some(y)) = (&r.tokens, &s.tokens) {
-                    assert!(x.allclose(y, 1e-6, 1e-6, false), "{name}: history tokens");
-                    assert_eq!(r.group_index, s.group_index, "{name}: groups");
-                }
+                assert_eq!(r.tokens, s.tokens, "{name}: history tokens");
+                assert_eq!(r.group, s.group, "{name}: e^j");
             }
             assert!(rollouts[0].0.dones.iter().any(|&d| d), "some episode ends within the rollouts");
         }
