@@ -169,7 +169,7 @@ impl<E: VecEnv> Runner<E> {
     /// none: the most likely actions) and `draws` every row's numbers. The networks see the
     /// whole batch every time and only `rows` keep what came out: a row's result then does not
     /// depend on which other rows acted with it (a matrix product's rounding depends on the
-    /// batch's size), so a run is the same to the bit whatever order its workers answer in.
+    /// batch's size), so a rollout is the same to the bit whatever order its workers answer in.
     fn policy_step(
         &mut self,
         policy: &Policy,
