@@ -385,3 +385,60 @@ fn asynchronous_workers_collect_the_rollout_of_lockstep_engines() {
     assert_eq!(here.log_probs, there.log_probs, "log-probs");
     assert_eq!(here.values, there.values, "values");
 }
+
+#[test]
+fn an_evaluation_on_workers_is_the_evaluation_on_in_process_engines() {
+    // Every evaluation step takes every worker's answer before the next: a step taken before
+    // all had answered sent the slow ones a second request, and their episodes came out of
+    // order with the actions (an evaluation on several workers then differed run to run).
+    use cos_grf::config::Variant;
+    use cos_grf::model::policy::Policy;
+    use cos_grf::train::rollout::Runner;
+    let config = grf("3vs1");
+    let info = cos_grf::env::grf::info(&config);
+    let train = TrainConfig { variant: Variant::Cos, ..TrainConfig::default() };
+    let _generator = LIBTORCH_GENERATOR.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    tch::manual_seed(3);
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let policy = Policy::new(&vs.root(), &info, &train);
+    let evaluate = |placement: Placement, greedy: bool| {
+        let env = GrfVecEnv::new(&config, 3, 5, Stream::EvalEnv, placement).unwrap();
+        let mut runner = Runner::new(env, &policy, train.context_length as i64).unwrap();
+        tch::manual_seed(9);
+        runner.evaluate(&policy, 6, Acting { gcp_weight: 1.0, ..Acting::default() }, greedy, None).unwrap()
+    };
+    for greedy in [true, false] {
+        let here = evaluate(Placement::InProcess, greedy);
+        let there = evaluate(workers(3, Duration::from_secs(30)), greedy);
+        assert_eq!(here.len(), 6);
+        assert_eq!(here, there, "greedy {greedy}: the same episodes, step for step");
+    }
+}
+
+#[test]
+fn a_grf_run_repeats_to_the_bit_whatever_order_its_workers_answer_in() {
+    // Four workers of one engine each: collection acts on whichever have answered, evaluation
+    // waits for all. Two runs of one seed must write the same weights and the same evaluation.
+    let bin = env!("CARGO_BIN_EXE_cos-grf");
+    let run = |k: usize| {
+        let dir = std::env::temp_dir().join(format!("cos-grf-grf-repeat-{}-{k}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let out = std::process::Command::new(bin)
+            .args(["train", "3vs1", "--variant", "cos", "--steps", "1600", "--num-envs", "4", "--quiet"])
+            .args(["--eval-episodes", "8", "--set", "rollout_length=200", "--set", "workers=4"])
+            .args(["--set", "eval_interval=800", "--run-dir", dir.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let read = |file: &str| std::fs::read(dir.join(file)).unwrap();
+        let got = (read("checkpoints/latest.safetensors"), read("eval.csv"));
+        std::fs::remove_dir_all(&dir).unwrap();
+        got
+    };
+    let (weights, evaluations) = run(0);
+    let (weights_again, evaluations_again) = run(1);
+    let evaluations = String::from_utf8(evaluations).unwrap();
+    assert_eq!(evaluations.lines().count(), 1 + 2, "two evaluations: {evaluations}");
+    assert!(weights == weights_again, "the checkpoints differ");
+    assert_eq!(evaluations, String::from_utf8(evaluations_again).unwrap(), "the evaluations differ");
+}

@@ -160,7 +160,8 @@ pub trait VecEnv {
         std::iter::once(0..self.num_envs()).collect()
     }
     /// Starts a step of part `part`: `actions` holds its environments' only. What it produces is
-    /// written by [`receive`](Self::receive). By default (one part) the batch steps at once.
+    /// written by [`receive`](Self::receive), which must have returned the part's last step
+    /// before it is sent again. By default (one part) the batch steps at once.
     fn send(&mut self, part: usize, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
         if part != 0 {
             bail!("no part {part}: this batch steps as one");

@@ -252,7 +252,10 @@ impl<E: VecEnv> Runner<E> {
         let started = std::time::Instant::now();
         let mut done = Vec::new();
         let mut episodes = Vec::new();
-        while done.len() < at_least.min(self.in_flight) {
+        // Fixed before the first answer: `in_flight` falls as parts answer, and a bound that fell
+        // with it returned half a lockstep step, whose other parts were then sent again.
+        let wanted = at_least.min(self.in_flight);
+        while done.len() < wanted {
             let answered = self.env.receive(&mut self.out)?;
             anyhow::ensure!(!answered.is_empty(), "the environments answered no step");
             self.in_flight -= answered.len();
@@ -914,22 +917,44 @@ mod tests {
         }
     }
 
+    /// `envs` dcn-2 environments stepped together, seeded as [`Starving`]'s parts are.
+    fn lockstep_dcn2(envs: usize) -> crate::env::cn::CnVecEnv {
+        let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
+        let crate::scenario::EnvConfig::Cn(cn) = scenario.env else { unreachable!("dcn-2 is CN") };
+        crate::env::cn::CnVecEnv::with_first_index(cn, envs, 3, 0, crate::seeding::Stream::Env).unwrap()
+    }
+
+    #[test]
+    fn an_evaluation_on_parts_that_answer_one_at_a_time_is_the_lockstep_one() {
+        // Each evaluation step must take every part's answer before the next: a part sent again
+        // before its answer was taken (what half-received steps did) panics in `Starving`.
+        for variant in [Variant::Mappo, Variant::Cos] {
+            let config = TrainConfig { variant, context_length: 2, ..Default::default() };
+            let vs = VarStore::new(tch::Device::Cpu);
+            let lockstep = lockstep_dcn2(5);
+            tch::manual_seed(5);
+            let policy = Policy::new(&vs.root(), lockstep.info(), &config);
+            let mut a = Runner::new(lockstep, &policy, 2).unwrap();
+            let mut b = Runner::new(Starving::new(&[2, 1, 2]), &policy, 2).unwrap();
+            for greedy in [true, false] {
+                let acting = Acting { gcp_weight: 1.0, ..Acting::default() };
+                tch::manual_seed(7);
+                let ours = a.evaluate(&policy, 10, acting, greedy, None).unwrap();
+                tch::manual_seed(7);
+                let theirs = b.evaluate(&policy, 10, acting, greedy, None).unwrap();
+                assert_eq!(ours.len(), 10);
+                assert_eq!(ours, theirs, "{} (greedy: {greedy}): the same episodes", variant.name());
+                a.reset().unwrap();
+                b.reset().unwrap();
+            }
+        }
+    }
+
     #[test]
     fn parts_that_answer_in_any_order_make_the_lockstep_rollout_to_the_bit() {
         // ROMA and RODE draw roles while acting: from the rollout's noise too.
         for variant in [Variant::Mappo, Variant::Cos, Variant::Roma, Variant::Rode] {
-            let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
-            let lockstep = crate::env::cn::CnVecEnv::with_first_index(
-                match scenario.env {
-                    crate::scenario::EnvConfig::Cn(cn) => cn,
-                    _ => unreachable!(),
-                },
-                5,
-                3,
-                0,
-                crate::seeding::Stream::Env,
-            )
-            .unwrap();
+            let lockstep = lockstep_dcn2(5);
             let config = TrainConfig { variant, context_length: 2, rode_role_interval: 2, ..Default::default() };
             let vs = VarStore::new(tch::Device::Cpu);
             tch::manual_seed(5);

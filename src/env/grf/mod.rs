@@ -420,6 +420,15 @@ impl VecEnv for GrfVecEnv {
         if part >= parts {
             bail!("no part {part} in this batch of {parts} parts");
         }
+        let awaited = match &self.backend {
+            Backend::Workers { pool, .. } => pool.awaits(part),
+            Backend::InProcess(_) => false,
+        };
+        if awaited || self.settled.iter().any(|(p, _)| *p == part) {
+            // A second request would step its engines twice and its first reply would be taken
+            // for the second's: the batch would no longer know where its episodes stand.
+            bail!("part {part} was sent a step before its last one was received; receive it first");
+        }
         let actions = self.checked_actions(self.range(part).len(), actions)?;
         self.send_part(part, actions)
     }

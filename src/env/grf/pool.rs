@@ -149,6 +149,12 @@ impl WorkerPool {
         }
     }
 
+    /// Whether worker `w`'s last request has not yet been taken by a `receive`: sent and not
+    /// answered, or answered while another worker was waited for.
+    pub fn awaits(&self, w: usize) -> bool {
+        self.workers[w].due.is_some() || self.early.iter().any(|(from, _)| *from == w)
+    }
+
     /// Whether any worker owes a reply.
     pub fn in_flight(&self) -> bool {
         self.workers.iter().any(|w| w.due.is_some())
