@@ -110,17 +110,30 @@ fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
 /// The x label of learning curves, whose axis is then written in k and M.
 pub const STEPS: &str = "environment steps";
 
+/// `v` with at most `decimals` decimals and no trailing zeros: 0.30000000000000004 is "0.3".
+fn trimmed(v: f64, decimals: usize) -> String {
+    let text = format!("{v:.decimals$}");
+    let text = if text.contains('.') { text.trim_end_matches('0').trim_end_matches('.') } else { &text };
+    if text == "-0" {
+        "0".to_string()
+    } else {
+        text.to_string()
+    }
+}
+
 /// A step count as people write it: 950, 250k, 1.5M.
 pub fn steps_label(x: f64) -> String {
-    let trim = |v: f64| {
-        let text = format!("{v:.2}");
-        text.trim_end_matches('0').trim_end_matches('.').to_string()
-    };
     match x.abs() {
-        a if a >= 1e6 => format!("{}M", trim(x / 1e6)),
-        a if a >= 1e3 => format!("{}k", trim(x / 1e3)),
-        _ => trim(x),
+        a if a >= 1e6 => format!("{}M", trimmed(x / 1e6, 2)),
+        a if a >= 1e3 => format!("{}k", trimmed(x / 1e3, 2)),
+        _ => trimmed(x, 2),
     }
+}
+
+/// A tick of any other axis (a study's key: a learning rate, a switch's 0 and 1): plotters
+/// places ticks at sums of floats, which print as 0.30000000000000004 unless rounded.
+pub fn tick_label(x: f64) -> String {
+    trimmed(x, 6)
 }
 
 /// A fixed y axis, low to high; none: the data's span.
@@ -155,7 +168,7 @@ pub fn curves(
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(plot_error)?;
         let steps = |x: &f64| steps_label(*x);
-        let plain = |x: &f64| format!("{x}");
+        let plain = |x: &f64| tick_label(*x);
         let x_format: &dyn Fn(&f64) -> String = if steps_axis { &steps } else { &plain };
         chart
             .configure_mesh()
@@ -310,4 +323,28 @@ pub fn png_size(path: &Path) -> Result<(u32, u32)> {
     let reader = decoder.read_info()?;
     let info = reader.info();
     Ok((info.width, info.height))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_counts_read_in_k_and_m() {
+        assert_eq!(steps_label(950.0), "950");
+        assert_eq!(steps_label(250_000.0), "250k");
+        assert_eq!(steps_label(1_500_000.0), "1.5M");
+        assert_eq!(steps_label(2_502_400.0), "2.5M");
+        assert_eq!(steps_label(100.0), "100");
+    }
+
+    #[test]
+    fn ticks_at_sums_of_floats_print_rounded() {
+        assert_eq!(tick_label(0.1 + 0.2), "0.3");
+        assert_eq!(tick_label(0.7999999999999999), "0.8");
+        assert_eq!(tick_label(0.0005), "0.0005");
+        assert_eq!(tick_label(1.0), "1");
+        assert_eq!(tick_label(-0.0000001), "0");
+        assert_eq!(tick_label(20.0), "20");
+    }
 }
