@@ -426,19 +426,22 @@ fn a_grf_run_repeats_to_the_bit_whatever_order_its_workers_answer_in() {
         let out = std::process::Command::new(bin)
             .args(["train", "3vs1", "--variant", "cos", "--steps", "1600", "--num-envs", "4", "--quiet"])
             .args(["--eval-episodes", "8", "--set", "rollout_length=200", "--set", "workers=4"])
-            .args(["--set", "eval_interval=800", "--run-dir", dir.to_str().unwrap()])
+            .args(["--set", "eval_interval=800", "--set", "eval_both=true", "--run-dir", dir.to_str().unwrap()])
             .output()
             .unwrap();
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let read = |file: &str| std::fs::read(dir.join(file)).unwrap();
-        let got = (read("checkpoints/latest.safetensors"), read("eval.csv"));
+        let got = (read("checkpoints/latest.safetensors"), read("eval.csv"), read("eval_greedy.csv"));
         std::fs::remove_dir_all(&dir).unwrap();
         got
     };
-    let (weights, evaluations) = run(0);
-    let (weights_again, evaluations_again) = run(1);
+    let (weights, evaluations, greedy) = run(0);
+    let (weights_again, evaluations_again, greedy_again) = run(1);
     let evaluations = String::from_utf8(evaluations).unwrap();
     assert_eq!(evaluations.lines().count(), 1 + 2, "two evaluations: {evaluations}");
     assert!(weights == weights_again, "the checkpoints differ");
     assert_eq!(evaluations, String::from_utf8(evaluations_again).unwrap(), "the evaluations differ");
+    let greedy = String::from_utf8(greedy).unwrap();
+    assert_eq!(greedy.lines().count(), 1 + 2, "two greedy evaluations: {greedy}");
+    assert_eq!(greedy, String::from_utf8(greedy_again).unwrap(), "the greedy evaluations differ");
 }
