@@ -211,6 +211,11 @@ pub struct TrainConfig {
     pub snapshot_buffer: usize,
     /// Let the policy loss reach the VQ module through `e^j` (default: `e^j` is detached).
     pub rl_grad_to_codebook: bool,
+    /// After each update, move every codebook entry that no agent chose in the rollout to the
+    /// encoder output of a randomly drawn history window (and its snapshots with it), so that
+    /// the codebook cannot collapse onto one group for good (off by default: on 3vs1 CoS's
+    /// codebook collapsed to one entry; what restarting does to learning is not yet measured).
+    pub vq_restart_unused: bool,
 
     // Policies (`docs/method.md`, "Which network is which").
     /// `product` by default: measured on dcn-4, the mixture's group-only half made CoS worse
@@ -400,6 +405,7 @@ impl Default for TrainConfig {
             poincare_form: PoincareForm::Softplus,
             snapshot_buffer: 10,
             rl_grad_to_codebook: false,
+            vq_restart_unused: false,
             combine: Combine::Product,
             jump: 0.3,
             jump_ramp: 0.1,
@@ -515,7 +521,7 @@ impl TrainConfig {
     pub fn learning_settings(&self) -> Result<toml::Table> {
         const HOW_IT_RUNS: [&str; 7] =
             ["threads", "update_threads", "device", "workers", "worker_timeout_s", "checkpoint_interval", "eval_both"];
-        const VQ_ONLY: [&str; 12] = [
+        const VQ_ONLY: [&str; 13] = [
             "vq_lr",
             "vq_weight_decay",
             "codebook_size",
@@ -527,6 +533,7 @@ impl TrainConfig {
             "poincare_form",
             "snapshot_buffer",
             "rl_grad_to_codebook",
+            "vq_restart_unused",
             "group_window",
         ];
         // The mixing of the two policies and the jump exist only where both act.

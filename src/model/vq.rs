@@ -190,6 +190,30 @@ impl Vqgc {
         }
     }
 
+    /// Moves every entry that no row of `index` chose (a rollout's choices) to the encoder output
+    /// of a randomly drawn window of `tokens [B, c, token]`, in the codebook and in every
+    /// snapshot (the regulariser would otherwise pull it back to where it lay unused). Returns
+    /// how many entries moved. The usual cure for dead entries (Zeghidour et al. 2021's codebook
+    /// restart): an entry no history reaches gets no gradient from the codebook loss.
+    pub fn restart_unused(&mut self, index: &Tensor, tokens: &Tensor) -> usize {
+        let counts = index.flatten(0, -1).bincount::<Tensor>(None, self.shape.entries);
+        let unused = counts.eq(0).nonzero().squeeze_dim(-1);
+        let n = unused.size()[0];
+        if n == 0 {
+            return 0;
+        }
+        tch::no_grad(|| {
+            let rows = tokens.size()[0];
+            let pick = Tensor::randint(rows, [n], (Kind::Int64, tokens.device()));
+            let fresh = self.encode(&tokens.index_select(0, &pick));
+            let _ = self.codebook.index_copy_(0, &unused, &fresh);
+            for snapshot in self.snapshots.iter_mut() {
+                let _ = snapshot.index_copy_(0, &unused, &fresh);
+            }
+        });
+        n as usize
+    }
+
     /// Records the current codebook for the regulariser (after each update).
     pub fn push_snapshot(&mut self) {
         if self.snapshots.len() == self.snapshot_capacity {
@@ -248,6 +272,38 @@ mod tests {
         let q = vq.quantise(&z);
         assert_eq!(Vec::<i64>::try_from(&q.index).unwrap(), vec![1, 0, 2, 0]);
         assert!(q.straight_through.allclose(&q.entry, 1e-6, 1e-6, false), "forward value is e^j");
+    }
+
+    #[test]
+    fn unused_entries_restart_at_encoder_outputs_and_used_ones_stay() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut vq = module(&vs, 1);
+        let tokens = Tensor::randn([8, 1, 5], (Kind::Float, Device::Cpu));
+        let z = vq.encode(&tokens);
+        // Entry 0 at the first window's encoding, entry 1 near the others, entry 2 far away:
+        // no window chooses entry 2.
+        tch::no_grad(|| {
+            vq.codebook.get(0).copy_(&z.get(0));
+            vq.codebook.get(1).copy_(&z.narrow(0, 1, 7).mean_dim(0, false, Kind::Float));
+            let _ = vq.codebook.get(2).fill_(100.0);
+        });
+        vq.push_snapshot();
+        let index = vq.forward(&tokens).index;
+        let before = vq.codebook.detach().copy();
+        assert_eq!(Vec::<i64>::try_from(index.bincount::<Tensor>(None, 3)).unwrap()[2], 0);
+        assert_eq!(vq.restart_unused(&index, &tokens), 1);
+        // The used entries did not move; the unused one is now some window's encoding, in the
+        // snapshots too.
+        assert!(vq.codebook.narrow(0, 0, 2).allclose(&before.narrow(0, 0, 2), 0.0, 0.0, false));
+        let gap = (&z - vq.codebook.get(2)).abs().amax([1], false).min().double_value(&[]);
+        assert!(gap < 1e-5, "the restarted entry is no window's encoding: {gap}");
+        let snapshot = vq.snapshot_tensor().unwrap().get(0);
+        assert!(snapshot.allclose(&vq.codebook.detach(), 0.0, 0.0, false), "the snapshot kept the dead entry");
+        // Every entry in use: nothing moves.
+        let all = Tensor::from_slice(&[0i64, 1, 2, 1]);
+        let before = vq.codebook.detach().copy();
+        assert_eq!(vq.restart_unused(&all, &tokens), 0);
+        assert!(vq.codebook.allclose(&before, 0.0, 0.0, false));
     }
 
     #[test]

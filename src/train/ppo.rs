@@ -287,8 +287,11 @@ pub fn update(
                 *v /= count;
             }
         }
-        vq.push_snapshot();
         let index = rollout.group_index.as_ref().expect("VQ variants record indices");
+        if config.vq_restart_unused {
+            vq.restart_unused(index, &tokens.flatten(0, 1));
+        }
+        vq.push_snapshot();
         (stats.codebook_usage, stats.codebook_perplexity) = codebook_usage(index, vq.shape.entries);
     }
     stats
