@@ -667,6 +667,7 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
         ("joint codebook", "rl_grad_to_codebook=true"),
         ("mixture", "combine=mixture"),
         ("hidden LayerNorms", "layer_norm=true"),
+        ("codebook restarts", "vq_restart_unused=true"),
     ] {
         let mut run = tiny(Variant::Cos, 2);
         run.train = run.train.with_assignment(assignment).unwrap().with_assignment("context_length=3").unwrap();
