@@ -462,6 +462,13 @@ fn report_evaluation(
 ) -> Result<()> {
     let row = train::summarise(step, &train::evaluation::stats(results), actions == "greedy");
     println!("{what}, {} episodes ({actions}, evaluation seed {seed}): {}", row.episodes, row.describe());
+    if train::evaluation::marks_name(scenario) == "landmark" && results.iter().any(|e| e.trace.is_some()) {
+        let splits = train::evaluation::split_rows(results);
+        println!(
+            "solved by how the agents started over their nearest landmarks: {}",
+            train::evaluation::describe_splits(&splits)
+        );
+    }
     if let Some(dir) = &args.out {
         let files = train::evaluation::EvaluationFiles { dir, scenario, seed, step, greedy: actions == "greedy" };
         train::evaluation::write_evaluation(&files, results)?;

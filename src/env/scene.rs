@@ -42,6 +42,23 @@ pub fn scene_of(env: &EnvConfig, info: &EnvInfo, obs: &[f32]) -> Scene {
     }
 }
 
+/// How the agents split over their nearest marks, largest share first: "3-1" on CN is three
+/// agents nearest one landmark and one nearest the other. A team that sends every agent to its
+/// nearest landmark solves only the even starts ("2-2"); the others need an agent to go further.
+pub fn nearest_split(scene: &Scene) -> String {
+    let mut counts = vec![0usize; scene.marks.len()];
+    let distance = |a: &[f32; 2], m: &[f32; 2]| (a[0] - m[0]).hypot(a[1] - m[1]);
+    for agent in &scene.agents {
+        let nearest = (0..scene.marks.len())
+            .min_by(|&i, &j| distance(agent, &scene.marks[i]).total_cmp(&distance(agent, &scene.marks[j])));
+        if let Some(m) = nearest {
+            counts[m] += 1;
+        }
+    }
+    counts.sort_unstable_by(|a, b| b.cmp(a));
+    counts.iter().map(usize::to_string).collect::<Vec<_>>().join("-")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -64,5 +81,17 @@ mod tests {
         for (l, p) in scene.marks.iter().enumerate() {
             assert!(close(*p, &landmarks[2 * l..2 * l + 2]));
         }
+    }
+
+    #[test]
+    fn the_split_counts_agents_by_their_nearest_mark_largest_first() {
+        let marks = vec![[0.0, 0.0], [1.0, 0.0]];
+        let scene = |agents: Vec<[f32; 2]>| Scene { agents, marks: marks.clone() };
+        assert_eq!(nearest_split(&scene(vec![[0.9, 0.1], [0.1, 0.0], [0.6, 0.0], [1.2, -0.3]])), "3-1");
+        assert_eq!(nearest_split(&scene(vec![[0.1, 0.0], [0.2, 0.5], [0.9, 0.0], [1.0, 1.0]])), "2-2");
+        assert_eq!(nearest_split(&scene(vec![[0.1, 0.0], [0.2, 0.5], [0.3, 0.0], [-1.0, 1.0]])), "4-0");
+        let three =
+            Scene { agents: vec![[0.0, 0.1], [2.0, 0.0], [2.1, 0.0]], marks: vec![[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]] };
+        assert_eq!(nearest_split(&three), "2-1-0");
     }
 }

@@ -8,7 +8,8 @@
 //!
 //! Files (written atomically): `episodes.csv`, one row per episode; `summary.csv`, one row;
 //! `groups.csv` (optional), one row per agent per step, and with it (discrete actions)
-//! `actions.csv`, how often each agent took each action.
+//! `actions.csv`, how often each agent took each action; on CN with it `splits.csv`, the episodes
+//! by how the agents started out over their nearest landmarks.
 
 use std::path::Path;
 
@@ -18,7 +19,10 @@ use serde::Serialize;
 use super::rollout::{EpisodeQuota, Evaluated, Runner};
 use super::{make_env, summarise, EvalRow, Hosting};
 use crate::config::TrainConfig;
-use crate::env::{scene::scene_of, VecEnv};
+use crate::env::{
+    scene::{nearest_split, scene_of},
+    VecEnv,
+};
 use crate::model::policy::Policy;
 use crate::scenario::Scenario;
 use crate::seeding::{self, Stream};
@@ -189,6 +193,55 @@ pub fn action_rows(episodes: &[Evaluated], names: &[&str]) -> Vec<ActionRow> {
     rows
 }
 
+/// One row of `splits.csv` (CN, traced episodes): the episodes whose agents started out split
+/// over their nearest landmarks as `start_split` ("3-1": three nearest one, one nearest the
+/// other), and how many of them were solved. A team that only goes to its nearest landmark
+/// solves the even starts alone: this is where a policy's coordination shows.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct SplitRow {
+    pub start_split: String,
+    pub episodes: usize,
+    pub solved: usize,
+    pub solved_rate: f64,
+    pub end_step_mean: f64,
+}
+
+/// The traced episodes by their starting split, most even first.
+pub fn split_rows(episodes: &[Evaluated]) -> Vec<SplitRow> {
+    let mut rows: Vec<SplitRow> = Vec::new();
+    for e in episodes {
+        let Some(first) = e.trace.as_ref().and_then(|t| t.scenes.first()) else { continue };
+        let split = nearest_split(first);
+        let row = match rows.iter().position(|r| r.start_split == split) {
+            Some(i) => &mut rows[i],
+            None => {
+                let empty =
+                    SplitRow { start_split: split, episodes: 0, solved: 0, solved_rate: 0.0, end_step_mean: 0.0 };
+                rows.push(empty);
+                rows.last_mut().unwrap()
+            }
+        };
+        row.episodes += 1;
+        row.solved += usize::from(e.stats.success);
+        row.end_step_mean += e.stats.end_step as f64;
+    }
+    for row in &mut rows {
+        row.solved_rate = row.solved as f64 / row.episodes as f64;
+        row.end_step_mean /= row.episodes as f64;
+    }
+    // The most even start first ("2-2", "3-1", "4-0"), by the counts, not the text ("10-0" > "9-1").
+    let counts = |r: &SplitRow| r.start_split.split('-').map(|c| c.parse::<usize>().unwrap_or(0)).collect::<Vec<_>>();
+    rows.sort_by_key(counts);
+    rows
+}
+
+/// `splits.csv`'s rows in one line: `2-2 92% of 25, 3-1 4% of 55, ...`.
+pub fn describe_splits(rows: &[SplitRow]) -> String {
+    let parts: Vec<String> =
+        rows.iter().map(|r| format!("{} {:.0}% of {}", r.start_split, 100.0 * r.solved_rate, r.episodes)).collect();
+    parts.join(", ")
+}
+
 pub fn episode_rows(seed: u64, episodes: &[Evaluated]) -> Vec<EpisodeRow> {
     episodes
         .iter()
@@ -252,8 +305,8 @@ pub struct EvaluationFiles<'a> {
     pub greedy: bool,
 }
 
-/// Writes `episodes.csv`, `summary.csv` and, for traced episodes, `groups.csv` and (discrete
-/// actions) `actions.csv`.
+/// Writes `episodes.csv`, `summary.csv` and, for traced episodes, `groups.csv`, (discrete
+/// actions) `actions.csv` and (CN) `splits.csv`.
 pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated]) -> Result<EvalRow> {
     super::write_csv(&files.dir.join("episodes.csv"), &episode_rows(files.seed, episodes))?;
     let summary = summarise(files.step, &stats(episodes), files.greedy);
@@ -263,6 +316,9 @@ pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated]) -> 
         let names = files.scenario.env.action_names();
         if !names.is_empty() {
             super::write_csv(&files.dir.join("actions.csv"), &action_rows(episodes, names))?;
+        }
+        if marks_name(files.scenario) == "landmark" {
+            super::write_csv(&files.dir.join("splits.csv"), &split_rows(episodes))?;
         }
     }
     Ok(summary)
@@ -282,5 +338,36 @@ mod tests {
         assert_eq!(files(false, true).0, vec![("eval.csv", false), ("eval_greedy.csv", true)]);
         assert_eq!(files(true, false), (vec![("eval.csv", true)], "eval.csv", "eval_sampled.csv"));
         assert_eq!(files(true, true).0, vec![("eval.csv", true), ("eval_sampled.csv", false)]);
+    }
+
+    #[test]
+    fn splits_count_the_episodes_and_their_solved_share_by_the_starting_split() {
+        use crate::env::{scene::Scene, EpisodeStats};
+        use crate::train::rollout::Trace;
+        let marks = vec![[0.0, 0.0], [1.0, 0.0]];
+        let episode = |agents: Vec<[f32; 2]>, success: bool, end_step: usize| Evaluated {
+            stats: EpisodeStats { env_index: 0, episode_return: 0.0, length: end_step, end_step, success, score: None },
+            env_episode: 0,
+            trace: Some(Trace { scenes: vec![Scene { agents, marks: marks.clone() }], ..Trace::default() }),
+        };
+        let even = vec![[0.1, 0.0], [0.0, 0.1], [0.9, 0.0], [1.0, 0.1]];
+        let uneven = vec![[0.1, 0.0], [0.0, 0.1], [0.2, 0.0], [1.0, 0.1]];
+        let episodes = vec![
+            episode(uneven.clone(), false, 25),
+            episode(even.clone(), true, 11),
+            episode(uneven, true, 19),
+            episode(even, true, 13),
+            Evaluated { trace: None, ..episode(vec![], false, 25) },
+        ];
+        let rows = split_rows(&episodes);
+        let row = |split: &str, episodes, solved, solved_rate, end_step_mean| SplitRow {
+            start_split: split.into(),
+            episodes,
+            solved,
+            solved_rate,
+            end_step_mean,
+        };
+        assert_eq!(rows, vec![row("2-2", 2, 2, 1.0, 12.0), row("3-1", 2, 1, 0.5, 22.0)]);
+        assert_eq!(describe_splits(&rows), "2-2 100% of 2, 3-1 50% of 2");
     }
 }
