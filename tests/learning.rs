@@ -601,6 +601,18 @@ fn eval_loads_a_checkpoint_and_refuses_another_scenario() {
         assert_eq!(count, steps, "agent {agent} acts once a step");
         assert!((share - 1.0).abs() < 1e-9, "agent {agent}: {share}");
     }
+    // splits.csv: one landmark, so every episode starts "2" (both agents nearest it).
+    let success = read_header(&csv).iter().position(|h| h == "success").unwrap();
+    let solved = read_rows(&csv).iter().filter(|r| r[success] == "true").count();
+    let splits = read_rows(&out_dir.join("splits.csv"));
+    assert_eq!(
+        read_header(&out_dir.join("splits.csv")),
+        ["start_split", "episodes", "solved", "solved_rate", "end_step_mean"]
+    );
+    assert_eq!(splits.len(), 1, "{splits:?}");
+    assert_eq!((splits[0][0].as_str(), splits[0][1].as_str()), ("2", "10"));
+    assert_eq!(splits[0][2], solved.to_string());
+    assert!(stdout.contains("solved by how the agents started over their nearest landmarks: 2 "), "{stdout}");
     let out = std::process::Command::new(bin)
         .args(["eval", "dcn-4", "--checkpoint", checkpoint::tensors_path(&dir).to_str().unwrap()])
         .output()
