@@ -425,6 +425,7 @@ fn every_csv_has_the_columns_the_readme_documents() {
         ("episodes.csv", eval.join("episodes.csv")),
         ("summary.csv", eval.join("summary.csv")),
         ("groups.csv", eval.join("groups.csv")),
+        ("splits.csv", eval.join("splits.csv")),
         ("end_steps.csv", root.join("report/end_steps.csv")),
         ("codebook.csv", run.join("codebook.csv")),
     ];
