@@ -9,7 +9,7 @@ use crate::bench::cn::{self as cn_bench, BenchSpec};
 use crate::config::Variant;
 use crate::device::DeviceChoice;
 use crate::env::cn::CnActions;
-use crate::scenario::Scenario;
+use crate::scenario::{EnvConfig, Scenario};
 use crate::train::{self, checkpoint, RunConfig, Start};
 
 #[derive(Parser, Debug)]
@@ -462,12 +462,15 @@ fn report_evaluation(
 ) -> Result<()> {
     let row = train::summarise(step, &train::evaluation::stats(results), actions == "greedy");
     println!("{what}, {} episodes ({actions}, evaluation seed {seed}): {}", row.episodes, row.describe());
-    if train::evaluation::marks_name(scenario) == "landmark" && results.iter().any(|e| e.trace.is_some()) {
+    if matches!(scenario.env, EnvConfig::Cn(_)) {
+        // Empty unless the episodes were traced (`--trace`).
         let splits = train::evaluation::split_rows(results);
-        println!(
-            "solved by how the agents started over their nearest landmarks: {}",
-            train::evaluation::describe_splits(&splits)
-        );
+        if !splits.is_empty() {
+            println!(
+                "solved by how the agents started over their nearest landmarks: {}",
+                train::evaluation::describe_splits(&splits)
+            );
+        }
     }
     if let Some(dir) = &args.out {
         let files = train::evaluation::EvaluationFiles { dir, scenario, seed, step, greedy: actions == "greedy" };

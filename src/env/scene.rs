@@ -46,13 +46,13 @@ pub fn scene_of(env: &EnvConfig, info: &EnvInfo, obs: &[f32]) -> Scene {
 /// agents nearest one landmark and one nearest the other. A team that sends every agent to its
 /// nearest landmark solves only the even starts ("2-2"); the others need an agent to go further.
 pub fn nearest_split(scene: &Scene) -> String {
+    let marks = scene.marks.concat();
     let mut counts = vec![0usize; scene.marks.len()];
-    let distance = |a: &[f32; 2], m: &[f32; 2]| (a[0] - m[0]).hypot(a[1] - m[1]);
     for agent in &scene.agents {
-        let nearest = (0..scene.marks.len())
-            .min_by(|&i, &j| distance(agent, &scene.marks[i]).total_cmp(&distance(agent, &scene.marks[j])));
-        if let Some(m) = nearest {
-            counts[m] += 1;
+        // The rules' own choice of an agent's nearest landmark (the first of equally near ones).
+        let (nearest, _) = crate::env::cn::rules::nearest_landmark(agent, &marks);
+        if let Some(count) = counts.get_mut(nearest) {
+            *count += 1;
         }
     }
     counts.sort_unstable_by(|a, b| b.cmp(a));

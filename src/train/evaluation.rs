@@ -317,7 +317,7 @@ pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated]) -> 
         if !names.is_empty() {
             super::write_csv(&files.dir.join("actions.csv"), &action_rows(episodes, names))?;
         }
-        if marks_name(files.scenario) == "landmark" {
+        if matches!(files.scenario.env, crate::scenario::EnvConfig::Cn(_)) {
             super::write_csv(&files.dir.join("splits.csv"), &split_rows(episodes))?;
         }
     }

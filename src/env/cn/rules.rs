@@ -40,20 +40,28 @@ pub fn integrate(pos: &mut [f32], vel: &mut [f32], u: [f32; 2]) {
 pub fn count_occupants(agents: &[f32], landmarks: &[f32], counts: &mut [u8]) {
     counts.fill(0);
     for a in agents.chunks_exact(2) {
-        let mut best = usize::MAX;
-        let mut best_d2 = f32::INFINITY;
-        for (j, l) in landmarks.chunks_exact(2).enumerate() {
-            let (dx, dy) = (l[0] - a[0], l[1] - a[1]);
-            let d2 = dx * dx + dy * dy;
-            if d2 < best_d2 {
-                best_d2 = d2;
-                best = j;
-            }
-        }
+        let (best, best_d2) = nearest_landmark(a, landmarks);
         if best_d2 <= OCCUPY_RADIUS * OCCUPY_RADIUS {
             counts[best] = counts[best].saturating_add(1);
         }
     }
+}
+
+/// `(index, squared distance)` of the landmark nearest to the point `a` (`[2]`; `landmarks`
+/// `[L, 2]`): the first of equally near ones; `usize::MAX` and infinity without landmarks.
+#[inline]
+pub fn nearest_landmark(a: &[f32], landmarks: &[f32]) -> (usize, f32) {
+    let mut best = usize::MAX;
+    let mut best_d2 = f32::INFINITY;
+    for (j, l) in landmarks.chunks_exact(2).enumerate() {
+        let (dx, dy) = (l[0] - a[0], l[1] - a[1]);
+        let d2 = dx * dx + dy * dy;
+        if d2 < best_d2 {
+            best_d2 = d2;
+            best = j;
+        }
+    }
+    (best, best_d2)
 }
 
 /// `(single, double)`: landmarks occupied by exactly one and exactly two agents.
