@@ -237,7 +237,8 @@ pub struct TrainConfig {
     /// LayerNorm on the GGP's and the critic's inputs.
     pub input_norm: bool,
     /// LayerNorm after every hidden layer of the GGP and the critic and on the GGP's GRU
-    /// output, as marlbenchmark/on-policy's networks have (off: measured on neither yet).
+    /// output, as marlbenchmark/on-policy's networks have. Off here; the `dcn-4` and 3vs1
+    /// scenarios turn it on, where both methods learned faster with it (README, "Learning results").
     pub layer_norm: bool,
 
     // Value-based learners, VDN and QMIX (PyMARL's defaults; `docs/method.md`, "Baselines").

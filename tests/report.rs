@@ -128,7 +128,7 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     assert!(md.contains("## Left out") && md.contains("unfinished") && md.contains("repeats seed 0"), "{md}");
     // CoS against MAPPO: end steps 20, 22, 24 against 21, 23. Welch: se^2 = 4/3 + 2/2 = 7/3,
     // df = (7/3)^2 / ((4/3)^2 / 2 + 1) = 2.88, so t(2) = 4.303; the difference is 0.
-    let comparisons = report::compare::cos_against_mappo(&aggregate);
+    let comparisons = report::compare::cos_against_mappo(&aggregate, None);
     let end = comparisons.iter().find(|c| c.metric == "end step").expect("an end-step comparison");
     let df = (7.0f64 / 3.0).powi(2) / ((4.0f64 / 3.0).powi(2) / 2.0 + 1.0);
     assert!(end.difference.abs() < 1e-12 && (end.df.unwrap() - df).abs() < 1e-9, "{end:?}");
@@ -203,6 +203,30 @@ fn the_greedy_report_reads_the_greedy_evaluations_and_leaves_out_runs_without_th
     // A switch can be the `--vs` key: off reads 0.
     let (runs, _) = report::find_runs(&roots, Some("eval_greedy"), false).unwrap();
     assert!(runs.iter().all(|r| r.vs == Some(0.0)), "{runs:?}");
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+#[test]
+fn with_vs_every_table_names_the_cells_value_of_the_key() {
+    // Two learning rates, two seeds of each variant at each: four cells of one scenario.
+    let root = temp_dir("vs");
+    for (lr, name) in [(7e-4, "low"), (1e-3, "high")] {
+        for seed in 0..2 {
+            let end = 20.0 + seed as f64;
+            fake_run(&root.join(format!("{name}/cos/seed{seed}")), Variant::Cos, seed, [25.0, end], true, lr);
+            fake_run(&root.join(format!("{name}/mappo/seed{seed}")), Variant::Mappo, seed, [25.0, end + 2.0], true, lr);
+        }
+    }
+    let out = root.join("report");
+    report::write(std::slice::from_ref(&root), &out, Some("actor_lr"), false, false).unwrap();
+    let md = std::fs::read_to_string(out.join("end_steps.md")).unwrap();
+    for lr in ["0.0007", "0.001"] {
+        let cell = format!("dcn-4 (actor_lr = {lr})");
+        assert!(md.contains(&format!("| {cell} | end step | 20.500 (n=2) | 22.500 (n=2) | -2.000 |")), "{md}");
+        assert!(md.contains(&format!("| {cell} | cos | 19.8 |")), "{md}");
+    }
+    let csv = std::fs::read_to_string(out.join("comparison.csv")).unwrap();
+    assert!(csv.contains("\ndcn-4 (actor_lr = 0.001),end step,cos,mappo,2,2,"), "{csv}");
     std::fs::remove_dir_all(root).unwrap();
 }
 

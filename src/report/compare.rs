@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 
 use serde::Serialize;
 
-use super::{t_quantile_95, Aggregate, Cell, Run};
+use super::{cell_name, t_quantile_95, Aggregate, Cell, Run};
 
 /// Mean difference `a - b` with its 95% interval.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -53,8 +53,8 @@ pub fn welch(a: &[f64], b: &[f64]) -> Option<(f64, f64, Option<f64>)> {
 const METRICS: [(&str, super::Metric); 3] =
     [("end step", |e| e.end_step_mean), ("return", |e| e.return_mean), ("success rate", |e| e.success_rate)];
 
-/// CoS against MAPPO in every scenario (and `--vs` value) that has both.
-pub fn cos_against_mappo(aggregate: &Aggregate) -> Vec<Comparison> {
+/// CoS against MAPPO in every scenario (and `--vs` value, named by `vs`) that has both.
+pub fn cos_against_mappo(aggregate: &Aggregate, vs: Option<&str>) -> Vec<Comparison> {
     let find = |c: &Cell, variant: &str| {
         aggregate.cells.iter().position(|o| o.scenario == c.scenario && o.vs == c.vs && o.variant == variant)
     };
@@ -69,7 +69,7 @@ pub fn cos_against_mappo(aggregate: &Aggregate) -> Vec<Comparison> {
             let Some((difference, half, df)) = welch(&xa, &xb) else { continue };
             let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
             out.push(Comparison {
-                scenario: cell.scenario.clone(),
+                scenario: cell_name(cell, vs),
                 metric: metric.to_string(),
                 a: "cos".into(),
                 b: "mappo".into(),
@@ -132,7 +132,7 @@ pub fn first_reaching(run: &Run, target: f64) -> Option<u64> {
 
 /// The Markdown section on the paper's figures: per cell, each seed's first step at or below
 /// the paper's end step for its variant (from the scenario's `paper_end_steps`).
-pub fn paper_markdown(aggregate: &Aggregate) -> String {
+pub fn paper_markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
     let mut lines = Vec::new();
     for (cell, runs) in aggregate.cells.iter().zip(&aggregate.members) {
         let Some(target) = runs.first().and_then(|r| r.config.scenario.paper_end_steps.get(&cell.variant).copied())
@@ -149,7 +149,7 @@ pub fn paper_markdown(aggregate: &Aggregate) -> String {
                 }
             })
             .collect();
-        lines.push(format!("| {} | {} | {target} | {} |", cell.scenario, cell.variant, seeds.join(", ")));
+        lines.push(format!("| {} | {} | {target} | {} |", cell_name(cell, vs), cell.variant, seeds.join(", ")));
     }
     if lines.is_empty() {
         return String::new();

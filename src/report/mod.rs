@@ -333,6 +333,15 @@ fn with_interval_pct(rate: f64, std: f64, n: usize) -> String {
     format!("{:.0}% [{:.0}, {:.0}]", 100.0 * rate, (100.0 * (rate - half)).max(0.0), (100.0 * (rate + half)).min(100.0))
 }
 
+/// A cell's row name in every table: its scenario, and with `--vs` the key's value, so that
+/// the cells of one scenario stay apart.
+fn cell_name(cell: &Cell, vs: Option<&str>) -> String {
+    match (vs, cell.vs) {
+        (Some(key), Some(v)) => format!("{} ({key} = {v})", cell.scenario),
+        _ => cell.scenario.clone(),
+    }
+}
+
 /// The Markdown table: scenarios down, variants across.
 pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
     let mut variants: Vec<String> = Vec::new();
@@ -341,10 +350,7 @@ pub fn markdown(aggregate: &Aggregate, vs: Option<&str>) -> String {
             variants.push(c.variant.clone());
         }
     }
-    let row_name = |c: &Cell| match (vs, c.vs) {
-        (Some(key), Some(v)) => format!("{} ({key} = {v})", c.scenario),
-        _ => c.scenario.clone(),
-    };
+    let row_name = |c: &Cell| cell_name(c, vs);
     let mut rows: Vec<String> = Vec::new();
     for c in &aggregate.cells {
         if !rows.contains(&row_name(c)) {
@@ -434,17 +440,17 @@ pub fn write(
     let table = out.join("end_steps.csv");
     write_csv(&table, &aggregate.cells)?;
     written.push(table);
-    let comparisons = compare::cos_against_mappo(&aggregate);
+    let comparisons = compare::cos_against_mappo(&aggregate, vs);
     if !comparisons.is_empty() {
         let path = out.join("comparison.csv");
         write_csv(&path, &comparisons)?;
         written.push(path);
     }
     let md = out.join("end_steps.md");
-    let text = markdown(&aggregate, vs) + &compare::markdown(&comparisons) + &compare::paper_markdown(&aggregate);
+    let text = markdown(&aggregate, vs) + &compare::markdown(&comparisons) + &compare::paper_markdown(&aggregate, vs);
     crate::io::write_atomic(&md, text.as_bytes())?;
     written.push(md);
-    print!("{}{}", compare::markdown(&comparisons), compare::paper_markdown(&aggregate));
+    print!("{}{}", compare::markdown(&comparisons), compare::paper_markdown(&aggregate, vs));
     written.extend(draw_curves(&aggregate, out, vs, if greedy { "greedy evaluation" } else { "evaluation" })?);
     written.extend(draw_groups(&aggregate, &out.join("groups"), vs)?);
     for p in &aggregate.problems {
