@@ -2,9 +2,9 @@
 
 Reads the `groups.csv` that `cos-grf eval --trace --out DIR` writes on a CN scenario and prints,
 for each starting split over the nearest landmarks (as `splits.csv` names them), how the unsolved
-episodes end (`episodes.csv` beside it says which were solved): the occupants of each landmark at the last traced step (largest first; an agent occupies its
-nearest landmark within 0.1, the CN rule) and, for the agents that occupy nothing, how far they
-are from their nearest landmark. This is what told us that the unsolved 3-1 starts end with two
+episodes end (`episodes.csv` beside it says which were solved): the occupants of each landmark at
+the last traced step (largest first; an agent occupies its nearest landmark within 0.1, the CN
+rule) and, for the agents that occupy nothing, how far they are from their nearest landmark. This is what told us that the unsolved 3-1 starts end with two
 agents holding one landmark, one the other, and the fourth hovering just outside the first.
 
     python3 scripts/bench/cn_end_layout.py DIR
@@ -51,8 +51,8 @@ def main(trace_dir):
     for episode, steps in load(f"{trace_dir}/groups.csv").items():
         first, last = steps[min(steps)], steps[max(steps)]
         landmarks = first["landmark"]
-        start = collections.Counter(nearest(p, landmarks) for p in first["agent"].values())
-        starts[split_name(start, landmarks)] += 1
+        split = split_name(collections.Counter(nearest(p, landmarks) for p in first["agent"].values()), landmarks)
+        starts[split] += 1
         if episode in solved:
             continue
         occupants = collections.Counter()
@@ -62,8 +62,8 @@ def main(trace_dir):
             if d <= OCCUPY_RADIUS:
                 occupants[k] += 1
             else:
-                idle_distances[split_name(start, landmarks)].append(d)
-        layouts[split_name(start, landmarks)][split_name(occupants, landmarks)] += 1
+                idle_distances[split].append(d)
+        layouts[split][split_name(occupants, landmarks)] += 1
     for split in sorted(starts, key=lambda s: [-int(c) for c in s.split("-")]):
         ends = ", ".join(f"{layout} x{n}" for layout, n in layouts[split].most_common())
         idle = sorted(idle_distances[split])

@@ -447,10 +447,12 @@ pub fn write(
         written.push(path);
     }
     let md = out.join("end_steps.md");
-    let text = markdown(&aggregate, vs) + &compare::markdown(&comparisons) + &compare::paper_markdown(&aggregate, vs);
+    // The comparisons close the Markdown file and are what the command prints.
+    let comparison_text = compare::markdown(&comparisons) + &compare::paper_markdown(&aggregate, vs);
+    let text = markdown(&aggregate, vs) + &comparison_text;
     crate::io::write_atomic(&md, text.as_bytes())?;
     written.push(md);
-    print!("{}{}", compare::markdown(&comparisons), compare::paper_markdown(&aggregate, vs));
+    print!("{comparison_text}");
     written.extend(draw_curves(&aggregate, out, vs, if greedy { "greedy evaluation" } else { "evaluation" })?);
     written.extend(draw_groups(&aggregate, &out.join("groups"), vs)?);
     for p in &aggregate.problems {
