@@ -9,7 +9,7 @@ use crate::bench::cn::{self as cn_bench, BenchSpec};
 use crate::config::Variant;
 use crate::device::DeviceChoice;
 use crate::env::cn::CnActions;
-use crate::scenario::{EnvConfig, Scenario};
+use crate::scenario::Scenario;
 use crate::train::{self, checkpoint, RunConfig, Start};
 
 #[derive(Parser, Debug)]
@@ -462,19 +462,20 @@ fn report_evaluation(
 ) -> Result<()> {
     let row = train::summarise(step, &train::evaluation::stats(results), actions == "greedy");
     println!("{what}, {} episodes ({actions}, evaluation seed {seed}): {}", row.episodes, row.describe());
-    if matches!(scenario.env, EnvConfig::Cn(_)) {
-        // Empty unless the episodes were traced (`--trace`).
-        let splits = train::evaluation::split_rows(results);
-        if !splits.is_empty() {
-            println!(
-                "solved by how the agents started over their nearest landmarks: {}",
-                train::evaluation::describe_splits(&splits)
-            );
+    // CN only, and empty unless the episodes were traced (`--trace`).
+    let splits = train::evaluation::splits_of(scenario, results);
+    if !splits.is_empty() {
+        println!(
+            "solved by how the agents started over their nearest landmarks: {}",
+            train::evaluation::describe_splits(&splits)
+        );
+        for ends in splits.iter().filter_map(train::evaluation::describe_unsolved_ends) {
+            println!("  {ends}");
         }
     }
     if let Some(dir) = &args.out {
         let files = train::evaluation::EvaluationFiles { dir, scenario, seed, step, greedy: actions == "greedy" };
-        train::evaluation::write_evaluation(&files, results)?;
+        train::evaluation::write_evaluation(&files, results, &splits)?;
         println!("wrote {}", dir.display());
     }
     Ok(())

@@ -607,11 +607,28 @@ fn eval_loads_a_checkpoint_and_refuses_another_scenario() {
     let splits = read_rows(&out_dir.join("splits.csv"));
     assert_eq!(
         read_header(&out_dir.join("splits.csv")),
-        ["start_split", "episodes", "solved", "solved_rate", "end_step_mean"]
+        [
+            "start_split",
+            "episodes",
+            "solved",
+            "solved_rate",
+            "end_step_mean",
+            "unsolved_ends",
+            "idle_agents",
+            "idle_distance_median",
+            "idle_near_rate"
+        ]
     );
     assert_eq!(splits.len(), 1, "{splits:?}");
     assert_eq!((splits[0][0].as_str(), splits[0][1].as_str()), ("2", "10"));
     assert_eq!(splits[0][2], solved.to_string());
+    // The unsolved episodes' ends ("1 x7; 0 x2"): one count per unsolved episode.
+    let ended: usize = splits[0][5]
+        .split("; ")
+        .filter(|part| !part.is_empty())
+        .map(|part| part.rsplit_once(" x").unwrap().1.parse::<usize>().unwrap())
+        .sum();
+    assert_eq!(ended, 10 - solved, "{:?}", splits[0]);
     assert!(stdout.contains("solved by how the agents started over their nearest landmarks: 2 "), "{stdout}");
     let out = std::process::Command::new(bin)
         .args(["eval", "dcn-4", "--checkpoint", checkpoint::tensors_path(&dir).to_str().unwrap()])

@@ -46,15 +46,37 @@ pub fn scene_of(env: &EnvConfig, info: &EnvInfo, obs: &[f32]) -> Scene {
 /// agents nearest one landmark and one nearest the other. A team that sends every agent to its
 /// nearest landmark solves only the even starts ("2-2"); the others need an agent to go further.
 pub fn nearest_split(scene: &Scene) -> String {
+    split_name(by_nearest_mark(scene, f32::INFINITY).0)
+}
+
+/// How the agents occupy the landmarks under CN's rule (each agent its nearest, and only within
+/// [`OCCUPY_RADIUS`](crate::env::cn::rules::OCCUPY_RADIUS)), named as in [`nearest_split`] ("2-1":
+/// two agents on one landmark, one on the other), and how far each agent that occupies none is
+/// from its nearest landmark. Where an episode ends unsolved, this says what was missing.
+pub fn occupancy(scene: &Scene) -> (String, Vec<f32>) {
+    let (counts, idle) = by_nearest_mark(scene, crate::env::cn::rules::OCCUPY_RADIUS);
+    (split_name(counts), idle)
+}
+
+/// Agents counted by their nearest mark where they are within `radius` of it, and the distances
+/// of the others.
+fn by_nearest_mark(scene: &Scene, radius: f32) -> (Vec<usize>, Vec<f32>) {
     let marks = scene.marks.concat();
     let mut counts = vec![0usize; scene.marks.len()];
+    let mut beyond = Vec::new();
     for agent in &scene.agents {
         // The rules' own choice of an agent's nearest landmark (the first of equally near ones).
-        let (nearest, _) = crate::env::cn::rules::nearest_landmark(agent, &marks);
-        if let Some(count) = counts.get_mut(nearest) {
-            *count += 1;
+        let (nearest, d2) = crate::env::cn::rules::nearest_landmark(agent, &marks);
+        match counts.get_mut(nearest) {
+            Some(count) if d2 <= radius * radius => *count += 1,
+            _ => beyond.push(d2.sqrt()),
         }
     }
+    (counts, beyond)
+}
+
+/// Counts per mark as a name, largest first: `[1, 3]` -> "3-1".
+fn split_name(mut counts: Vec<usize>) -> String {
     counts.sort_unstable_by(|a, b| b.cmp(a));
     counts.iter().map(usize::to_string).collect::<Vec<_>>().join("-")
 }
@@ -93,5 +115,19 @@ mod tests {
         let three =
             Scene { agents: vec![[0.0, 0.1], [2.0, 0.0], [2.1, 0.0]], marks: vec![[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]] };
         assert_eq!(nearest_split(&three), "2-1-0");
+    }
+
+    #[test]
+    fn occupancy_counts_agents_within_the_radius_of_their_nearest_landmark_and_measures_the_rest() {
+        let marks = vec![[0.0, 0.0], [1.0, 0.0]];
+        // Two on the first landmark, one on the second, one 0.15 beside the first.
+        let scene = Scene { agents: vec![[0.05, 0.0], [0.0, -0.08], [1.0, 0.09], [-0.15, 0.0]], marks };
+        let (name, idle) = occupancy(&scene);
+        assert_eq!(name, "2-1");
+        assert_eq!(idle.len(), 1);
+        assert!((idle[0] - 0.15).abs() < 1e-6, "{idle:?}");
+        assert_eq!(nearest_split(&scene), "3-1", "the split ignores the radius");
+        let nobody = Scene { agents: vec![[0.5, 0.5]], marks: vec![[0.0, 0.0], [1.0, 1.0]] };
+        assert_eq!(occupancy(&nobody).0, "0-0");
     }
 }

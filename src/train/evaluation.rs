@@ -20,7 +20,7 @@ use super::rollout::{EpisodeQuota, Evaluated, Runner};
 use super::{make_env, summarise, EvalRow, Hosting};
 use crate::config::TrainConfig;
 use crate::env::{
-    scene::{nearest_split, scene_of},
+    scene::{nearest_split, occupancy, scene_of},
     VecEnv,
 };
 use crate::model::policy::Policy;
@@ -195,8 +195,9 @@ pub fn action_rows(episodes: &[Evaluated], names: &[&str]) -> Vec<ActionRow> {
 
 /// One row of `splits.csv` (CN, traced episodes): the episodes whose agents started out split
 /// over their nearest landmarks as `start_split` ("3-1": three nearest one, one nearest the
-/// other), and how many of them were solved. A team that only goes to its nearest landmark
-/// solves the even starts alone: this is where a policy's coordination shows.
+/// other), how many of them were solved, and how the unsolved ones ended. A team that only goes
+/// to its nearest landmark solves the even starts alone: this is where a policy's coordination
+/// shows, and the end of the unsolved ones says what was missing.
 #[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct SplitRow {
     pub start_split: String,
@@ -204,31 +205,83 @@ pub struct SplitRow {
     pub solved: usize,
     pub solved_rate: f64,
     pub end_step_mean: f64,
+    /// The occupants of the landmarks at the last traced step of the unsolved episodes
+    /// ([`occupancy`]), most frequent first: `2-1 x40; 1-1 x5`.
+    pub unsolved_ends: String,
+    /// Agents on no landmark at the last traced step of the unsolved episodes, summed.
+    pub idle_agents: usize,
+    /// Their median distance to their nearest landmark (empty without idle agents).
+    pub idle_distance_median: Option<f64>,
+    /// Their share within [`NEAR`] of it: hovering beside a landmark rather than on the way.
+    pub idle_near_rate: Option<f64>,
+}
+
+/// An idle agent this close to its nearest landmark (2.5 occupancy radii) hovers beside it.
+pub const NEAR: f32 = 0.25;
+
+/// [`split_rows`] on CN; none elsewhere (a split over the ball means nothing).
+pub fn splits_of(scenario: &Scenario, episodes: &[Evaluated]) -> Vec<SplitRow> {
+    match scenario.env {
+        crate::scenario::EnvConfig::Cn(_) => split_rows(episodes),
+        crate::scenario::EnvConfig::Grf(_) => Vec::new(),
+    }
 }
 
 /// The traced episodes by their starting split, most even first.
 pub fn split_rows(episodes: &[Evaluated]) -> Vec<SplitRow> {
-    let mut rows: Vec<SplitRow> = Vec::new();
+    // Per split: the row, the unsolved episodes' end layouts (in order of first sight) and
+    // their idle agents' distances.
+    let mut splits: Vec<(SplitRow, Vec<(String, usize)>, Vec<f32>)> = Vec::new();
     for e in episodes {
-        let Some(first) = e.trace.as_ref().and_then(|t| t.scenes.first()) else { continue };
+        let Some(trace) = e.trace.as_ref() else { continue };
+        let (Some(first), Some(last)) = (trace.scenes.first(), trace.scenes.last()) else { continue };
         let split = nearest_split(first);
-        let row = match rows.iter().position(|r| r.start_split == split) {
-            Some(i) => &mut rows[i],
+        let (row, ends, idle) = match splits.iter().position(|(r, ..)| r.start_split == split) {
+            Some(i) => &mut splits[i],
             None => {
-                let empty =
-                    SplitRow { start_split: split, episodes: 0, solved: 0, solved_rate: 0.0, end_step_mean: 0.0 };
-                rows.push(empty);
-                rows.last_mut().unwrap()
+                let empty = SplitRow {
+                    start_split: split,
+                    episodes: 0,
+                    solved: 0,
+                    solved_rate: 0.0,
+                    end_step_mean: 0.0,
+                    unsolved_ends: String::new(),
+                    idle_agents: 0,
+                    idle_distance_median: None,
+                    idle_near_rate: None,
+                };
+                splits.push((empty, Vec::new(), Vec::new()));
+                splits.last_mut().unwrap()
             }
         };
         row.episodes += 1;
         row.solved += usize::from(e.stats.success);
         row.end_step_mean += e.stats.end_step as f64;
+        if !e.stats.success {
+            let (layout, distances) = occupancy(last);
+            match ends.iter_mut().find(|(l, _)| *l == layout) {
+                Some((_, n)) => *n += 1,
+                None => ends.push((layout, 1)),
+            }
+            idle.extend(distances);
+        }
     }
-    for row in &mut rows {
-        row.solved_rate = row.solved as f64 / row.episodes as f64;
-        row.end_step_mean /= row.episodes as f64;
-    }
+    let mut rows: Vec<SplitRow> = splits
+        .into_iter()
+        .map(|(mut row, mut ends, mut idle)| {
+            row.solved_rate = row.solved as f64 / row.episodes as f64;
+            row.end_step_mean /= row.episodes as f64;
+            // Most frequent first; a stable sort keeps ties in order of first sight.
+            ends.sort_by(|a, b| b.1.cmp(&a.1));
+            row.unsolved_ends = ends.iter().map(|(l, n)| format!("{l} x{n}")).collect::<Vec<_>>().join("; ");
+            idle.sort_by(f32::total_cmp);
+            row.idle_agents = idle.len();
+            row.idle_distance_median = idle.get(idle.len() / 2).map(|&d| d as f64);
+            row.idle_near_rate =
+                (!idle.is_empty()).then(|| idle.iter().filter(|&&d| d <= NEAR).count() as f64 / idle.len() as f64);
+            row
+        })
+        .collect();
     // The most even start first ("2-2", "3-1", "4-0"), by the counts, not the text ("10-0" > "9-1").
     let counts = |r: &SplitRow| r.start_split.split('-').map(|c| c.parse::<usize>().unwrap_or(0)).collect::<Vec<_>>();
     rows.sort_by_key(counts);
@@ -240,6 +293,29 @@ pub fn describe_splits(rows: &[SplitRow]) -> String {
     let parts: Vec<String> =
         rows.iter().map(|r| format!("{} {:.0}% of {}", r.start_split, 100.0 * r.solved_rate, r.episodes)).collect();
     parts.join(", ")
+}
+
+/// How a split's unsolved episodes ended, in one line (none if all were solved):
+/// `start 3-1: 51 of 55 unsolved, ending 2-1 x40; 1-1 x11; 51 agents on no landmark, median 0.14
+/// from their nearest, 90% within 0.25`.
+pub fn describe_unsolved_ends(row: &SplitRow) -> Option<String> {
+    let unsolved = row.episodes - row.solved;
+    if unsolved == 0 {
+        return None;
+    }
+    let mut text =
+        format!("start {}: {unsolved} of {} unsolved, ending {}", row.start_split, row.episodes, row.unsolved_ends);
+    if let (Some(median), Some(near)) = (row.idle_distance_median, row.idle_near_rate) {
+        text += &format!(
+            "; {} on no landmark, median {median:.2} from their nearest, {:.0}% within {NEAR}",
+            match row.idle_agents {
+                1 => "1 agent".to_string(),
+                n => format!("{n} agents"),
+            },
+            100.0 * near
+        );
+    }
+    Some(text)
 }
 
 pub fn episode_rows(seed: u64, episodes: &[Evaluated]) -> Vec<EpisodeRow> {
@@ -306,8 +382,9 @@ pub struct EvaluationFiles<'a> {
 }
 
 /// Writes `episodes.csv`, `summary.csv` and, for traced episodes, `groups.csv`, (discrete
-/// actions) `actions.csv` and (CN) `splits.csv`.
-pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated]) -> Result<EvalRow> {
+/// actions) `actions.csv` and (CN) `splits.csv`, whose rows are `splits` ([`splits_of`] the
+/// episodes, which the caller may have printed).
+pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated], splits: &[SplitRow]) -> Result<EvalRow> {
     super::write_csv(&files.dir.join("episodes.csv"), &episode_rows(files.seed, episodes))?;
     let summary = summarise(files.step, &stats(episodes), files.greedy);
     super::write_csv(&files.dir.join("summary.csv"), std::slice::from_ref(&summary))?;
@@ -317,8 +394,8 @@ pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated]) -> 
         if !names.is_empty() {
             super::write_csv(&files.dir.join("actions.csv"), &action_rows(episodes, names))?;
         }
-        if matches!(files.scenario.env, crate::scenario::EnvConfig::Cn(_)) {
-            super::write_csv(&files.dir.join("splits.csv"), &split_rows(episodes))?;
+        if !splits.is_empty() {
+            super::write_csv(&files.dir.join("splits.csv"), splits)?;
         }
     }
     Ok(summary)
@@ -350,13 +427,20 @@ mod tests {
             env_episode: 0,
             trace: Some(Trace { scenes: vec![Scene { agents, marks: marks.clone() }], ..Trace::default() }),
         };
-        let even = vec![[0.1, 0.0], [0.0, 0.1], [0.9, 0.0], [1.0, 0.1]];
-        let uneven = vec![[0.1, 0.0], [0.0, 0.1], [0.2, 0.0], [1.0, 0.1]];
+        let even = vec![[0.05, 0.0], [0.0, 0.05], [0.95, 0.0], [1.0, 0.05]];
+        // Ends with two on the first landmark, one on the second, one 0.2 beside the first.
+        let uneven = vec![[0.05, 0.0], [0.0, 0.05], [0.2, 0.0], [1.0, 0.05]];
+        // Ends with nobody on the second landmark: 0.4 and 0.5 from it.
+        let stuck = vec![[0.05, 0.0], [0.0, 0.05], [0.5, 0.0], [0.6, 0.0]];
         let episodes = vec![
             episode(uneven.clone(), false, 25),
             episode(even.clone(), true, 11),
-            episode(uneven, true, 19),
+            episode(uneven.clone(), true, 19),
             episode(even, true, 13),
+            episode(stuck.clone(), false, 25),
+            episode(uneven, false, 25),
+            episode(stuck, false, 25),
+            episode(vec![[0.05, 0.0], [0.0, 0.05], [0.2, 0.0], [0.3, 0.0]], false, 25),
             Evaluated { trace: None, ..episode(vec![], false, 25) },
         ];
         let rows = split_rows(&episodes);
@@ -366,8 +450,38 @@ mod tests {
             solved,
             solved_rate,
             end_step_mean,
+            unsolved_ends: String::new(),
+            idle_agents: 0,
+            idle_distance_median: None,
+            idle_near_rate: None,
         };
-        assert_eq!(rows, vec![row("2-2", 2, 2, 1.0, 12.0), row("3-1", 2, 1, 0.5, 22.0)]);
-        assert_eq!(describe_splits(&rows), "2-2 100% of 2, 3-1 50% of 2");
+        let round = |x: Option<f64>| x.map(|x| (x * 1e4).round() / 1e4);
+        let uneven_row = SplitRow {
+            unsolved_ends: "2-1 x2; 2-0 x2".into(),
+            idle_agents: 2 + 2 * 2,
+            // 0.2, 0.2 (the 2-1 ends), 0.4, 0.5, 0.4, 0.5 (the stuck ones): the upper middle.
+            idle_distance_median: round(Some(0.4)),
+            idle_near_rate: Some(2.0 / 6.0),
+            ..row("3-1", 5, 1, 0.2, (19.0 + 4.0 * 25.0) / 5.0)
+        };
+        let four = SplitRow {
+            unsolved_ends: "2-0 x1".into(),
+            idle_agents: 2,
+            idle_distance_median: round(Some(0.3)),
+            idle_near_rate: Some(0.5),
+            ..row("4-0", 1, 0, 0.0, 25.0)
+        };
+        let rounded: Vec<SplitRow> = rows
+            .iter()
+            .map(|r| SplitRow { idle_distance_median: round(r.idle_distance_median), ..r.clone() })
+            .collect();
+        assert_eq!(rounded, vec![row("2-2", 2, 2, 1.0, 12.0), uneven_row, four]);
+        assert_eq!(describe_unsolved_ends(&rows[0]), None, "every even start was solved");
+        assert_eq!(
+            describe_unsolved_ends(&rows[1]).unwrap(),
+            "start 3-1: 4 of 5 unsolved, ending 2-1 x2; 2-0 x2; 6 agents on no landmark, median 0.40 from their nearest, \
+             33% within 0.25"
+        );
+        assert_eq!(describe_splits(&rows), "2-2 100% of 2, 3-1 20% of 5, 4-0 0% of 1");
     }
 }

@@ -14,7 +14,7 @@ use std::path::Path;
 use anyhow::Result;
 use tch::Kind;
 
-use super::evaluation::{run_episodes, write_evaluation, EvaluationFiles};
+use super::evaluation::{run_episodes, splits_of, write_evaluation, EvaluationFiles};
 use super::rollout::Rollout;
 use super::RunConfig;
 use crate::model::policy::Policy;
@@ -94,7 +94,7 @@ pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, ste
         step,
         greedy: config.eval_greedy,
     };
-    write_evaluation(&files, &episode)?;
+    write_evaluation(&files, &episode, &splits_of(&run.scenario, &episode))?;
     Ok(())
 }
 
