@@ -227,16 +227,22 @@ pub fn splits_of(scenario: &Scenario, episodes: &[Evaluated]) -> Vec<SplitRow> {
     }
 }
 
+/// One split's row while its episodes are counted, with its unsolved episodes' end layouts (in
+/// order of first sight, each with its count) and their idle agents' distances.
+struct SplitTally {
+    row: SplitRow,
+    ends: Vec<(String, usize)>,
+    idle: Vec<f32>,
+}
+
 /// The traced episodes by their starting split, most even first.
 pub fn split_rows(episodes: &[Evaluated]) -> Vec<SplitRow> {
-    // Per split: the row, the unsolved episodes' end layouts (in order of first sight) and
-    // their idle agents' distances.
-    let mut splits: Vec<(SplitRow, Vec<(String, usize)>, Vec<f32>)> = Vec::new();
+    let mut splits: Vec<SplitTally> = Vec::new();
     for e in episodes {
         let Some(trace) = e.trace.as_ref() else { continue };
         let (Some(first), Some(last)) = (trace.scenes.first(), trace.scenes.last()) else { continue };
         let split = nearest_split(first);
-        let (row, ends, idle) = match splits.iter().position(|(r, ..)| r.start_split == split) {
+        let SplitTally { row, ends, idle } = match splits.iter().position(|t| t.row.start_split == split) {
             Some(i) => &mut splits[i],
             None => {
                 let empty = SplitRow {
@@ -250,7 +256,7 @@ pub fn split_rows(episodes: &[Evaluated]) -> Vec<SplitRow> {
                     idle_distance_median: None,
                     idle_near_rate: None,
                 };
-                splits.push((empty, Vec::new(), Vec::new()));
+                splits.push(SplitTally { row: empty, ends: Vec::new(), idle: Vec::new() });
                 splits.last_mut().unwrap()
             }
         };
@@ -268,11 +274,11 @@ pub fn split_rows(episodes: &[Evaluated]) -> Vec<SplitRow> {
     }
     let mut rows: Vec<SplitRow> = splits
         .into_iter()
-        .map(|(mut row, mut ends, mut idle)| {
+        .map(|SplitTally { mut row, mut ends, mut idle }| {
             row.solved_rate = row.solved as f64 / row.episodes as f64;
             row.end_step_mean /= row.episodes as f64;
             // Most frequent first; a stable sort keeps ties in order of first sight.
-            ends.sort_by(|a, b| b.1.cmp(&a.1));
+            ends.sort_by_key(|(_, n)| std::cmp::Reverse(*n));
             row.unsolved_ends = ends.iter().map(|(l, n)| format!("{l} x{n}")).collect::<Vec<_>>().join("; ");
             idle.sort_by(f32::total_cmp);
             row.idle_agents = idle.len();
