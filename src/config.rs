@@ -213,8 +213,9 @@ pub struct TrainConfig {
     pub rl_grad_to_codebook: bool,
     /// After each update, move every codebook entry that no agent chose in the rollout to the
     /// encoder output of a randomly drawn history window (and its snapshots with it), so that
-    /// the codebook cannot collapse onto one group for good (off by default: on 3vs1 CoS's
-    /// codebook collapsed to one entry; what restarting does to learning is not yet measured).
+    /// the codebook cannot collapse onto one group for good. Off by default: on `dcn-4` it keeps
+    /// 3-4 entries in use where CoS otherwise ends on one, but the end step at 1M did not move
+    /// measurably (`results/summaries/cn-learning/study-codebook-restart/`).
     pub vq_restart_unused: bool,
 
     // Policies (`docs/method.md`, "Which network is which").
