@@ -198,7 +198,7 @@ pub fn action_rows(episodes: &[Evaluated], names: &[&str]) -> Vec<ActionRow> {
 /// other), how many of them were solved, and how the unsolved ones ended. A team that only goes
 /// to its nearest landmark solves the even starts alone: this is where a policy's coordination
 /// shows, and the end of the unsolved ones says what was missing.
-#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, serde::Deserialize)]
 pub struct SplitRow {
     pub start_split: String,
     pub episodes: usize,
@@ -245,17 +245,7 @@ pub fn split_rows(episodes: &[Evaluated]) -> Vec<SplitRow> {
         let SplitTally { row, ends, idle } = match splits.iter().position(|t| t.row.start_split == split) {
             Some(i) => &mut splits[i],
             None => {
-                let empty = SplitRow {
-                    start_split: split,
-                    episodes: 0,
-                    solved: 0,
-                    solved_rate: 0.0,
-                    end_step_mean: 0.0,
-                    unsolved_ends: String::new(),
-                    idle_agents: 0,
-                    idle_distance_median: None,
-                    idle_near_rate: None,
-                };
+                let empty = SplitRow { start_split: split, ..SplitRow::default() };
                 splits.push(SplitTally { row: empty, ends: Vec::new(), idle: Vec::new() });
                 splits.last_mut().unwrap()
             }
@@ -456,10 +446,7 @@ mod tests {
             solved,
             solved_rate,
             end_step_mean,
-            unsolved_ends: String::new(),
-            idle_agents: 0,
-            idle_distance_median: None,
-            idle_near_rate: None,
+            ..SplitRow::default()
         };
         let round = |x: Option<f64>| x.map(|x| (x * 1e4).round() / 1e4);
         let uneven_row = SplitRow {
