@@ -110,7 +110,7 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     assert_eq!(points.len(), 2);
     let (step, mean, low, high) = points[1];
     assert_eq!((step, mean), (200.0, 22.0));
-    let half = 4.303 * 2.0 / 3f64.sqrt(); // t(0.975, 2) * sample std / sqrt(n)
+    let half = 4.302_652_729_749_462 * 2.0 / 3f64.sqrt(); // t(0.975, 2) * sample std / sqrt(n)
     assert!((high - mean - half).abs() < 1e-9 && (mean - low - half).abs() < 1e-9);
 
     // The files: table, Markdown with what was left out, and real PNGs of the right size.
@@ -127,12 +127,13 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     assert!(first.contains("| 22.00 [9.29, 34.71]; "), "{first}");
     assert!(md.contains("## Left out") && md.contains("unfinished") && md.contains("repeats seed 0"), "{md}");
     // CoS against MAPPO: end steps 20, 22, 24 against 21, 23. Welch: se^2 = 4/3 + 2/2 = 7/3,
-    // df = (7/3)^2 / ((4/3)^2 / 2 + 1) = 2.88, so t(2) = 4.303; the difference is 0.
+    // df = (7/3)^2 / ((4/3)^2 / 2 + 1) = 2.88, so t(2.88) = 3.2572 (scipy.stats.t.ppf(0.975,
+    // 2.8823529411764715) = 3.257208125478903; a table's row t(2) = 4.303 would be wider); the difference is 0.
     let comparisons = report::compare::cos_against_mappo(&aggregate, None);
     let end = comparisons.iter().find(|c| c.metric == "end step").expect("an end-step comparison");
     let df = (7.0f64 / 3.0).powi(2) / ((4.0f64 / 3.0).powi(2) / 2.0 + 1.0);
     assert!(end.difference.abs() < 1e-12 && (end.df.unwrap() - df).abs() < 1e-9, "{end:?}");
-    assert!((end.high - 4.303 * (7.0f64 / 3.0).sqrt()).abs() < 1e-9, "{end:?}");
+    assert!((end.high - 3.257_208_125_478_903 * (7.0f64 / 3.0).sqrt()).abs() < 1e-9, "{end:?}");
     assert!(
         md.contains("| dcn-4 | end step | 22.000 (n=3) | 22.000 (n=2) | +0.000 |")
             && md.contains("no difference shown"),

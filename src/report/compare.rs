@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 
 use serde::Serialize;
 
-use super::{cell_name, t_quantile_95, Aggregate, Cell, Run};
+use super::{cell_name, student_t, Aggregate, Cell, Run};
 
 /// Mean difference `a - b` with its 95% interval.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -44,8 +44,8 @@ pub fn welch(a: &[f64], b: &[f64]) -> Option<(f64, f64, Option<f64>)> {
         return Some((ma - mb, 0.0, None));
     }
     let df = se2 * se2 / (va * va / (a.len() as f64 - 1.0) + vb * vb / (b.len() as f64 - 1.0));
-    // The table's quantile at the whole degrees of freedom below: a slightly wider interval.
-    let t = t_quantile_95((df.floor() as usize).max(1));
+    // At the fractional df itself (as scipy's `ttest_ind(equal_var=False)`), not a table's row.
+    let t = student_t::quantile_95(df);
     Some((ma - mb, t * se2.sqrt(), Some(df)))
 }
 
@@ -172,8 +172,8 @@ mod tests {
         let df = df.unwrap();
         assert!((d + 3.0).abs() < 1e-12);
         assert!((df - 4.0 / (1.0 / 18.0 + 25.0 / 27.0)).abs() < 1e-9, "{df}");
-        // floor(df) = 4: t = 2.776.
-        assert!((half - 2.776 * 2f64.sqrt()).abs() < 1e-9, "{half}");
+        // t at df = 4.0755 (scipy.stats.t.ppf(0.975, df): 2.7562848743595714), not floor(df)'s 2.776.
+        assert!((half - 2.756_284_874_359_571_4 * 2f64.sqrt()).abs() < 1e-9, "{half}");
         assert!(welch(&[1.0], &[1.0, 2.0]).is_none(), "one run says nothing of its spread");
         assert_eq!(welch(&[25.0, 25.0], &[25.0, 25.0]), Some((0.0, 0.0, None)));
     }

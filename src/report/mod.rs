@@ -29,6 +29,7 @@
 pub mod compare;
 pub mod pca;
 pub mod plot;
+pub mod student_t;
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -279,19 +280,6 @@ pub fn aggregate(
     Ok(Aggregate { cells, members, problems })
 }
 
-/// The two-sided 95% Student t quantile for `df` degrees of freedom.
-pub fn t_quantile_95(df: usize) -> f64 {
-    const TABLE: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
-        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
-    ];
-    match df {
-        0 => 0.0,
-        1..=30 => TABLE[df - 1],
-        _ => 1.96,
-    }
-}
-
 /// `(step, mean, low, high)` of `metric` across `runs` at every evaluation step they all have.
 pub fn curve(runs: &[Run], metric: &dyn Fn(&EvalRow) -> f64) -> Vec<(f64, f64, f64, f64)> {
     let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
@@ -308,7 +296,7 @@ pub fn curve(runs: &[Run], metric: &dyn Fn(&EvalRow) -> f64) -> Vec<(f64, f64, f
             let mean = v.iter().sum::<f64>() / n as f64;
             let sd =
                 if n > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt() } else { 0.0 };
-            let half = t_quantile_95(n.saturating_sub(1)) * sd / (n as f64).sqrt();
+            let half = student_t::quantile_95(n.saturating_sub(1) as f64) * sd / (n as f64).sqrt();
             (step as f64, mean, mean - half, mean + half)
         })
         .collect()
@@ -320,7 +308,7 @@ fn with_interval(mean: f64, std: f64, n: usize, decimals: usize) -> String {
     if n < 2 {
         return format!("{mean:.decimals$}");
     }
-    let half = t_quantile_95(n - 1) * std / ((n - 1) as f64).sqrt();
+    let half = student_t::quantile_95((n - 1) as f64) * std / ((n - 1) as f64).sqrt();
     format!("{mean:.decimals$} [{:.decimals$}, {:.decimals$}]", mean - half, mean + half)
 }
 
@@ -329,7 +317,7 @@ fn with_interval_pct(rate: f64, std: f64, n: usize) -> String {
     if n < 2 {
         return format!("{:.0}%", 100.0 * rate);
     }
-    let half = t_quantile_95(n - 1) * std / ((n - 1) as f64).sqrt();
+    let half = student_t::quantile_95((n - 1) as f64) * std / ((n - 1) as f64).sqrt();
     format!("{:.0}% [{:.0}, {:.0}]", 100.0 * rate, (100.0 * (rate - half)).max(0.0), (100.0 * (rate + half)).min(100.0))
 }
 
