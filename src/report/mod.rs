@@ -302,13 +302,19 @@ pub fn curve(runs: &[Run], metric: &dyn Fn(&EvalRow) -> f64) -> Vec<(f64, f64, f
         .collect()
 }
 
+/// Half the 95% Student-t interval of the mean of `n >= 2` seeds whose population standard
+/// deviation is `std` (the sample's is `std * sqrt(n / (n - 1))`, so this is `t * s / sqrt(n)`).
+fn half_width_95(std: f64, n: usize) -> f64 {
+    student_t::quantile_95((n - 1) as f64) * std / ((n - 1) as f64).sqrt()
+}
+
 /// `mean [low, high]`: the 95% interval of the mean of `n` seeds whose population standard
 /// deviation is `std` (Student t); the mean alone for one seed.
 fn with_interval(mean: f64, std: f64, n: usize, decimals: usize) -> String {
     if n < 2 {
         return format!("{mean:.decimals$}");
     }
-    let half = student_t::quantile_95((n - 1) as f64) * std / ((n - 1) as f64).sqrt();
+    let half = half_width_95(std, n);
     format!("{mean:.decimals$} [{:.decimals$}, {:.decimals$}]", mean - half, mean + half)
 }
 
@@ -317,7 +323,7 @@ fn with_interval_pct(rate: f64, std: f64, n: usize) -> String {
     if n < 2 {
         return format!("{:.0}%", 100.0 * rate);
     }
-    let half = student_t::quantile_95((n - 1) as f64) * std / ((n - 1) as f64).sqrt();
+    let half = half_width_95(std, n);
     format!("{:.0}% [{:.0}, {:.0}]", 100.0 * rate, (100.0 * (rate - half)).max(0.0), (100.0 * (rate + half)).min(100.0))
 }
 
