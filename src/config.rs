@@ -151,7 +151,9 @@ pub struct TrainConfig {
     /// repeatable, and the engines keep the other cores.
     pub threads: usize,
     /// libtorch threads for the PPO and VQ epochs, while the environments wait (0: one per
-    /// core). The run's numbers depend on how many: another number gives another run.
+    /// core). The run's numbers depend on how many: another number gives another run. With
+    /// more than one, the VQ module's epochs run beside the PPO epochs (see `train::ppo`), and
+    /// a run is then repeatable in distribution, not to the bit.
     pub update_threads: usize,
     /// Where the networks, the optimisers and the rollout live: `auto` (the first CUDA device
     /// when libtorch sees one, else the CPU), `cpu`, `cuda` or `cuda:N`. Where a run goes

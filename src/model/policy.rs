@@ -34,6 +34,9 @@ pub struct Policy {
     pub variant: Variant,
     combine: Combine,
     pub vq: Option<Vqgc>,
+    /// The codebook's K, kept apart from `vq` so that the GCP can evaluate while the VQ module
+    /// trains on another thread (see `train::ppo::update`).
+    codebook_entries: Option<i64>,
     gcp: Option<HyperPolicy>,
     ggp: Option<Ggp>,
     log_std: Option<Tensor>,
@@ -160,6 +163,7 @@ impl Policy {
         Policy {
             variant,
             combine: config.combine,
+            codebook_entries: vq.as_ref().map(|vq| vq.shape.entries),
             vq,
             gcp,
             hidden_dim,
@@ -345,10 +349,10 @@ impl Policy {
         }
         // A detached e^j takes at most K distinct values: generate the base networks once per
         // entry, not once per agent and step (the hypernetwork dominates the cost).
-        match (group_index, &self.vq) {
-            (Some(index), Some(vq)) => {
+        match (group_index, self.codebook_entries) {
+            (Some(index), Some(entries)) => {
                 // Rows with the same j carry the same e^j, so any of them fills entry j's row.
-                let table = Tensor::zeros([vq.shape.entries, group.size()[1]], (group.kind(), group.device()))
+                let table = Tensor::zeros([entries, group.size()[1]], (group.kind(), group.device()))
                     .index_copy(0, index, group);
                 Some(gcp.forward(&table).index_select(0, index))
             }

@@ -1,7 +1,8 @@
 //! The update: PPO with a clipped ratio on the combined policy, a clipped Huber value loss on
 //! normalised targets, an entropy bonus and per-network gradient-norm clipping, over epochs of
 //! shuffled minibatches of sequence chunks; then (or, with `rl_grad_to_codebook`, together) the
-//! VQGC losses with their own optimiser.
+//! VQGC losses with their own optimiser. With more than one update thread, the VQGC's own
+//! epochs run on a second thread beside the PPO epochs.
 
 use tch::{Kind, Tensor};
 
@@ -197,75 +198,151 @@ pub fn update(
         vq.initialise_from(&rollout.tokens.as_ref().expect("VQ variants record tokens").flatten(0, 1));
     }
     let joint_vq = config.rl_grad_to_codebook && policy.vq.is_some();
-    let mut stats = UpdateStats { explained_variance, ..Default::default() };
-    let mut count = 0.0;
-    for _ in 0..config.epochs {
-        let order = shuffled(total_chunks, config.minibatches, device);
-        let env_order = shuffled(env_rows, config.minibatches, device);
-        for m in 0..config.minibatches as i64 {
-            let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
-            let ids = ids.as_ref();
-            let env_ids = env_order.as_ref().map(|o| o.narrow(0, m * per_env_minibatch, per_env_minibatch));
-            let rows = |t: &Tensor| pick(t, 0, env_ids.as_ref());
-            let mut vq_total = None;
-            let group = match (&policy.vq, joint_vq) {
-                (Some(vq), true) => {
-                    let tokens = take(c_tokens.as_ref().unwrap(), ids);
-                    let (steps, rows) = (tokens.size()[0], tokens.size()[1]);
-                    let flat = tokens.flatten(0, 1);
-                    let losses = vq.losses(&flat, config.vq_beta, config.poincare_coef, config.poincare_form);
-                    record_vq(&mut stats, &losses);
-                    vq_total = Some(losses.total);
-                    Some(vq.policy_embedding(&vq.forward(&flat), true).view([steps, rows, -1]))
+    // Every shuffle drawn up front, the PPO epochs' and then the VQ epochs', in the order the
+    // two loops would draw them one after the other: the generator is process-wide, so this
+    // keeps the draws the same whether the VQ epochs run after the PPO epochs or beside them.
+    let ppo_orders: Vec<(Option<Tensor>, Option<Tensor>)> = (0..config.epochs)
+        .map(|_| (shuffled(total_chunks, config.minibatches, device), shuffled(env_rows, config.minibatches, device)))
+        .collect();
+    let vq_tokens = rollout.tokens.as_ref().filter(|_| policy.vq.is_some() && !joint_vq).map(|t| t.flatten(0, 1));
+    let vq_orders: Vec<Option<Tensor>> = match &vq_tokens {
+        Some(tokens) => (0..config.epochs).map(|_| shuffled(tokens.size()[0], config.minibatches, device)).collect(),
+        None => Vec::new(),
+    };
+
+    let ppo_epochs = |policy: &Policy, opt: &mut Optimisers, stats: &mut UpdateStats, before_step: &dyn Fn()| {
+        let mut count = 0.0;
+        for (order, env_order) in &ppo_orders {
+            for m in 0..config.minibatches as i64 {
+                before_step();
+                let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
+                let ids = ids.as_ref();
+                let env_ids = env_order.as_ref().map(|o| o.narrow(0, m * per_env_minibatch, per_env_minibatch));
+                let rows = |t: &Tensor| pick(t, 0, env_ids.as_ref());
+                let mut vq_total = None;
+                let group = match (&policy.vq, joint_vq) {
+                    (Some(vq), true) => {
+                        let tokens = take(c_tokens.as_ref().unwrap(), ids);
+                        let (steps, rows) = (tokens.size()[0], tokens.size()[1]);
+                        let flat = tokens.flatten(0, 1);
+                        let losses = vq.losses(&flat, config.vq_beta, config.poincare_coef, config.poincare_form);
+                        record_vq(stats, &losses);
+                        vq_total = Some(losses.total);
+                        Some(vq.policy_embedding(&vq.forward(&flat), true).view([steps, rows, -1]))
+                    }
+                    _ => c_group.as_ref().map(|g| take(g, ids)),
+                };
+                let group_index = c_group_index.as_ref().map(|g| take(g, ids));
+                let (log_probs, entropy) = policy.evaluate_chunk(
+                    &take(&c_obs, ids),
+                    group.as_ref(),
+                    group_index.as_ref(),
+                    &pick(&c_hidden, 0, ids),
+                    &take(&c_masks, ids),
+                    &take(&c_actions, ids),
+                    rollout.gcp_weight,
+                );
+                let (policy_loss, approx_kl, clip_fraction) =
+                    clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.clip);
+                // The critic sees one state per environment: its minibatch is its own shuffled
+                // share of the rollout's env steps (no row repeated per agent).
+                let values = policy.value(&rows(&flat_state));
+                let value_loss = clipped_value_loss(
+                    &values,
+                    &rows(&flat_old_values),
+                    &rows(&flat_targets),
+                    config.value_clip,
+                    config.huber_delta,
+                );
+                let entropy = entropy.mean(Kind::Float);
+                let mut loss = &policy_loss - &entropy * config.entropy_coef + &value_loss * config.value_coef;
+                if let Some(vq_total) = vq_total {
+                    loss += vq_total;
                 }
-                _ => c_group.as_ref().map(|g| take(g, ids)),
-            };
-            let group_index = c_group_index.as_ref().map(|g| take(g, ids));
-            let (log_probs, entropy) = policy.evaluate_chunk(
-                &take(&c_obs, ids),
-                group.as_ref(),
-                group_index.as_ref(),
-                &pick(&c_hidden, 0, ids),
-                &take(&c_masks, ids),
-                &take(&c_actions, ids),
-                rollout.gcp_weight,
-            );
-            let (policy_loss, approx_kl, clip_fraction) =
-                clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.clip);
-            // The critic sees one state per environment: its minibatch is its own shuffled
-            // share of the rollout's env steps (no row repeated per agent).
-            let values = policy.value(&rows(&flat_state));
-            let value_loss = clipped_value_loss(
-                &values,
-                &rows(&flat_old_values),
-                &rows(&flat_targets),
-                config.value_clip,
-                config.huber_delta,
-            );
-            let entropy = entropy.mean(Kind::Float);
-            let mut loss = &policy_loss - &entropy * config.entropy_coef + &value_loss * config.value_coef;
-            if let Some(vq_total) = vq_total {
-                loss += vq_total;
+                opt.actor.zero_grad();
+                opt.critic.zero_grad();
+                if let Some(vq_opt) = opt.vq.as_mut() {
+                    vq_opt.zero_grad();
+                }
+                loss.backward();
+                stats.grad_norm_actor += opt.actor.clip_and_step(config.max_grad_norm);
+                stats.grad_norm_critic += opt.critic.clip_and_step(config.max_grad_norm);
+                if joint_vq {
+                    opt.vq.as_mut().unwrap().clip_and_step(config.max_grad_norm);
+                }
+                stats.policy_loss += policy_loss.double_value(&[]);
+                stats.value_loss += value_loss.double_value(&[]);
+                stats.entropy += entropy.double_value(&[]);
+                stats.approx_kl += approx_kl;
+                stats.clip_fraction += clip_fraction;
+                count += 1.0;
             }
-            opt.actor.zero_grad();
-            opt.critic.zero_grad();
-            if let Some(vq_opt) = opt.vq.as_mut() {
-                vq_opt.zero_grad();
-            }
-            loss.backward();
-            stats.grad_norm_actor += opt.actor.clip_and_step(config.max_grad_norm);
-            stats.grad_norm_critic += opt.critic.clip_and_step(config.max_grad_norm);
-            if joint_vq {
-                opt.vq.as_mut().unwrap().clip_and_step(config.max_grad_norm);
-            }
-            stats.policy_loss += policy_loss.double_value(&[]);
-            stats.value_loss += value_loss.double_value(&[]);
-            stats.entropy += entropy.double_value(&[]);
-            stats.approx_kl += approx_kl;
-            stats.clip_fraction += clip_fraction;
-            count += 1.0;
         }
-    }
+        count
+    };
+
+    let mut stats = UpdateStats { explained_variance, ..Default::default() };
+    let threads = config.update_thread_count();
+    let count = match vq_tokens {
+        // The VQ module's own epochs read nothing the PPO epochs write (these take the groups
+        // the rollout recorded), so with cores to spare they run beside them, each on one
+        // core; the PPO epochs take every core once the VQ's are done. Where that switch falls
+        // depends on timing, and libtorch's kernels round differently with another thread
+        // count, so such an update agrees with the one-thread update in distribution, not to
+        // the last bit; `update_threads = 1` keeps the exact, one-after-the-other order.
+        Some(tokens) if threads > 1 => {
+            let vq = policy.vq.take().expect("VQ tokens come with a VQ module");
+            let mut vq_opt = opt.vq.take().expect("a VQ optimiser");
+            let vq_done = std::sync::atomic::AtomicBool::new(false);
+            let widened = std::cell::Cell::new(false);
+            let (count, (vq_back, vq_opt_back, vq_stats)) = std::thread::scope(|scope| {
+                let done = &vq_done;
+                let beside = scope.spawn(move || {
+                    tch::set_num_threads(1);
+                    let started = std::time::Instant::now();
+                    let mut vq_stats = UpdateStats::default();
+                    train_vq(&vq, &mut vq_opt, &tokens, vq_orders, config, &mut vq_stats);
+                    vq_stats.vq_update_s = started.elapsed().as_secs_f64();
+                    done.store(true, std::sync::atomic::Ordering::Release);
+                    (vq, vq_opt, vq_stats)
+                });
+                tch::set_num_threads(1);
+                let widen = || {
+                    if !widened.get() && vq_done.load(std::sync::atomic::Ordering::Acquire) {
+                        tch::set_num_threads(threads as i32);
+                        widened.set(true);
+                    }
+                };
+                let count = ppo_epochs(policy, opt, &mut stats, &widen);
+                let vq_side = beside.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+                (count, vq_side)
+            });
+            tch::set_num_threads(threads as i32);
+            policy.vq = Some(vq_back);
+            opt.vq = Some(vq_opt_back);
+            merge_vq(&mut stats, &vq_stats);
+            count
+        }
+        Some(tokens) => {
+            let count = ppo_epochs(policy, opt, &mut stats, &|| {});
+            let started = std::time::Instant::now();
+            let mut vq_stats = UpdateStats::default();
+            let vq = policy.vq.as_ref().expect("VQ tokens come with a VQ module");
+            train_vq(vq, opt.vq.as_mut().expect("a VQ optimiser"), &tokens, vq_orders, config, &mut vq_stats);
+            vq_stats.vq_update_s = started.elapsed().as_secs_f64();
+            merge_vq(&mut stats, &vq_stats);
+            count
+        }
+        None => {
+            let count = ppo_epochs(policy, opt, &mut stats, &|| {});
+            if joint_vq {
+                for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
+                    *v /= count;
+                }
+            }
+            count
+        }
+    };
     for v in [
         &mut stats.policy_loss,
         &mut stats.value_loss,
@@ -278,15 +355,6 @@ pub fn update(
         *v /= count;
     }
     if let (Some(vq), Some(tokens)) = (policy.vq.as_mut(), rollout.tokens.as_ref()) {
-        if !joint_vq {
-            let started = std::time::Instant::now();
-            train_vq(vq, opt.vq.as_mut().expect("a VQ optimiser"), &tokens.flatten(0, 1), config, &mut stats);
-            stats.vq_update_s = started.elapsed().as_secs_f64();
-        } else {
-            for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
-                *v /= count;
-            }
-        }
         let index = rollout.group_index.as_ref().expect("VQ variants record indices");
         if config.vq_restart_unused {
             vq.restart_unused(index, &tokens.flatten(0, 1));
@@ -297,6 +365,15 @@ pub fn update(
     stats
 }
 
+/// The VQ module's epochs' averages and time, from their own stats into the update's.
+fn merge_vq(stats: &mut UpdateStats, vq: &UpdateStats) {
+    stats.vq_loss = vq.vq_loss;
+    stats.recon_loss = vq.recon_loss;
+    stats.commit_loss = vq.commit_loss;
+    stats.poincare_loss = vq.poincare_loss;
+    stats.vq_update_s = vq.vq_update_s;
+}
+
 fn record_vq(stats: &mut UpdateStats, losses: &crate::model::vq::VqLosses) {
     stats.vq_loss += losses.total.double_value(&[]);
     stats.recon_loss += losses.recon;
@@ -304,19 +381,19 @@ fn record_vq(stats: &mut UpdateStats, losses: &crate::model::vq::VqLosses) {
     stats.poincare_loss += losses.poincare;
 }
 
-/// The VQGC's own update: `epochs` passes of `minibatches` shuffled minibatches of token windows.
+/// The VQGC's own update: one pass of `minibatches` minibatches of token windows per order in
+/// `orders` (drawn by the caller; none: every window as it lies).
 fn train_vq(
-    vq: &mut crate::model::vq::Vqgc,
+    vq: &crate::model::vq::Vqgc,
     opt: &mut Adam,
     tokens: &Tensor,
+    orders: Vec<Option<Tensor>>,
     config: &TrainConfig,
     stats: &mut UpdateStats,
 ) {
-    let rows = tokens.size()[0];
-    let per = rows / config.minibatches as i64;
+    let per = tokens.size()[0] / config.minibatches as i64;
     let mut count = 0.0;
-    for _ in 0..config.epochs {
-        let order = shuffled(rows, config.minibatches, tokens.device());
+    for order in &orders {
         for m in 0..config.minibatches as i64 {
             let ids = order.as_ref().map(|o| o.narrow(0, m * per, per));
             let batch = pick(tokens, 0, ids.as_ref());
@@ -352,6 +429,76 @@ pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every variable of a learner, by name, in name order.
+    type Named = Vec<(String, Tensor)>;
+
+    /// CoS from one seed and rollout, updated once with one update thread (the VQ epochs after
+    /// the PPO epochs) or with more (beside them): the variables before and after, the update's
+    /// stats, and whether the VQ module and its optimiser are back in place.
+    fn cos_update(update_threads: usize) -> (Named, Named, UpdateStats, bool) {
+        use crate::{config::Variant, seeding::Stream, train::rollout::Runner};
+        let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
+        let config = TrainConfig {
+            variant: Variant::Cos,
+            jump: 0.0,
+            epochs: 4,
+            minibatches: 2,
+            update_threads,
+            ..Default::default()
+        };
+        // One thread while collecting, so that both runs collect the same rollout to the bit.
+        tch::set_num_threads(1);
+        tch::manual_seed(11);
+        let env = crate::train::make_env(&scenario, 4, 0, Stream::Env, &Default::default()).unwrap();
+        let mut learner = crate::train::Learner::new(env.info(), &config, tch::Device::Cpu);
+        let mut runner = Runner::new(env, &learner.policy, config.context_length as i64).unwrap();
+        let acting = learner.policy.acting(0, &config);
+        let (rollout, _) = runner.collect(&learner.policy, 40, acting, None, true).unwrap();
+        let variables = |vs: &tch::nn::VarStore| {
+            let mut all: Vec<(String, Tensor)> =
+                vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
+            all.sort_by(|a, b| a.0.cmp(&b.0));
+            all
+        };
+        let before = variables(&learner.vs);
+        let stats = learner.update(&rollout, &config).unwrap();
+        let vq_back = learner.policy.vq.is_some()
+            && matches!(&learner.trainer, crate::train::Trainer::Ppo { opt, .. } if opt.vq.is_some());
+        (before, variables(&learner.vs), stats, vq_back)
+    }
+
+    #[test]
+    fn the_vq_epochs_beside_the_ppo_epochs_make_the_same_update() {
+        let (before, one, one_stats, _) = cos_update(1);
+        let (before_two, two, two_stats, vq_back) = cos_update(2);
+        assert!(vq_back, "the VQ module and its optimiser are back in place after the update");
+        let mut moved_networks = std::collections::BTreeSet::new();
+        for (((name, start), (_, a)), ((_, start_two), (_, b))) in
+            before.iter().zip(&one).zip(before_two.iter().zip(&two))
+        {
+            assert!(start.equal(start_two), "{name}: both updates start from the same parameters");
+            let moved = (a - start).abs().max().double_value(&[]);
+            let apart = (a - b).abs().max().double_value(&[]);
+            // Another thread count rounds differently, and Adam carries that over four epochs:
+            // far below what the update moves, nowhere near zero.
+            assert!(apart <= 0.02 * moved + 1e-6, "{name}: moved {moved:e}, the two updates {apart:e} apart");
+            if moved > 0.0 {
+                moved_networks.insert(name.split('.').next().unwrap().to_string());
+            }
+        }
+        let want: std::collections::BTreeSet<String> = ["actor", "critic", "vq"].map(String::from).into();
+        assert_eq!(moved_networks, want, "every network learned in both updates");
+        for (a, b, what) in [
+            (one_stats.vq_loss, two_stats.vq_loss, "vq_loss"),
+            (one_stats.recon_loss, two_stats.recon_loss, "recon_loss"),
+            (one_stats.policy_loss, two_stats.policy_loss, "policy_loss"),
+            (one_stats.value_loss, two_stats.value_loss, "value_loss"),
+        ] {
+            assert!((a - b).abs() <= 1e-3 * a.abs().max(1e-3), "{what}: {a} against {b}");
+        }
+        assert!(one_stats.vq_update_s > 0.0 && two_stats.vq_update_s > 0.0, "both time the VQ epochs");
+    }
 
     #[test]
     fn the_clipped_surrogate_on_a_hand_made_case() {
