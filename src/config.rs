@@ -152,8 +152,8 @@ pub struct TrainConfig {
     pub threads: usize,
     /// libtorch threads for the PPO and VQ epochs, while the environments wait (0: one per
     /// core). The run's numbers depend on how many: another number gives another run. With
-    /// more than one, the VQ module's epochs run beside the PPO epochs (see `train::ppo`), and
-    /// a run is then repeatable in distribution, not to the bit.
+    /// more than one, the VQ module's epochs run beside the first half of the PPO epochs (see
+    /// `train::ppo`).
     pub update_threads: usize,
     /// Where the networks, the optimisers and the rollout live: `auto` (the first CUDA device
     /// when libtorch sees one, else the CPU), `cpu`, `cuda` or `cuda:N`. Where a run goes

@@ -2,7 +2,7 @@
 //! normalised targets, an entropy bonus and per-network gradient-norm clipping, over epochs of
 //! shuffled minibatches of sequence chunks; then (or, with `rl_grad_to_codebook`, together) the
 //! VQGC losses with their own optimiser. With more than one update thread, the VQGC's own
-//! epochs run on a second thread beside the PPO epochs.
+//! epochs run on a second thread beside the first half of the PPO epochs.
 
 use tch::{Kind, Tensor};
 
@@ -210,11 +210,13 @@ pub fn update(
         None => Vec::new(),
     };
 
-    let ppo_epochs = |policy: &Policy, opt: &mut Optimisers, stats: &mut UpdateStats, before_step: &dyn Fn()| {
+    let ppo_epochs = |policy: &Policy, opt: &mut Optimisers, stats: &mut UpdateStats, before_step: &dyn Fn(usize)| {
         let mut count = 0.0;
+        let mut step = 0;
         for (order, env_order) in &ppo_orders {
             for m in 0..config.minibatches as i64 {
-                before_step();
+                before_step(step);
+                step += 1;
                 let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
                 let ids = ids.as_ref();
                 let env_ids = env_order.as_ref().map(|o| o.narrow(0, m * per_env_minibatch, per_env_minibatch));
@@ -285,46 +287,49 @@ pub fn update(
     let threads = config.update_thread_count();
     let count = match vq_tokens {
         // The VQ module's own epochs read nothing the PPO epochs write (these take the groups
-        // the rollout recorded), so with cores to spare they run beside them, each on one
-        // core; the PPO epochs take every core once the VQ's are done. Where that switch falls
-        // depends on timing, and libtorch's kernels round differently with another thread
-        // count, so such an update agrees with the one-thread update in distribution, not to
-        // the last bit; `update_threads = 1` keeps the exact, one-after-the-other order.
+        // the rollout recorded), so with cores to spare they run beside the first half of the
+        // PPO's minibatch steps, each side on one core; the second half then takes every core.
+        // The switch falls at a fixed step, not when the VQ side happens to finish, so the
+        // update is the same on every run with this thread count (a different number of
+        // threads rounds differently, as it always did). Half: the VQ epochs cost about a third
+        // to a half of the PPO epochs on one core (dcn-4, 3vs1), so neither side waits long.
         Some(tokens) if threads > 1 => {
             let vq = policy.vq.take().expect("VQ tokens come with a VQ module");
             let mut vq_opt = opt.vq.take().expect("a VQ optimiser");
-            let vq_done = std::sync::atomic::AtomicBool::new(false);
-            let widened = std::cell::Cell::new(false);
+            let split = config.epochs * config.minibatches / 2;
             let (count, (vq_back, vq_opt_back, vq_stats)) = std::thread::scope(|scope| {
-                let done = &vq_done;
-                let beside = scope.spawn(move || {
+                let beside = std::cell::RefCell::new(Some(scope.spawn(move || {
                     tch::set_num_threads(1);
                     let started = std::time::Instant::now();
                     let mut vq_stats = UpdateStats::default();
                     train_vq(&vq, &mut vq_opt, &tokens, vq_orders, config, &mut vq_stats);
                     vq_stats.vq_update_s = started.elapsed().as_secs_f64();
-                    done.store(true, std::sync::atomic::Ordering::Release);
                     (vq, vq_opt, vq_stats)
-                });
-                tch::set_num_threads(1);
-                let widen = || {
-                    if !widened.get() && vq_done.load(std::sync::atomic::Ordering::Acquire) {
+                })));
+                let vq_side = std::cell::RefCell::new(None);
+                let join_and_widen = || {
+                    if let Some(handle) = beside.borrow_mut().take() {
+                        let side = handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+                        *vq_side.borrow_mut() = Some(side);
                         tch::set_num_threads(threads as i32);
-                        widened.set(true);
                     }
                 };
-                let count = ppo_epochs(policy, opt, &mut stats, &widen);
-                let vq_side = beside.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-                (count, vq_side)
+                tch::set_num_threads(1);
+                let count = ppo_epochs(policy, opt, &mut stats, &|step| {
+                    if step == split {
+                        join_and_widen();
+                    }
+                });
+                join_and_widen();
+                (count, vq_side.into_inner().expect("the VQ side joined"))
             });
-            tch::set_num_threads(threads as i32);
             policy.vq = Some(vq_back);
             opt.vq = Some(vq_opt_back);
             merge_vq(&mut stats, &vq_stats);
             count
         }
         Some(tokens) => {
-            let count = ppo_epochs(policy, opt, &mut stats, &|| {});
+            let count = ppo_epochs(policy, opt, &mut stats, &|_| {});
             let started = std::time::Instant::now();
             let mut vq_stats = UpdateStats::default();
             let vq = policy.vq.as_ref().expect("VQ tokens come with a VQ module");
@@ -334,7 +339,7 @@ pub fn update(
             count
         }
         None => {
-            let count = ppo_epochs(policy, opt, &mut stats, &|| {});
+            let count = ppo_epochs(policy, opt, &mut stats, &|_| {});
             if joint_vq {
                 for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
                     *v /= count;
@@ -473,6 +478,12 @@ mod tests {
         let (before, one, one_stats, _) = cos_update(1);
         let (before_two, two, two_stats, vq_back) = cos_update(2);
         assert!(vq_back, "the VQ module and its optimiser are back in place after the update");
+        // With the same thread count, the same update to the bit: the switch to every core
+        // falls at a fixed step, whenever the VQ side finishes.
+        let (_, two_again, _, _) = cos_update(2);
+        for ((name, a), (_, b)) in two.iter().zip(&two_again) {
+            assert!(a.equal(b), "{name}: two updates on two threads differ");
+        }
         let mut moved_networks = std::collections::BTreeSet::new();
         for (((name, start), (_, a)), ((_, start_two), (_, b))) in
             before.iter().zip(&one).zip(before_two.iter().zip(&two))
