@@ -210,82 +210,83 @@ pub fn update(
         None => Vec::new(),
     };
 
-    let ppo_epochs = |policy: &Policy, opt: &mut Optimisers, stats: &mut UpdateStats, before_step: &dyn Fn(usize)| {
-        let mut count = 0.0;
-        let mut step = 0;
-        for (order, env_order) in &ppo_orders {
-            for m in 0..config.minibatches as i64 {
-                before_step(step);
-                step += 1;
-                let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
-                let ids = ids.as_ref();
-                let env_ids = env_order.as_ref().map(|o| o.narrow(0, m * per_env_minibatch, per_env_minibatch));
-                let rows = |t: &Tensor| pick(t, 0, env_ids.as_ref());
-                let mut vq_total = None;
-                let group = match (&policy.vq, joint_vq) {
-                    (Some(vq), true) => {
-                        let tokens = take(c_tokens.as_ref().unwrap(), ids);
-                        let (steps, rows) = (tokens.size()[0], tokens.size()[1]);
-                        let flat = tokens.flatten(0, 1);
-                        let losses = vq.losses(&flat, config.vq_beta, config.poincare_coef, config.poincare_form);
-                        record_vq(stats, &losses);
-                        vq_total = Some(losses.total);
-                        Some(vq.policy_embedding(&vq.forward(&flat), true).view([steps, rows, -1]))
+    let ppo_epochs =
+        |policy: &Policy, opt: &mut Optimisers, stats: &mut UpdateStats, before_step: &mut dyn FnMut(usize)| {
+            let mut count = 0.0;
+            let mut step = 0;
+            for (order, env_order) in &ppo_orders {
+                for m in 0..config.minibatches as i64 {
+                    before_step(step);
+                    step += 1;
+                    let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
+                    let ids = ids.as_ref();
+                    let env_ids = env_order.as_ref().map(|o| o.narrow(0, m * per_env_minibatch, per_env_minibatch));
+                    let rows = |t: &Tensor| pick(t, 0, env_ids.as_ref());
+                    let mut vq_total = None;
+                    let group = match (&policy.vq, joint_vq) {
+                        (Some(vq), true) => {
+                            let tokens = take(c_tokens.as_ref().unwrap(), ids);
+                            let (steps, rows) = (tokens.size()[0], tokens.size()[1]);
+                            let flat = tokens.flatten(0, 1);
+                            let losses = vq.losses(&flat, config.vq_beta, config.poincare_coef, config.poincare_form);
+                            record_vq(stats, &losses);
+                            vq_total = Some(losses.total);
+                            Some(vq.policy_embedding(&vq.forward(&flat), true).view([steps, rows, -1]))
+                        }
+                        _ => c_group.as_ref().map(|g| take(g, ids)),
+                    };
+                    let group_index = c_group_index.as_ref().map(|g| take(g, ids));
+                    let (log_probs, entropy) = policy.evaluate_chunk(
+                        &take(&c_obs, ids),
+                        group.as_ref(),
+                        group_index.as_ref(),
+                        &pick(&c_hidden, 0, ids),
+                        &take(&c_masks, ids),
+                        &take(&c_actions, ids),
+                        rollout.gcp_weight,
+                    );
+                    let (policy_loss, approx_kl, clip_fraction) =
+                        clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.clip);
+                    // The critic sees one state per environment: its minibatch is its own shuffled
+                    // share of the rollout's env steps (no row repeated per agent).
+                    let values = policy.value(&rows(&flat_state));
+                    let value_loss = clipped_value_loss(
+                        &values,
+                        &rows(&flat_old_values),
+                        &rows(&flat_targets),
+                        config.value_clip,
+                        config.huber_delta,
+                    );
+                    let entropy = entropy.mean(Kind::Float);
+                    let mut loss = &policy_loss - &entropy * config.entropy_coef + &value_loss * config.value_coef;
+                    if let Some(vq_total) = vq_total {
+                        loss += vq_total;
                     }
-                    _ => c_group.as_ref().map(|g| take(g, ids)),
-                };
-                let group_index = c_group_index.as_ref().map(|g| take(g, ids));
-                let (log_probs, entropy) = policy.evaluate_chunk(
-                    &take(&c_obs, ids),
-                    group.as_ref(),
-                    group_index.as_ref(),
-                    &pick(&c_hidden, 0, ids),
-                    &take(&c_masks, ids),
-                    &take(&c_actions, ids),
-                    rollout.gcp_weight,
-                );
-                let (policy_loss, approx_kl, clip_fraction) =
-                    clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.clip);
-                // The critic sees one state per environment: its minibatch is its own shuffled
-                // share of the rollout's env steps (no row repeated per agent).
-                let values = policy.value(&rows(&flat_state));
-                let value_loss = clipped_value_loss(
-                    &values,
-                    &rows(&flat_old_values),
-                    &rows(&flat_targets),
-                    config.value_clip,
-                    config.huber_delta,
-                );
-                let entropy = entropy.mean(Kind::Float);
-                let mut loss = &policy_loss - &entropy * config.entropy_coef + &value_loss * config.value_coef;
-                if let Some(vq_total) = vq_total {
-                    loss += vq_total;
+                    opt.actor.zero_grad();
+                    opt.critic.zero_grad();
+                    if let Some(vq_opt) = opt.vq.as_mut() {
+                        vq_opt.zero_grad();
+                    }
+                    loss.backward();
+                    stats.grad_norm_actor += opt.actor.clip_and_step(config.max_grad_norm);
+                    stats.grad_norm_critic += opt.critic.clip_and_step(config.max_grad_norm);
+                    if joint_vq {
+                        opt.vq.as_mut().unwrap().clip_and_step(config.max_grad_norm);
+                    }
+                    stats.policy_loss += policy_loss.double_value(&[]);
+                    stats.value_loss += value_loss.double_value(&[]);
+                    stats.entropy += entropy.double_value(&[]);
+                    stats.approx_kl += approx_kl;
+                    stats.clip_fraction += clip_fraction;
+                    count += 1.0;
                 }
-                opt.actor.zero_grad();
-                opt.critic.zero_grad();
-                if let Some(vq_opt) = opt.vq.as_mut() {
-                    vq_opt.zero_grad();
-                }
-                loss.backward();
-                stats.grad_norm_actor += opt.actor.clip_and_step(config.max_grad_norm);
-                stats.grad_norm_critic += opt.critic.clip_and_step(config.max_grad_norm);
-                if joint_vq {
-                    opt.vq.as_mut().unwrap().clip_and_step(config.max_grad_norm);
-                }
-                stats.policy_loss += policy_loss.double_value(&[]);
-                stats.value_loss += value_loss.double_value(&[]);
-                stats.entropy += entropy.double_value(&[]);
-                stats.approx_kl += approx_kl;
-                stats.clip_fraction += clip_fraction;
-                count += 1.0;
             }
-        }
-        count
-    };
+            count
+        };
 
     let mut stats = UpdateStats { explained_variance, ..Default::default() };
     let threads = config.update_thread_count();
-    let count = match vq_tokens {
+    let (count, vq_stats) = match vq_tokens {
         // The VQ module's own epochs read nothing the PPO epochs write (these take the groups
         // the rollout recorded), so with cores to spare they run beside the first half of the
         // PPO's minibatch steps, each side on one core; the second half then takes every core.
@@ -298,56 +299,54 @@ pub fn update(
             let mut vq_opt = opt.vq.take().expect("a VQ optimiser");
             let split = config.epochs * config.minibatches / 2;
             let (count, (vq_back, vq_opt_back, vq_stats)) = std::thread::scope(|scope| {
-                let beside = std::cell::RefCell::new(Some(scope.spawn(move || {
+                let mut beside = Some(scope.spawn(move || {
                     tch::set_num_threads(1);
-                    let started = std::time::Instant::now();
-                    let mut vq_stats = UpdateStats::default();
-                    train_vq(&vq, &mut vq_opt, &tokens, vq_orders, config, &mut vq_stats);
-                    vq_stats.vq_update_s = started.elapsed().as_secs_f64();
+                    let vq_stats = train_vq(&vq, &mut vq_opt, &tokens, vq_orders, config);
                     (vq, vq_opt, vq_stats)
-                })));
-                let vq_side = std::cell::RefCell::new(None);
-                let join_and_widen = || {
-                    if let Some(handle) = beside.borrow_mut().take() {
-                        let side = handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-                        *vq_side.borrow_mut() = Some(side);
+                }));
+                let mut vq_side = None;
+                let mut join_and_widen = || {
+                    if let Some(handle) = beside.take() {
+                        vq_side = Some(handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)));
                         tch::set_num_threads(threads as i32);
                     }
                 };
                 tch::set_num_threads(1);
-                let count = ppo_epochs(policy, opt, &mut stats, &|step| {
+                let count = ppo_epochs(policy, opt, &mut stats, &mut |step| {
                     if step == split {
                         join_and_widen();
                     }
                 });
                 join_and_widen();
-                (count, vq_side.into_inner().expect("the VQ side joined"))
+                (count, vq_side.expect("the VQ side joined"))
             });
             policy.vq = Some(vq_back);
             opt.vq = Some(vq_opt_back);
-            merge_vq(&mut stats, &vq_stats);
-            count
+            (count, Some(vq_stats))
         }
         Some(tokens) => {
-            let count = ppo_epochs(policy, opt, &mut stats, &|_| {});
-            let started = std::time::Instant::now();
-            let mut vq_stats = UpdateStats::default();
+            let count = ppo_epochs(policy, opt, &mut stats, &mut |_| {});
             let vq = policy.vq.as_ref().expect("VQ tokens come with a VQ module");
-            train_vq(vq, opt.vq.as_mut().expect("a VQ optimiser"), &tokens, vq_orders, config, &mut vq_stats);
-            vq_stats.vq_update_s = started.elapsed().as_secs_f64();
-            merge_vq(&mut stats, &vq_stats);
-            count
+            (count, Some(train_vq(vq, opt.vq.as_mut().expect("a VQ optimiser"), &tokens, vq_orders, config)))
         }
-        None => {
-            let count = ppo_epochs(policy, opt, &mut stats, &|_| {});
-            if joint_vq {
-                for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
-                    *v /= count;
-                }
-            }
-            count
-        }
+        None => (ppo_epochs(policy, opt, &mut stats, &mut |_| {}), None),
     };
+    match vq_stats {
+        Some(vq) => {
+            stats.vq_loss = vq.vq_loss;
+            stats.recon_loss = vq.recon_loss;
+            stats.commit_loss = vq.commit_loss;
+            stats.poincare_loss = vq.poincare_loss;
+            stats.vq_update_s = vq.vq_update_s;
+        }
+        // With the VQ losses in the PPO loss, the PPO steps summed them.
+        None if joint_vq => {
+            for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
+                *v /= count;
+            }
+        }
+        None => {}
+    }
     for v in [
         &mut stats.policy_loss,
         &mut stats.value_loss,
@@ -370,15 +369,6 @@ pub fn update(
     stats
 }
 
-/// The VQ module's epochs' averages and time, from their own stats into the update's.
-fn merge_vq(stats: &mut UpdateStats, vq: &UpdateStats) {
-    stats.vq_loss = vq.vq_loss;
-    stats.recon_loss = vq.recon_loss;
-    stats.commit_loss = vq.commit_loss;
-    stats.poincare_loss = vq.poincare_loss;
-    stats.vq_update_s = vq.vq_update_s;
-}
-
 fn record_vq(stats: &mut UpdateStats, losses: &crate::model::vq::VqLosses) {
     stats.vq_loss += losses.total.double_value(&[]);
     stats.recon_loss += losses.recon;
@@ -387,15 +377,17 @@ fn record_vq(stats: &mut UpdateStats, losses: &crate::model::vq::VqLosses) {
 }
 
 /// The VQGC's own update: one pass of `minibatches` minibatches of token windows per order in
-/// `orders` (drawn by the caller; none: every window as it lies).
+/// `orders` (drawn by the caller; none: every window as it lies). Returns its averaged losses
+/// and its time (`vq_update_s`).
 fn train_vq(
     vq: &crate::model::vq::Vqgc,
     opt: &mut Adam,
     tokens: &Tensor,
     orders: Vec<Option<Tensor>>,
     config: &TrainConfig,
-    stats: &mut UpdateStats,
-) {
+) -> UpdateStats {
+    let started = std::time::Instant::now();
+    let mut stats = UpdateStats::default();
     let per = tokens.size()[0] / config.minibatches as i64;
     let mut count = 0.0;
     for order in &orders {
@@ -406,13 +398,15 @@ fn train_vq(
             opt.zero_grad();
             losses.total.backward();
             opt.clip_and_step(config.max_grad_norm);
-            record_vq(stats, &losses);
+            record_vq(&mut stats, &losses);
             count += 1.0;
         }
     }
     for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
         *v /= count;
     }
+    stats.vq_update_s = started.elapsed().as_secs_f64();
+    stats
 }
 
 /// `1 - Var(returns - values) / Var(returns)`.
@@ -461,8 +455,7 @@ mod tests {
         let acting = learner.policy.acting(0, &config);
         let (rollout, _) = runner.collect(&learner.policy, 40, acting, None, true).unwrap();
         let variables = |vs: &tch::nn::VarStore| {
-            let mut all: Vec<(String, Tensor)> =
-                vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
+            let mut all: Named = vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
             all.sort_by(|a, b| a.0.cmp(&b.0));
             all
         };
