@@ -119,26 +119,31 @@ fn cos_learns_to_reach_the_landmark() {
     learns(Variant::Cos, 300_000);
 }
 
-/// At the scenario's defaults (measured: 35% solved at 150k steps, end step 22.5).
+/// At the scenario's defaults. Its budget, measured as QMIX's: solved 25% at 115k, 50% at 144k,
+/// 91% at 154k, 97% at 163k, 99% at 200k (end step 15.18).
 #[test]
 fn vdn_learns_to_reach_the_landmark() {
-    learns(Variant::Vdn, 200_000);
+    learns(Variant::Vdn, 160_000);
 }
 
 /// With TD(0.6) targets and episode-long rollouts (measured at 200k steps, seeds 0-2: 99%,
 /// 100%, 100% solved, end steps 12.95, 12.03, 11.96; with one-step targets it had not learned by 175k: README, "VDN and QMIX").
-/// One update thread, so that the run is the one measured.
+/// One update thread, so that the run is the one measured. Its budget: this run's checkpoints,
+/// evaluated afterwards (100 sampled episodes), solved 11% at 90k, 35% at 100k, 62% at 120k,
+/// 99% at 140k and 100% at 150k (end step 13.24); each later step costs more than an earlier
+/// one (shorter episodes, so more gradient steps), and 200k made this the slowest test.
 #[test]
 fn qmix_learns_to_reach_the_landmark() {
     let sets = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
-    learns_on("dcn-2", Variant::Qmix, 200_000, &sets);
+    learns_on("dcn-2", Variant::Qmix, 150_000, &sets);
 }
 
-/// As QMIX (measured: 100% solved, end step 11.62 at 200k steps, seed 0).
+/// As QMIX (measured: 100% solved, end step 11.62 at 200k steps, seed 0). Its budget, measured
+/// as QMIX's: solved 0% at 50k, 31% at 60k, 89% at 70k, 100% from 80k on (end step 12.87).
 #[test]
 fn roma_learns_to_reach_the_landmark() {
     let sets = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
-    learns_on("dcn-2", Variant::Roma, 200_000, &sets);
+    learns_on("dcn-2", Variant::Roma, 120_000, &sets);
 }
 
 /// As QMIX, with a CI-sized first phase: 20k steps of action-representation learning and
