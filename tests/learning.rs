@@ -120,7 +120,7 @@ fn cos_learns_to_reach_the_landmark() {
 }
 
 /// At the scenario's defaults. Its budget, measured as QMIX's: solved 25% at 115k, 50% at 144k,
-/// 91% at 154k, 97% at 163k, 99% at 200k (end step 15.18).
+/// 91% at 154k, 97% at 163k, 99% at 200k (end step 15.18); this test's run at 160k: 87%, 19.60.
 #[test]
 fn vdn_learns_to_reach_the_landmark() {
     learns(Variant::Vdn, 160_000);
@@ -130,8 +130,9 @@ fn vdn_learns_to_reach_the_landmark() {
 /// 100%, 100% solved, end steps 12.95, 12.03, 11.96; with one-step targets it had not learned by 175k: README, "VDN and QMIX").
 /// One update thread, so that the run is the one measured. Its budget: this run's checkpoints,
 /// evaluated afterwards (100 sampled episodes), solved 11% at 90k, 35% at 100k, 62% at 120k,
-/// 99% at 140k and 100% at 150k (end step 13.24); each later step costs more than an earlier
-/// one (shorter episodes, so more gradient steps), and 200k made this the slowest test.
+/// 99% at 140k and 100% at 150k (end step 13.24). Each later step costs more than an earlier
+/// one (shorter episodes, so more gradient steps): at 200k, QMIX, ROMA, RODE and VDN were most
+/// of this file's time.
 #[test]
 fn qmix_learns_to_reach_the_landmark() {
     let sets = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
