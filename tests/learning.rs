@@ -148,9 +148,12 @@ fn roma_learns_to_reach_the_landmark() {
 }
 
 /// As QMIX, with a CI-sized first phase: 20k steps of action-representation learning and
-/// epsilon annealed over 50k in each phase (measured, seed 0: 45% solved at 200k, end step
-/// 20.82). At the authors' 50k and 70k it had solved 9% at 200k and 13% at 300k (an earlier
-/// build, whose role choices drew from libtorch's generator step by step).
+/// epsilon annealed over 50k in each phase. It learns later than the others: the checkpoints of
+/// this run at 200k, evaluated afterwards, solved 1% at 80k, 15% at 120k, 27% at 140k, 31% at
+/// 160k, 35% at 170k (end step 22.44) and 43% at 200k (21.28), so it stops at 170k. Annealing
+/// faster (10k and 30k) learned later still (12% at 160k). At the authors' 50k and 70k it had
+/// solved 9% at 200k and 13% at 300k (an earlier build, whose role choices drew from libtorch's
+/// generator step by step).
 #[test]
 fn rode_learns_to_reach_the_landmark() {
     let sets = [
@@ -161,7 +164,7 @@ fn rode_learns_to_reach_the_landmark() {
         "rode_pretrain_steps=20000",
         "rode_epsilon_anneal_steps=50000",
     ];
-    learns_on("dcn-2", Variant::Rode, 200_000, &sets);
+    learns_on("dcn-2", Variant::Rode, 170_000, &sets);
 }
 
 /// On the continuous twin of dcn-2 at the defaults. This run (seed 0, one update thread, an
