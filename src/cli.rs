@@ -525,7 +525,7 @@ fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
     if let Some(seed) = args.eval_seed {
         run.train.eval_seed = seed;
     }
-    tch::manual_seed(crate::seeding::derive_seed(run.train.eval_seed, crate::seeding::Stream::EvalActions, 0) as i64);
+    crate::seeding::seed_torch(run.train.eval_seed, crate::seeding::Stream::EvalActions, 0);
     let greedy = args.greedy;
     let results =
         train::run_episodes(&scenario, &learner.policy, &run.train, args.episodes, greedy, meta.step, args.trace)?;

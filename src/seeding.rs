@@ -22,8 +22,9 @@ pub enum Stream {
     Torch,
     /// Training environments of a resumed run segment.
     Resume,
-    /// libtorch's generator in `cos-grf eval` (sampled actions), from the evaluation seed: the
-    /// same command evaluates the same episodes with the same actions.
+    /// libtorch's generator for sampled evaluation actions (`cos-grf eval`, and a run's own
+    /// sampled evaluations), from the evaluation seed: the same evaluation of the same policy
+    /// gives the same episodes with the same actions.
     EvalActions,
 }
 
@@ -62,6 +63,23 @@ pub fn episode_seed(env_seed: u64, episode: u64) -> u64 {
 /// A generator for stream `(purpose, index)` of the run seeded with `run_seed`.
 pub fn rng(run_seed: u64, purpose: Stream, index: u64) -> Rng {
     Rng::seed_from_u64(derive_seed(run_seed, purpose, index))
+}
+
+/// Seeds libtorch's generators (every device's) with stream `(purpose, index)`.
+pub fn seed_torch(run_seed: u64, purpose: Stream, index: u64) {
+    tch::manual_seed(derive_seed(run_seed, purpose, index) as i64);
+}
+
+/// Runs `f` on the sampled-action stream of `cos-grf eval` with `eval_seed`, so that a run's own
+/// sampled evaluation of a checkpoint is the one `cos-grf eval --checkpoint` makes of it. libtorch
+/// cannot hand back its generator's state, so the interrupted stream goes on from a seed drawn
+/// from it before: what follows is still a function of the run's seed alone.
+pub fn on_eval_actions<T>(eval_seed: u64, f: impl FnOnce() -> T) -> T {
+    let resume = tch::Tensor::randint(i64::MAX, [1], (tch::Kind::Int64, tch::Device::Cpu)).int64_value(&[0]);
+    seed_torch(eval_seed, Stream::EvalActions, 0);
+    let out = f();
+    tch::manual_seed(resume);
+    out
 }
 
 #[cfg(test)]

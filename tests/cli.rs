@@ -215,6 +215,49 @@ fn eval_without_a_scenario_uses_the_one_the_checkpoint_records() {
 }
 
 #[test]
+fn a_runs_own_sampled_evaluation_is_the_one_eval_repeats_from_its_checkpoint() {
+    let dir = std::env::temp_dir().join(format!("cos-grf-eval-repeat-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let run_dir = dir.join("run");
+    let out_dir = dir.join("eval");
+    // Two updates of 16 environments x 100 steps with an evaluation after each: the last one
+    // follows an earlier evaluation and an update.
+    let train = cos_grf(&[
+        "train",
+        "dcn-2",
+        "--variant",
+        "mappo",
+        "--steps",
+        "3200",
+        "--eval-interval",
+        "1600",
+        "--eval-episodes",
+        "6",
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(train.status.success(), "{}", text(&train.stderr));
+    let eval = cos_grf(&[
+        "eval",
+        "--checkpoint",
+        run_dir.to_str().unwrap(),
+        "--episodes",
+        "6",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(eval.status.success(), "{}", text(&eval.stderr));
+    let run_rows = std::fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+    let again = std::fs::read_to_string(out_dir.join("summary.csv")).unwrap();
+    let (header, rows) = run_rows.split_once('\n').unwrap();
+    assert_eq!(rows.lines().count(), 2, "{run_rows}");
+    assert_eq!(again.lines().next(), Some(header), "summary.csv has eval.csv's columns");
+    assert_eq!(again.lines().nth(1), rows.lines().last(), "the run's last evaluation and `eval` of its checkpoint");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn a_quiet_resumed_value_based_run_says_its_replay_buffer_starts_empty() {
     let dir = std::env::temp_dir().join(format!("cos-grf-cli-buffer-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);

@@ -35,7 +35,9 @@ pub fn evaluate(
     step: u64,
     greedy: bool,
 ) -> Result<EvalRow> {
-    let episodes = run_episodes(scenario, policy, config, config.eval_episodes, greedy, step, false)?;
+    let run = || run_episodes(scenario, policy, config, config.eval_episodes, greedy, step, false);
+    // A greedy evaluation draws no random numbers: it leaves the training stream alone.
+    let episodes = if greedy { run()? } else { seeding::on_eval_actions(config.eval_seed, run)? };
     Ok(summarise(step, &stats(&episodes), greedy))
 }
 

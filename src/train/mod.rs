@@ -479,7 +479,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     crate::stop::install();
     tch::set_num_threads(config.threads as i32);
     let segment = resumed.as_ref().map_or(0, |m| m.segments);
-    tch::manual_seed(seeding::derive_seed(config.seed, Stream::Torch, segment) as i64);
+    seeding::seed_torch(config.seed, Stream::Torch, segment);
     let env_seed = if segment == 0 { config.seed } else { seeding::derive_seed(config.seed, Stream::Resume, segment) };
     let hosting = Hosting::of(config, Some(dir.join("workers.log")));
     let env = make_env(&run.scenario, config.num_envs, env_seed, Stream::Env, &hosting)?;
