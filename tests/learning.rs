@@ -126,25 +126,27 @@ fn vdn_learns_to_reach_the_landmark() {
     learns(Variant::Vdn, 160_000);
 }
 
-/// With TD(0.6) targets and episode-long rollouts (measured at 200k steps, seeds 0-2: 99%,
-/// 100%, 100% solved, end steps 12.95, 12.03, 11.96; with one-step targets it had not learned by 175k: README, "VDN and QMIX").
-/// One update thread, so that the run is the one measured. Its budget: this run's checkpoints,
+/// The QMIX family's smoke-test options: TD(0.6) targets over episode-long rollouts (dcn-2's
+/// episodes are 25 steps) in 5-step chunks, and one update thread, so that a run is the one measured.
+const Q_FAMILY_SETS: [&str; 4] = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
+
+/// With [`Q_FAMILY_SETS`] (measured at 200k steps, seeds 0-2: 99%, 100%, 100% solved, end steps
+/// 12.95, 12.03, 11.96; with one-step targets it had not learned by 175k: README, "VDN and
+/// QMIX"). Its budget: this run's checkpoints,
 /// evaluated afterwards (100 sampled episodes), solved 11% at 90k, 35% at 100k, 62% at 120k,
 /// 99% at 140k and 100% at 150k (end step 13.24). Each later step costs more than an earlier
 /// one (shorter episodes, so more gradient steps): at 200k, QMIX, ROMA, RODE and VDN were most
 /// of this file's time.
 #[test]
 fn qmix_learns_to_reach_the_landmark() {
-    let sets = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
-    learns_on("dcn-2", Variant::Qmix, 150_000, &sets);
+    learns_on("dcn-2", Variant::Qmix, 150_000, &Q_FAMILY_SETS);
 }
 
 /// As QMIX (measured: 100% solved, end step 11.62 at 200k steps, seed 0). Its budget, measured
 /// as QMIX's: solved 0% at 50k, 31% at 60k, 89% at 70k, 100% from 80k on (end step 12.87).
 #[test]
 fn roma_learns_to_reach_the_landmark() {
-    let sets = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
-    learns_on("dcn-2", Variant::Roma, 120_000, &sets);
+    learns_on("dcn-2", Variant::Roma, 120_000, &Q_FAMILY_SETS);
 }
 
 /// As QMIX, with a CI-sized first phase: 20k steps of action-representation learning and
@@ -156,14 +158,7 @@ fn roma_learns_to_reach_the_landmark() {
 /// generator step by step).
 #[test]
 fn rode_learns_to_reach_the_landmark() {
-    let sets = [
-        "td_lambda=0.6",
-        "rollout_length=25",
-        "chunk_length=5",
-        "update_threads=1",
-        "rode_pretrain_steps=20000",
-        "rode_epsilon_anneal_steps=50000",
-    ];
+    let sets = [Q_FAMILY_SETS.as_slice(), &["rode_pretrain_steps=20000", "rode_epsilon_anneal_steps=50000"]].concat();
     learns_on("dcn-2", Variant::Rode, 170_000, &sets);
 }
 
