@@ -186,25 +186,19 @@ fn config_prints_what_train_runs_and_it_parses_back() {
     assert!(text(&bad.stderr).contains("--set jumpp: unknown training option"), "{}", text(&bad.stderr));
 }
 
+/// Two MAPPO updates of dcn-2 (16 environments x 100 steps each) into `run_dir`.
+fn train_two_mappo_updates(run_dir: &str, extra: &[&str]) {
+    let args = ["train", "dcn-2", "--variant", "mappo", "--steps", "3200", "--run-dir", run_dir, "--quiet"];
+    let train = cos_grf(&[args.as_slice(), extra].concat());
+    assert!(train.status.success(), "{}", text(&train.stderr));
+}
+
 #[test]
 fn eval_without_a_scenario_uses_the_one_the_checkpoint_records() {
     let dir = std::env::temp_dir().join(format!("cos-grf-eval-default-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let run_dir = dir.to_str().unwrap();
-    let train = cos_grf(&[
-        "train",
-        "dcn-2",
-        "--variant",
-        "mappo",
-        "--steps",
-        "3200",
-        "--eval-episodes",
-        "4",
-        "--run-dir",
-        run_dir,
-        "--quiet",
-    ]);
-    assert!(train.status.success(), "{}", text(&train.stderr));
+    train_two_mappo_updates(run_dir, &["--eval-episodes", "4"]);
     let eval = cos_grf(&["eval", "--checkpoint", run_dir, "--episodes", "6"]);
     assert!(eval.status.success(), "{}", text(&eval.stderr));
     let said = text(&eval.stdout);
@@ -220,24 +214,8 @@ fn a_runs_own_sampled_evaluation_is_the_one_eval_repeats_from_its_checkpoint() {
     let _ = std::fs::remove_dir_all(&dir);
     let run_dir = dir.join("run");
     let out_dir = dir.join("eval");
-    // Two updates of 16 environments x 100 steps with an evaluation after each: the last one
-    // follows an earlier evaluation and an update.
-    let train = cos_grf(&[
-        "train",
-        "dcn-2",
-        "--variant",
-        "mappo",
-        "--steps",
-        "3200",
-        "--eval-interval",
-        "1600",
-        "--eval-episodes",
-        "6",
-        "--run-dir",
-        run_dir.to_str().unwrap(),
-        "--quiet",
-    ]);
-    assert!(train.status.success(), "{}", text(&train.stderr));
+    // An evaluation after each update: the last one follows an earlier evaluation and an update.
+    train_two_mappo_updates(run_dir.to_str().unwrap(), &["--eval-interval", "1600", "--eval-episodes", "6"]);
     let eval = cos_grf(&[
         "eval",
         "--checkpoint",
