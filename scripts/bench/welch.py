@@ -14,7 +14,9 @@ def finals(pattern, step):
     out = []
     for f in sorted(glob.glob(pattern)):
         rows = list(csv.DictReader(open(f)))
-        row = rows[-1] if step is None else next(r for r in rows if int(r['step']) == step)
+        row = rows[-1] if step is None else next((r for r in rows if int(r['step']) == step), None)
+        if row is None:
+            sys.exit(f"welch.py: {f} has no evaluation at step {step}; its steps: {[int(r['step']) for r in rows]}")
         out.append(float(row['end_step_mean']))
     return out
 
@@ -26,9 +28,13 @@ def summary(side, step):
         mean, pop_std, n = float(mean), float(pop_std), int(n)
         return mean, pop_std * math.sqrt(n / (n - 1)), n, f"(mean {mean:.2f}, std {pop_std:.4f}, n={n})"
     values = finals(side, step)
+    if len(values) < 2:
+        sys.exit(f"welch.py: {side!r} matches {len(values)} eval.csv file(s); a side needs two runs or more")
     return sum(values) / len(values), stats.tstd(values), len(values), str(values)
 
 
+if len(sys.argv) not in (5, 6) or sys.argv[1] in ('-h', '--help'):
+    sys.exit(__doc__)
 la, sa, lb, sb = sys.argv[1:5]
 step = int(sys.argv[5]) if len(sys.argv) > 5 else None
 (ma, sda, na, pa), (mb, sdb, nb, pb) = summary(sa, step), summary(sb, step)
