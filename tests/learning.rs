@@ -133,9 +133,9 @@ const Q_FAMILY_SETS: [&str; 4] = ["td_lambda=0.6", "rollout_length=25", "chunk_l
 /// With [`Q_FAMILY_SETS`] (measured at 200k steps, seeds 0-2: 99%, 100%, 100% solved, end steps
 /// 12.95, 12.03, 11.96; with one-step targets it had not learned by 175k: README, "VDN and
 /// QMIX"). Its budget: this run's checkpoints, evaluated afterwards (100 sampled episodes),
-/// solved 11% at 90k, 35% at 100k, 62% at 120k, 99% at 140k and 100% at 150k (end step 13.24). Each later step costs more than an earlier
-/// one (shorter episodes, so more gradient steps): at 200k, QMIX, ROMA, RODE and VDN were most
-/// of this file's time.
+/// solved 11% at 90k, 35% at 100k, 62% at 120k, 99% at 140k and 100% at 150k (end step 13.24).
+/// Each later step costs more than an earlier one (shorter episodes, so more gradient steps): at
+/// 200k, QMIX, ROMA, RODE and VDN were most of this file's time.
 #[test]
 fn qmix_learns_to_reach_the_landmark() {
     learns_on("dcn-2", Variant::Qmix, 150_000, &Q_FAMILY_SETS);
