@@ -193,6 +193,11 @@ pub struct TrainConfig {
     /// The paper gives no critic learning rate; MAPPO's practice is a higher one than the actor's.
     pub critic_lr: f64,
     pub adam_eps: f64,
+    /// The PPO family's learning rates (actor, critic, VQ module) fall linearly from their values
+    /// towards 0 over `total_steps`, each update at the fraction of the budget not yet spent
+    /// (CleanRL's `anneal_lr`): late updates move the policy less, so it can settle. A run
+    /// resumed with a larger `--steps` continues on the new total's line.
+    pub lr_anneal: bool,
 
     // VQGC (the paper's appendix).
     pub vq_lr: f64,
@@ -398,6 +403,7 @@ impl Default for TrainConfig {
             actor_lr: 1e-4,
             critic_lr: 5e-4,
             adam_eps: 1e-5,
+            lr_anneal: false,
             vq_lr: 5e-4,
             vq_weight_decay: 0.01,
             codebook_size: 0,
@@ -545,7 +551,7 @@ impl TrainConfig {
         const GGP_ONLY: [&str; 2] = ["ggp_hidden", "ggp_head_hidden"];
         // What only the PPO family reads (its critic, clipping, epochs) and only the
         // value-based one (its buffer, targets, exploration).
-        const PPO_ONLY: [&str; 18] = [
+        const PPO_ONLY: [&str; 19] = [
             "gae_lambda",
             "clip",
             "epochs",
@@ -560,6 +566,7 @@ impl TrainConfig {
             "actor_lr",
             "critic_lr",
             "adam_eps",
+            "lr_anneal",
             "critic_hidden",
             "init",
             "activation",
@@ -662,6 +669,15 @@ impl TrainConfig {
     }
 
     /// The threads the update runs on.
+    /// The share of the learning rates an update starting at `step` uses: 1 without
+    /// `lr_anneal`, else the share of `total_steps` left (never below 0).
+    pub fn lr_fraction(&self, step: u64) -> f64 {
+        if !self.lr_anneal {
+            return 1.0;
+        }
+        (1.0 - step as f64 / self.total_steps as f64).max(0.0)
+    }
+
     pub fn update_thread_count(&self) -> usize {
         match self.update_threads {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get()),

@@ -320,10 +320,11 @@ impl Learner {
         }
     }
 
-    /// One update from a rollout.
-    pub fn update(&mut self, rollout: &rollout::Rollout, config: &TrainConfig) -> Result<UpdateStats> {
+    /// One update from a rollout; `step`: the environment steps before it (for `lr_anneal`).
+    pub fn update(&mut self, rollout: &rollout::Rollout, config: &TrainConfig, step: u64) -> Result<UpdateStats> {
         match &mut self.trainer {
             Trainer::Ppo { opt, value_norm } => {
+                opt.scale_learning_rates(config, config.lr_fraction(step));
                 Ok(ppo::update(&mut self.policy, opt, rollout, value_norm.as_mut(), config))
             }
             Trainer::Q(q) => q.update(&self.vs, &self.policy, rollout, config),
@@ -553,7 +554,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         // The environments wait during the update (GRF's engines sit idle in their workers), so
         // the update may take the cores they leave.
         tch::set_num_threads(config.update_thread_count() as i32);
-        let stats = learner.update(&rollout, config)?;
+        let stats = learner.update(&rollout, config, meta.step)?;
         tch::set_num_threads(config.threads as i32);
         let update_s = update_started.elapsed().as_secs_f64() - collect_s;
         if !stats.all_finite() {

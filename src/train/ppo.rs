@@ -16,6 +16,17 @@ pub struct Optimisers {
     pub vq: Option<Adam>,
 }
 
+impl Optimisers {
+    /// Every learning rate at `fraction` of its configured value (`TrainConfig::lr_fraction`).
+    pub fn scale_learning_rates(&mut self, config: &TrainConfig, fraction: f64) {
+        self.actor.lr = config.actor_lr * fraction;
+        self.critic.lr = config.critic_lr * fraction;
+        if let Some(vq) = self.vq.as_mut() {
+            vq.lr = config.vq_lr * fraction;
+        }
+    }
+}
+
 /// Averages over an update, under the training CSV's column names.
 #[derive(Clone, Debug, Default)]
 pub struct UpdateStats {
@@ -436,23 +447,28 @@ mod tests {
     /// the PPO epochs) or with more (beside them): the variables before and after, the update's
     /// stats, and whether the VQ module and its optimiser are back in place.
     fn cos_update(update_threads: usize) -> (Named, Named, UpdateStats, bool) {
-        use crate::{config::Variant, seeding::Stream, train::rollout::Runner};
-        let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
         let config = TrainConfig {
-            variant: Variant::Cos,
+            variant: crate::config::Variant::Cos,
             jump: 0.0,
             epochs: 4,
             minibatches: 2,
             update_threads,
             ..Default::default()
         };
+        one_update(&config, 0)
+    }
+
+    /// One update of a fresh learner on a `dcn-2` rollout, as the run loop makes it at `step`.
+    fn one_update(config: &TrainConfig, step: u64) -> (Named, Named, UpdateStats, bool) {
+        use crate::{seeding::Stream, train::rollout::Runner};
+        let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
         // One thread while collecting, so that both runs collect the same rollout to the bit.
         tch::set_num_threads(1);
         tch::manual_seed(11);
         let env = crate::train::make_env(&scenario, 4, 0, Stream::Env, &Default::default()).unwrap();
-        let mut learner = crate::train::Learner::new(env.info(), &config, tch::Device::Cpu);
+        let mut learner = crate::train::Learner::new(env.info(), config, tch::Device::Cpu);
         let mut runner = Runner::new(env, &learner.policy, config.context_length as i64).unwrap();
-        let acting = learner.policy.acting(0, &config);
+        let acting = learner.policy.acting(step, config);
         let (rollout, _) = runner.collect(&learner.policy, 40, acting, None, true).unwrap();
         let variables = |vs: &tch::nn::VarStore| {
             let mut all: Named = vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
@@ -460,10 +476,47 @@ mod tests {
             all
         };
         let before = variables(&learner.vs);
-        let stats = learner.update(&rollout, &config).unwrap();
+        let stats = learner.update(&rollout, config, step).unwrap();
         let vq_back = learner.policy.vq.is_some()
             && matches!(&learner.trainer, crate::train::Trainer::Ppo { opt, .. } if opt.vq.is_some());
         (before, variables(&learner.vs), stats, vq_back)
+    }
+
+    #[test]
+    fn an_annealed_update_scales_every_learning_rate_by_the_budget_left() {
+        let config = TrainConfig {
+            variant: crate::config::Variant::Cos,
+            jump: 0.0,
+            epochs: 2,
+            total_steps: 1000,
+            lr_anneal: true,
+            ..Default::default()
+        };
+        assert_eq!(config.lr_fraction(0), 1.0);
+        assert_eq!(config.lr_fraction(250), 0.75);
+        assert_eq!(config.lr_fraction(1000), 0.0);
+        assert_eq!(config.lr_fraction(1500), 0.0, "a run past its budget does not climb back");
+        assert_eq!(TrainConfig { lr_anneal: false, ..config.clone() }.lr_fraction(1000), 1.0);
+        // The codebook is set from the first rollout's data, not by a learning step.
+        let by_adam = |name: &str| !name.contains("codebook") && !name.contains("initialised");
+        let moved = |before: &Named, after: &Named, prefix: &str| {
+            let of = |all: &Named| {
+                all.iter().filter(|(n, _)| n.starts_with(prefix) && by_adam(n)).map(|(_, t)| t.copy()).collect()
+            };
+            let (a, b): (Vec<Tensor>, Vec<Tensor>) = (of(before), of(after));
+            assert!(!a.is_empty(), "no {prefix} parameters");
+            a.iter().zip(&b).any(|(x, y)| !x.equal(y))
+        };
+        // At the start every network learns; with the budget spent, no Adam step moves anything.
+        let (before, after, _, _) = one_update(&config, 0);
+        for prefix in ["actor.", "critic.", "vq."] {
+            assert!(moved(&before, &after, prefix), "{prefix} did not learn at the start");
+        }
+        let (before, after, stats, _) = one_update(&config, 1000);
+        assert!(stats.policy_loss.is_finite());
+        for prefix in ["actor.", "critic.", "vq."] {
+            assert!(!moved(&before, &after, prefix), "{prefix} moved with its learning rate at 0");
+        }
     }
 
     #[test]
