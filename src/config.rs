@@ -668,7 +668,6 @@ impl TrainConfig {
         self.noise_start + (self.noise_finish - self.noise_start) * done
     }
 
-    /// The threads the update runs on.
     /// The share of the learning rates an update starting at `step` uses: 1 without
     /// `lr_anneal`, else the share of `total_steps` left (never below 0).
     pub fn lr_fraction(&self, step: u64) -> f64 {
@@ -678,6 +677,7 @@ impl TrainConfig {
         (1.0 - step as f64 / self.total_steps as f64).max(0.0)
     }
 
+    /// The threads the update runs on.
     pub fn update_thread_count(&self) -> usize {
         match self.update_threads {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get()),

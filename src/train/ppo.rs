@@ -499,13 +499,12 @@ mod tests {
         assert_eq!(TrainConfig { lr_anneal: false, ..config.clone() }.lr_fraction(1000), 1.0);
         // The codebook is set from the first rollout's data, not by a learning step.
         let by_adam = |name: &str| !name.contains("codebook") && !name.contains("initialised");
+        // Both lists hold the same variables in name order.
         let moved = |before: &Named, after: &Named, prefix: &str| {
-            let of = |all: &Named| {
-                all.iter().filter(|(n, _)| n.starts_with(prefix) && by_adam(n)).map(|(_, t)| t.copy()).collect()
-            };
-            let (a, b): (Vec<Tensor>, Vec<Tensor>) = (of(before), of(after));
-            assert!(!a.is_empty(), "no {prefix} parameters");
-            a.iter().zip(&b).any(|(x, y)| !x.equal(y))
+            let pairs: Vec<_> =
+                before.iter().zip(after).filter(|((n, _), _)| n.starts_with(prefix) && by_adam(n)).collect();
+            assert!(!pairs.is_empty(), "no {prefix} parameters");
+            pairs.iter().any(|((_, x), (_, y))| !x.equal(y))
         };
         // At the start every network learns; with the budget spent, no Adam step moves anything.
         let (before, after, _, _) = one_update(&config, 0);
