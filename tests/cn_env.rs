@@ -1,6 +1,6 @@
 //! Every CN rule, checked through the batched environment as a learner sees it.
 
-use cos_grf::env::cn::{CnActions, CnConfig, CnVecEnv, OnSolved};
+use cos_grf::env::cn::{CnActions, CnConfig, CnVecEnv, ObsOrder, OnSolved};
 use cos_grf::env::{Actions, StepBuffers, VecEnv};
 use cos_grf::seeding::Stream;
 
@@ -257,6 +257,49 @@ fn the_time_left_counts_down_in_the_state_and_optionally_in_the_observation() {
     assert!(out.truncated[0]);
     assert_eq!((out.final_state[s - 1], out.state[s - 1], out.obs[18]), (0.0, 1.0, 1.0));
     assert!(env.info().limit_ends_task, "CN's limit is part of its task");
+}
+
+#[test]
+fn occupancy_one_hots_follow_each_observations_landmark_order_and_the_states_index_order() {
+    let cfg = CnConfig {
+        obs_occupancy: true,
+        state_occupancy: true,
+        obs_time: true,
+        obs_order: ObsOrder::Nearest,
+        ..config(3, CnActions::Continuous, OnSolved::Bonus)
+    };
+    let (mut env, mut out) = env_with(cfg, 1);
+    let (d, s) = (env.info().obs_dim, env.info().state_dim);
+    // 20 geometric entries, 3 landmarks x 4 occupancy classes, the time left; the state adds
+    // the 12 occupancy entries once more before its time left.
+    assert_eq!((d, s), (20 + 12 + 1, 6 * 33 + 12 + 1));
+    let landmarks = [-0.6, 0.0, 0.0, 0.0, 0.6, 0.0];
+    // Landmark 0 double, landmark 1 single, landmark 2 crowded (three agents).
+    let agents = [-0.6, 0.0, -0.55, 0.02, 0.03, -0.04, 0.6, 0.0, 0.62, 0.0, 0.6, 0.05];
+    env.set_state(0, &agents, &[0.0; 12], &landmarks).unwrap();
+    env.observe(&mut out).unwrap();
+    let (empty, single, double, crowded) = ([1., 0., 0., 0.], [0., 1., 0., 0.], [0., 0., 1., 0.], [0., 0., 0., 1.]);
+    // Agent 2 sits on landmark 1; landmark 2 (0.57 away) is nearer to it than landmark 0 (0.63).
+    let agent2 = &out.obs[2 * d..3 * d];
+    assert_eq!(&agent2[20..32], &[single, crowded, double].concat()[..], "agent 2: nearest first");
+    assert_eq!(agent2[32], 1.0, "then the time left");
+    // Agent 0 sits on landmark 0: then landmark 1, then landmark 2.
+    assert_eq!(&out.obs[20..32], &[double, single, crowded].concat()[..], "agent 0: nearest first");
+    assert_eq!(&out.state[6 * d..6 * d + 12], &[double, single, crowded].concat()[..], "the state: index order");
+    assert_eq!(out.state[s - 1], 1.0, "the state still ends with the time left");
+
+    // Everyone leaves: every landmark empty, in the observations and in the state.
+    let away = [0.9, 0.9, 0.9, -0.9, -0.9, 0.9, -0.9, -0.9, 0.3, 0.3, 0.3, -0.3];
+    env.set_state(0, &away, &[0.0; 12], &landmarks).unwrap();
+    env.observe(&mut out).unwrap();
+    let all_empty = [empty, empty, empty].concat();
+    for i in 0..6 {
+        assert_eq!(&out.obs[i * d + 20..i * d + 32], &all_empty[..], "agent {i}");
+    }
+    assert_eq!(&out.state[6 * d..6 * d + 12], &all_empty[..]);
+    // Off (the default), neither the observation nor the state has them.
+    let plain = config(3, CnActions::Continuous, OnSolved::Bonus).info();
+    assert_eq!((plain.obs_dim, plain.state_dim), (20, 6 * 20 + 1));
 }
 
 fn random_discrete(rng: &mut u64, len: usize) -> Vec<i64> {

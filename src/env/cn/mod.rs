@@ -67,6 +67,15 @@ pub struct CnConfig {
     /// The order of the landmarks and the other agents in each observation.
     #[serde(default)]
     pub obs_order: ObsOrder,
+    /// Append every landmark's occupancy (a one-hot of empty / single / double / crowded) to
+    /// every observation, in the observation's order of the landmarks. Not the paper's
+    /// observation (the particle world's agents see positions only): a diagnostic, off by default.
+    #[serde(default)]
+    pub obs_occupancy: bool,
+    /// Put every landmark's occupancy, in index order, into the critic's state before the time
+    /// left. The actors' task is unchanged: only the centralised critic sees it.
+    #[serde(default)]
+    pub state_occupancy: bool,
 }
 
 fn default_max_steps() -> usize {
@@ -99,13 +108,26 @@ impl CnConfig {
             obs_time: false,
             obs_agent_id: false,
             obs_order: ObsOrder::Index,
+            obs_occupancy: false,
+            state_occupancy: false,
         }
     }
 
-    /// Entries appended to the geometric observation (`rules::obs_dim`): the agent one-hot, then
-    /// the time left.
+    /// Entries appended to the geometric observation (`rules::obs_dim`): the agent one-hot, the
+    /// landmarks' occupancy, then the time left.
     fn obs_extras(&self) -> usize {
-        (if self.obs_agent_id { self.n_agents() } else { 0 }) + usize::from(self.obs_time)
+        (if self.obs_agent_id { self.n_agents() } else { 0 })
+            + self.occupancy_width(self.obs_occupancy)
+            + usize::from(self.obs_time)
+    }
+
+    /// Entries of the landmarks' occupancy where `on`.
+    fn occupancy_width(&self, on: bool) -> usize {
+        if on {
+            self.landmarks * rules::OCCUPANCY_CLASSES
+        } else {
+            0
+        }
     }
 
     pub fn info(&self) -> EnvInfo {
@@ -114,8 +136,8 @@ impl CnConfig {
         EnvInfo {
             n_agents: n,
             obs_dim,
-            // The observations, then the normalised time left.
-            state_dim: n * obs_dim + 1,
+            // The observations, optionally the landmarks' occupancy, then the normalised time left.
+            state_dim: n * obs_dim + self.occupancy_width(self.state_occupancy) + 1,
             action_space: match self.actions {
                 CnActions::Discrete => ActionSpace::Discrete { n: rules::DISCRETE_MOVES.len() },
                 CnActions::Continuous => {
@@ -251,6 +273,13 @@ impl CnVecEnv {
         let landmarks = self.landmark_positions(e);
         let geometric = rules::obs_dim(self.config.landmarks, n);
         let time_left = self.time_left(e);
+        // Only computed where asked for: the plain observation stays allocation-free.
+        let (mut counts, mut index_order) = (Vec::new(), Vec::new());
+        if self.config.obs_occupancy || self.config.state_occupancy {
+            counts.resize(self.config.landmarks, 0u8);
+            rules::count_occupants(pos, landmarks, &mut counts);
+            index_order.extend(0..self.config.landmarks);
+        }
         let env_obs = &mut obs[e * n * d..(e + 1) * n * d];
         for (i, agent_obs) in env_obs.chunks_exact_mut(d).enumerate() {
             let (geo, extras) = agent_obs.split_at_mut(geometric);
@@ -262,15 +291,28 @@ impl CnVecEnv {
             for (k, x) in extras[..id].iter_mut().enumerate() {
                 *x = f32::from(u8::from(k == i));
             }
+            let occupancy = self.config.occupancy_width(self.config.obs_occupancy);
+            if self.config.obs_occupancy {
+                let order = match self.config.obs_order {
+                    ObsOrder::Index => index_order.clone(),
+                    ObsOrder::Nearest => {
+                        rules::nearest_first(pos[2 * i], pos[2 * i + 1], &landmarks.chunks_exact(2).collect::<Vec<_>>())
+                    }
+                };
+                rules::write_occupancy(&counts, &order, &mut extras[id..id + occupancy]);
+            }
             if self.config.obs_time {
-                extras[id] = time_left;
+                extras[id + occupancy] = time_left;
             }
         }
-        // The critic's state: the agents' observations, then the time left (the value of a
-        // state depends on it: the limit ends the task).
+        // The critic's state: the agents' observations, optionally the landmarks' occupancy,
+        // then the time left (the value of a state depends on it: the limit ends the task).
         let env_state = &mut state[e * s..(e + 1) * s];
         env_state[..n * d].copy_from_slice(env_obs);
-        env_state[n * d] = time_left;
+        if self.config.state_occupancy {
+            rules::write_occupancy(&counts, &index_order, &mut env_state[n * d..s - 1]);
+        }
+        env_state[s - 1] = time_left;
     }
 
     fn validate_actions(&self, actions: Actions<'_>) -> Result<()> {

@@ -114,15 +114,35 @@ fn write_own_state(i: usize, pos: &[f32], vel: &[f32], out: &mut [f32]) -> (f32,
 pub fn write_observation_nearest_first(i: usize, pos: &[f32], vel: &[f32], landmarks: &[f32], out: &mut [f32]) {
     let (px, py) = write_own_state(i, pos, vel, out);
     let mut k = 4;
-    let others = pos.chunks_exact(2).enumerate().filter(|&(j, _)| j != i).map(|(_, p)| p);
-    for points in [landmarks.chunks_exact(2).collect::<Vec<_>>(), others.collect()] {
-        let mut displacements: Vec<[f32; 2]> = points.iter().map(|p| [p[0] - px, p[1] - py]).collect();
-        displacements.sort_by(|a, b| (a[0] * a[0] + a[1] * a[1]).total_cmp(&(b[0] * b[0] + b[1] * b[1])));
-        for d in displacements {
-            out[k] = d[0];
-            out[k + 1] = d[1];
+    let others: Vec<&[f32]> = pos.chunks_exact(2).enumerate().filter(|&(j, _)| j != i).map(|(_, p)| p).collect();
+    for points in [landmarks.chunks_exact(2).collect::<Vec<_>>(), others] {
+        for j in nearest_first(px, py, &points) {
+            out[k] = points[j][0] - px;
+            out[k + 1] = points[j][1] - py;
             k += 2;
         }
+    }
+}
+
+/// The indices of `points` (each `[2]`) ordered by their distance from `(px, py)`, nearest
+/// first, ties in index order.
+pub fn nearest_first(px: f32, py: f32, points: &[&[f32]]) -> Vec<usize> {
+    let d2: Vec<f32> = points.iter().map(|p| (p[0] - px).powi(2) + (p[1] - py).powi(2)).collect();
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by(|&a, &b| d2[a].total_cmp(&d2[b]));
+    order
+}
+
+/// Classes of a landmark's occupancy: empty, single, double, crowded (three or more).
+pub const OCCUPANCY_CLASSES: usize = 4;
+
+/// Writes the occupancy of the landmarks `order` names (indices into `counts`, the occupant
+/// counts of [`count_occupants`]) into `out`, one one-hot of [`OCCUPANCY_CLASSES`] each: the
+/// quantity the team reward is a function of, which positions state only through a threshold.
+pub fn write_occupancy(counts: &[u8], order: &[usize], out: &mut [f32]) {
+    out[..order.len() * OCCUPANCY_CLASSES].fill(0.0);
+    for (k, &j) in order.iter().enumerate() {
+        out[k * OCCUPANCY_CLASSES + usize::from(counts[j]).min(OCCUPANCY_CLASSES - 1)] = 1.0;
     }
 }
 
@@ -192,6 +212,19 @@ mod tests {
         a.sort_by(f32::total_cmp);
         b.sort_by(f32::total_cmp);
         assert_eq!(a, b);
+    }
+
+    #[test]
+    fn occupancy_is_one_one_hot_per_named_landmark_with_three_or_more_crowded() {
+        let counts = [0u8, 1, 2, 5];
+        let mut out = vec![f32::NAN; 3 * OCCUPANCY_CLASSES];
+        write_occupancy(&counts, &[3, 0, 2], &mut out);
+        assert_eq!(out, [0., 0., 0., 1., 1., 0., 0., 0., 0., 0., 1., 0.]);
+        assert_eq!(
+            nearest_first(0.0, 0.0, &[&[0.5, 0.0], &[0.0, 0.2], &[-0.2, 0.0]]),
+            [1, 2, 0],
+            "ties in index order"
+        );
     }
 
     #[test]
