@@ -260,9 +260,10 @@ fn the_time_left_counts_down_in_the_state_and_optionally_in_the_observation() {
 }
 
 #[test]
-fn occupancy_one_hots_follow_each_observations_landmark_order_and_the_states_index_order() {
+fn occupancy_and_rank_one_hots_follow_each_observations_landmark_order_and_the_states_index_order() {
     let cfg = CnConfig {
         obs_occupancy: true,
+        obs_rank: true,
         state_occupancy: true,
         obs_time: true,
         obs_order: ObsOrder::Nearest,
@@ -270,9 +271,9 @@ fn occupancy_one_hots_follow_each_observations_landmark_order_and_the_states_ind
     };
     let (mut env, mut out) = env_with(cfg, 1);
     let (d, s) = (env.info().obs_dim, env.info().state_dim);
-    // 20 geometric entries, 3 landmarks x 4 occupancy classes, the time left; the state adds
-    // the 12 occupancy entries once more before its time left.
-    assert_eq!((d, s), (20 + 12 + 1, 6 * 33 + 12 + 1));
+    // 20 geometric entries, 3 landmarks x 4 occupancy classes, 3 x 4 rank classes, the time
+    // left; the state adds the 12 occupancy entries once more before its time left.
+    assert_eq!((d, s), (20 + 12 + 12 + 1, 6 * 45 + 12 + 1));
     let landmarks = [-0.6, 0.0, 0.0, 0.0, 0.6, 0.0];
     // Landmark 0 double, landmark 1 single, landmark 2 crowded (three agents).
     let agents = [-0.6, 0.0, -0.55, 0.02, 0.03, -0.04, 0.6, 0.0, 0.62, 0.0, 0.6, 0.05];
@@ -282,9 +283,15 @@ fn occupancy_one_hots_follow_each_observations_landmark_order_and_the_states_ind
     // Agent 2 sits on landmark 1; landmark 2 (0.57 away) is nearer to it than landmark 0 (0.63).
     let agent2 = &out.obs[2 * d..3 * d];
     assert_eq!(&agent2[20..32], &[single, crowded, double].concat()[..], "agent 2: nearest first");
-    assert_eq!(agent2[32], 1.0, "then the time left");
+    // Nobody is nearer to landmark 1 than agent 2; three agents are to landmark 2, two to landmark 0.
+    let (zero, three) = (empty, crowded);
+    assert_eq!(&agent2[32..44], &[zero, three, double].concat()[..], "agent 2's ranks: nearest first");
+    assert_eq!(agent2[44], 1.0, "then the time left");
     // Agent 0 sits on landmark 0: then landmark 1, then landmark 2.
     assert_eq!(&out.obs[20..32], &[double, single, crowded].concat()[..], "agent 0: nearest first");
+    // Agent 0's ranks: first at landmark 0; agents 1 and 2 nearer to landmark 1 (agent 3, as far
+    // as agent 0, is not nearer); five nearer to landmark 2.
+    assert_eq!(&out.obs[32..44], &[zero, double, three].concat()[..], "agent 0's ranks");
     assert_eq!(&out.state[6 * d..6 * d + 12], &[double, single, crowded].concat()[..], "the state: index order");
     assert_eq!(out.state[s - 1], 1.0, "the state still ends with the time left");
 
@@ -298,6 +305,9 @@ fn occupancy_one_hots_follow_each_observations_landmark_order_and_the_states_ind
     }
     assert_eq!(&out.state[6 * d..6 * d + 12], &all_empty[..]);
     // Off (the default), neither the observation nor the state has them.
+    // The ranks follow the positions: agent 0's nearest landmark is now landmark 2, to which
+    // agents 4 and 5 are nearer (agent 1, at (0.9, -0.9), is as far).
+    assert_eq!(&out.obs[32..36], &double[..], "agent 0's rank at its nearest landmark");
     let plain = config(3, CnActions::Continuous, OnSolved::Bonus).info();
     assert_eq!((plain.obs_dim, plain.state_dim), (20, 6 * 20 + 1));
 }

@@ -72,6 +72,12 @@ pub struct CnConfig {
     /// observation (the particle world's agents see positions only): a diagnostic, off by default.
     #[serde(default)]
     pub obs_occupancy: bool,
+    /// Append, for every landmark in the observation's order, how many other agents are nearer
+    /// to it than this agent (a one-hot of 0, 1, 2, 3 or more). A re-encoding of positions the
+    /// agent already observes, as nearest-first is: "I am the third at my landmark" becomes one
+    /// input instead of a comparison of distances between other agents' displacements.
+    #[serde(default)]
+    pub obs_rank: bool,
     /// Put every landmark's occupancy, in index order, into the critic's state before the time
     /// left. The actors' task is unchanged: only the centralised critic sees it.
     #[serde(default)]
@@ -109,22 +115,24 @@ impl CnConfig {
             obs_agent_id: false,
             obs_order: ObsOrder::Index,
             obs_occupancy: false,
+            obs_rank: false,
             state_occupancy: false,
         }
     }
 
     /// Entries appended to the geometric observation (`rules::obs_dim`): the agent one-hot, the
-    /// landmarks' occupancy, then the time left.
+    /// landmarks' occupancy, the agent's rank at each landmark, then the time left.
     fn obs_extras(&self) -> usize {
         (if self.obs_agent_id { self.n_agents() } else { 0 })
-            + self.occupancy_width(self.obs_occupancy)
+            + self.per_landmark_width(self.obs_occupancy)
+            + self.per_landmark_width(self.obs_rank)
             + usize::from(self.obs_time)
     }
 
-    /// Entries of the landmarks' occupancy where `on`.
-    fn occupancy_width(&self, on: bool) -> usize {
+    /// Entries of one per-landmark count one-hot where `on`.
+    fn per_landmark_width(&self, on: bool) -> usize {
         if on {
-            self.landmarks * rules::OCCUPANCY_CLASSES
+            self.landmarks * rules::COUNT_CLASSES
         } else {
             0
         }
@@ -137,7 +145,7 @@ impl CnConfig {
             n_agents: n,
             obs_dim,
             // The observations, optionally the landmarks' occupancy, then the normalised time left.
-            state_dim: n * obs_dim + self.occupancy_width(self.state_occupancy) + 1,
+            state_dim: n * obs_dim + self.per_landmark_width(self.state_occupancy) + 1,
             action_space: match self.actions {
                 CnActions::Discrete => ActionSpace::Discrete { n: rules::DISCRETE_MOVES.len() },
                 CnActions::Continuous => {
@@ -274,9 +282,14 @@ impl CnVecEnv {
         let geometric = rules::obs_dim(self.config.landmarks, n);
         let time_left = self.time_left(e);
         // Only computed where asked for: the plain observation stays allocation-free.
-        let (mut counts, mut index_order) = (Vec::new(), Vec::new());
-        if self.config.obs_occupancy || self.config.state_occupancy {
+        let (mut counts, mut ranks, mut index_order) = (Vec::new(), Vec::new(), Vec::new());
+        let (occupancy, rank) = (
+            self.config.per_landmark_width(self.config.obs_occupancy),
+            self.config.per_landmark_width(self.config.obs_rank),
+        );
+        if occupancy + rank > 0 || self.config.state_occupancy {
             counts.resize(self.config.landmarks, 0u8);
+            ranks.resize(self.config.landmarks, 0u8);
             rules::count_occupants(pos, landmarks, &mut counts);
             index_order.extend(0..self.config.landmarks);
         }
@@ -291,18 +304,24 @@ impl CnVecEnv {
             for (k, x) in extras[..id].iter_mut().enumerate() {
                 *x = f32::from(u8::from(k == i));
             }
-            let occupancy = self.config.occupancy_width(self.config.obs_occupancy);
-            if self.config.obs_occupancy {
+            if occupancy + rank > 0 {
+                // The landmarks in the order the geometric part lists them.
                 let order = match self.config.obs_order {
                     ObsOrder::Index => index_order.clone(),
                     ObsOrder::Nearest => {
                         rules::nearest_first(pos[2 * i], pos[2 * i + 1], &landmarks.chunks_exact(2).collect::<Vec<_>>())
                     }
                 };
-                rules::write_occupancy(&counts, &order, &mut extras[id..id + occupancy]);
+                if self.config.obs_occupancy {
+                    rules::write_count_one_hots(&counts, &order, &mut extras[id..id + occupancy]);
+                }
+                if self.config.obs_rank {
+                    rules::agents_nearer(i, pos, landmarks, &mut ranks);
+                    rules::write_count_one_hots(&ranks, &order, &mut extras[id + occupancy..id + occupancy + rank]);
+                }
             }
             if self.config.obs_time {
-                extras[id + occupancy] = time_left;
+                extras[id + occupancy + rank] = time_left;
             }
         }
         // The critic's state: the agents' observations, optionally the landmarks' occupancy,
@@ -310,7 +329,7 @@ impl CnVecEnv {
         let env_state = &mut state[e * s..(e + 1) * s];
         env_state[..n * d].copy_from_slice(env_obs);
         if self.config.state_occupancy {
-            rules::write_occupancy(&counts, &index_order, &mut env_state[n * d..s - 1]);
+            rules::write_count_one_hots(&counts, &index_order, &mut env_state[n * d..s - 1]);
         }
         env_state[s - 1] = time_left;
     }

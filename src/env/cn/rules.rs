@@ -133,16 +133,28 @@ pub fn nearest_first(px: f32, py: f32, points: &[&[f32]]) -> Vec<usize> {
     order
 }
 
-/// Classes of a landmark's occupancy: empty, single, double, crowded (three or more).
-pub const OCCUPANCY_CLASSES: usize = 4;
+/// Classes of a per-landmark count in an observation: 0, 1, 2, and three or more (for the
+/// occupancy: empty, single, double, crowded).
+pub const COUNT_CLASSES: usize = 4;
 
-/// Writes the occupancy of the landmarks `order` names (indices into `counts`, the occupant
-/// counts of [`count_occupants`]) into `out`, one one-hot of [`OCCUPANCY_CLASSES`] each: the
-/// quantity the team reward is a function of, which positions state only through a threshold.
-pub fn write_occupancy(counts: &[u8], order: &[usize], out: &mut [f32]) {
-    out[..order.len() * OCCUPANCY_CLASSES].fill(0.0);
+/// Writes the counts of the landmarks `order` names (indices into `counts`) into `out`, one
+/// one-hot of [`COUNT_CLASSES`] each.
+pub fn write_count_one_hots(counts: &[u8], order: &[usize], out: &mut [f32]) {
+    out[..order.len() * COUNT_CLASSES].fill(0.0);
     for (k, &j) in order.iter().enumerate() {
-        out[k * OCCUPANCY_CLASSES + usize::from(counts[j]).min(OCCUPANCY_CLASSES - 1)] = 1.0;
+        out[k * COUNT_CLASSES + usize::from(counts[j]).min(COUNT_CLASSES - 1)] = 1.0;
+    }
+}
+
+/// For every landmark, how many agents other than `i` are strictly nearer to it than agent `i`
+/// (`pos` `[N, 2]`, `landmarks` `[L, 2]`, `out` `[L]`): agent i's rank at each landmark, 0 for
+/// the nearest. A function of what agent i observes (every displacement), not new information.
+pub fn agents_nearer(i: usize, pos: &[f32], landmarks: &[f32], out: &mut [u8]) {
+    let d2 = |p: &[f32], l: &[f32]| (p[0] - l[0]).powi(2) + (p[1] - l[1]).powi(2);
+    for (l, count) in landmarks.chunks_exact(2).zip(out.iter_mut()) {
+        let mine = d2(&pos[2 * i..2 * i + 2], l);
+        let nearer = pos.chunks_exact(2).enumerate().filter(|&(k, p)| k != i && d2(p, l) < mine).count();
+        *count = u8::try_from(nearer).unwrap_or(u8::MAX);
     }
 }
 
@@ -215,16 +227,30 @@ mod tests {
     }
 
     #[test]
-    fn occupancy_is_one_one_hot_per_named_landmark_with_three_or_more_crowded() {
+    fn counts_are_one_one_hot_per_named_landmark_with_three_or_more_together() {
         let counts = [0u8, 1, 2, 5];
-        let mut out = vec![f32::NAN; 3 * OCCUPANCY_CLASSES];
-        write_occupancy(&counts, &[3, 0, 2], &mut out);
+        let mut out = vec![f32::NAN; 3 * COUNT_CLASSES];
+        write_count_one_hots(&counts, &[3, 0, 2], &mut out);
         assert_eq!(out, [0., 0., 0., 1., 1., 0., 0., 0., 0., 0., 1., 0.]);
         assert_eq!(
             nearest_first(0.0, 0.0, &[&[0.5, 0.0], &[0.0, 0.2], &[-0.2, 0.0]]),
             [1, 2, 0],
             "ties in index order"
         );
+    }
+
+    #[test]
+    fn an_agents_rank_at_a_landmark_counts_the_others_strictly_nearer() {
+        // Landmark 0 at the origin, landmark 1 at (1, 0); agents at x = 0.1, 0.3, 0.2, 0.3.
+        let landmarks = [0.0, 0.0, 1.0, 0.0];
+        let pos = [0.1, 0.0, 0.3, 0.0, 0.2, 0.0, 0.3, 0.0];
+        let mut out = [u8::MAX; 2];
+        agents_nearer(0, &pos, &landmarks, &mut out);
+        assert_eq!(out, [0, 3], "agent 0: nearest to landmark 0, farthest from landmark 1");
+        agents_nearer(1, &pos, &landmarks, &mut out);
+        assert_eq!(out, [2, 0], "agent 1: agent 3 at the same distance is not nearer");
+        agents_nearer(2, &pos, &landmarks, &mut out);
+        assert_eq!(out, [1, 2]);
     }
 
     #[test]
