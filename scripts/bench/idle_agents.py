@@ -6,7 +6,10 @@ episodes.csv). For every unsolved episode, at its last step, each agent farther 
 occupation radius (0.1) from its nearest landmark is counted by how many agents occupy that
 landmark (0: empty, 1: single, 2: double, 3+: crowded), with the median of their distances.
 Near an empty or single landmark such an agent forgoes an immediate +3 or +7 a step by staying
-out; near a double one it keeps a third agent from crowding it.
+out; near a double one it keeps a third agent from crowding it. Each class also says how many
+of its agents are in a crowd: three or more agents within twice the radius of that landmark,
+jostling at its edge (an "empty" landmark with three agents at 0.11-0.13 around it is a crowd
+that pushes itself out, not an agent that stops short).
 
 usage: python3 scripts/bench/idle_agents.py TRACE_DIR [TRACE_DIR ...]
 """
@@ -16,6 +19,7 @@ import math
 import sys
 
 RADIUS = 0.1  # src/env/cn/rules.rs, OCCUPY_RADIUS
+CROWD = 3  # agents within 2 * RADIUS of a landmark that make a crowd around it
 
 
 def last_positions(trace):
@@ -42,15 +46,20 @@ def main(traces):
             near = [min(range(len(landmarks)), key=lambda j: math.dist(a, landmarks[j])) for a in agents]
             inside = [math.dist(a, landmarks[j]) <= RADIUS for a, j in zip(agents, near)]
             occupants = collections.Counter(j for j, i in zip(near, inside) if i)
+            around = [sum(math.dist(b, landmarks[j]) <= 2 * RADIUS for b in agents) for j in range(len(landmarks))]
             for a, j, i in zip(agents, near, inside):
                 if not i:
-                    idle[min(occupants[j], 3)].append(math.dist(a, landmarks[j]))
+                    idle[min(occupants[j], 3)].append((math.dist(a, landmarks[j]), around[j] >= CROWD))
         total = sum(len(d) for d in idle.values())
         print(f"{trace}: {unsolved} unsolved episodes, {total} agents on no landmark at their end")
         for k, name in enumerate(["empty", "single", "double", "crowded (3+)"]):
-            d = sorted(idle[k])
+            d = sorted(x for x, _ in idle[k])
+            crowded = sum(c for _, c in idle[k])
             if d:
-                print(f"  nearest landmark {name}: {len(d)} ({len(d) / total:.0%}), median distance {d[len(d) // 2]:.3f}")
+                print(
+                    f"  nearest landmark {name}: {len(d)} ({len(d) / total:.0%}), median distance {d[len(d) // 2]:.3f},"
+                    f" in a crowd of {CROWD}+ within {2 * RADIUS:g}: {crowded} ({crowded / len(d):.0%})"
+                )
 
 
 if __name__ == "__main__":
