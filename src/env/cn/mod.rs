@@ -68,8 +68,9 @@ pub struct CnConfig {
     #[serde(default)]
     pub obs_order: ObsOrder,
     /// Append every landmark's occupancy (a one-hot of empty / single / double / crowded) to
-    /// every observation, in the observation's order of the landmarks. Not the paper's
-    /// observation (the particle world's agents see positions only): a diagnostic, off by default.
+    /// every observation, in the observation's order of the landmarks. Like `obs_rank`, a
+    /// re-encoding of positions the agent observes (every landmark's and every agent's), which
+    /// give it only through a distance threshold per pair of agent and landmark.
     #[serde(default)]
     pub obs_occupancy: bool,
     /// Append, for every landmark in the observation's order, how many other agents are nearer
