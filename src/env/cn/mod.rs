@@ -283,7 +283,8 @@ impl CnVecEnv {
         let geometric = rules::obs_dim(self.config.landmarks, n);
         let time_left = self.time_left(e);
         // Only computed where asked for: the plain observation stays allocation-free.
-        let (mut counts, mut ranks, mut index_order) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut counts, mut ranks, mut index_order, mut landmark_points) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (occupancy, rank) = (
             self.config.per_landmark_width(self.config.obs_occupancy),
             self.config.per_landmark_width(self.config.obs_rank),
@@ -293,6 +294,7 @@ impl CnVecEnv {
             ranks.resize(self.config.landmarks, 0u8);
             rules::count_occupants(pos, landmarks, &mut counts);
             index_order.extend(0..self.config.landmarks);
+            landmark_points.extend(landmarks.chunks_exact(2));
         }
         let env_obs = &mut obs[e * n * d..(e + 1) * n * d];
         for (i, agent_obs) in env_obs.chunks_exact_mut(d).enumerate() {
@@ -307,18 +309,20 @@ impl CnVecEnv {
             }
             if occupancy + rank > 0 {
                 // The landmarks in the order the geometric part lists them.
-                let order = match self.config.obs_order {
-                    ObsOrder::Index => index_order.clone(),
+                let nearest;
+                let order: &[usize] = match self.config.obs_order {
+                    ObsOrder::Index => &index_order,
                     ObsOrder::Nearest => {
-                        rules::nearest_first(pos[2 * i], pos[2 * i + 1], &landmarks.chunks_exact(2).collect::<Vec<_>>())
+                        nearest = rules::nearest_first(&pos[2 * i..2 * i + 2], &landmark_points);
+                        &nearest
                     }
                 };
                 if self.config.obs_occupancy {
-                    rules::write_count_one_hots(&counts, &order, &mut extras[id..id + occupancy]);
+                    rules::write_count_one_hots(&counts, order, &mut extras[id..id + occupancy]);
                 }
                 if self.config.obs_rank {
                     rules::agents_nearer(i, pos, landmarks, &mut ranks);
-                    rules::write_count_one_hots(&ranks, &order, &mut extras[id + occupancy..id + occupancy + rank]);
+                    rules::write_count_one_hots(&ranks, order, &mut extras[id + occupancy..id + occupancy + rank]);
                 }
             }
             if self.config.obs_time {

@@ -47,6 +47,13 @@ pub fn count_occupants(agents: &[f32], landmarks: &[f32], counts: &mut [u8]) {
     }
 }
 
+/// The squared distance between the points `a` and `b` (each `[2]`).
+#[inline]
+pub fn squared_distance(a: &[f32], b: &[f32]) -> f32 {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    dx * dx + dy * dy
+}
+
 /// `(index, squared distance)` of the landmark nearest to the point `a` (`[2]`; `landmarks`
 /// `[L, 2]`): the first of equally near ones; `usize::MAX` and infinity without landmarks.
 #[inline]
@@ -54,8 +61,7 @@ pub fn nearest_landmark(a: &[f32], landmarks: &[f32]) -> (usize, f32) {
     let mut best = usize::MAX;
     let mut best_d2 = f32::INFINITY;
     for (j, l) in landmarks.chunks_exact(2).enumerate() {
-        let (dx, dy) = (l[0] - a[0], l[1] - a[1]);
-        let d2 = dx * dx + dy * dy;
+        let d2 = squared_distance(a, l);
         if d2 < best_d2 {
             best_d2 = d2;
             best = j;
@@ -116,7 +122,7 @@ pub fn write_observation_nearest_first(i: usize, pos: &[f32], vel: &[f32], landm
     let mut k = 4;
     let others: Vec<&[f32]> = pos.chunks_exact(2).enumerate().filter(|&(j, _)| j != i).map(|(_, p)| p).collect();
     for points in [landmarks.chunks_exact(2).collect::<Vec<_>>(), others] {
-        for j in nearest_first(px, py, &points) {
+        for j in nearest_first(&[px, py], &points) {
             out[k] = points[j][0] - px;
             out[k + 1] = points[j][1] - py;
             k += 2;
@@ -124,10 +130,10 @@ pub fn write_observation_nearest_first(i: usize, pos: &[f32], vel: &[f32], landm
     }
 }
 
-/// The indices of `points` (each `[2]`) ordered by their distance from `(px, py)`, nearest
+/// The indices of `points` (each `[2]`) ordered by their distance from `from` (`[2]`), nearest
 /// first, ties in index order.
-pub fn nearest_first(px: f32, py: f32, points: &[&[f32]]) -> Vec<usize> {
-    let d2: Vec<f32> = points.iter().map(|p| (p[0] - px).powi(2) + (p[1] - py).powi(2)).collect();
+pub fn nearest_first(from: &[f32], points: &[&[f32]]) -> Vec<usize> {
+    let d2: Vec<f32> = points.iter().map(|p| squared_distance(from, p)).collect();
     let mut order: Vec<usize> = (0..points.len()).collect();
     order.sort_by(|&a, &b| d2[a].total_cmp(&d2[b]));
     order
@@ -150,10 +156,9 @@ pub fn write_count_one_hots(counts: &[u8], order: &[usize], out: &mut [f32]) {
 /// (`pos` `[N, 2]`, `landmarks` `[L, 2]`, `out` `[L]`): agent i's rank at each landmark, 0 for
 /// the nearest. A function of what agent i observes (every displacement), not new information.
 pub fn agents_nearer(i: usize, pos: &[f32], landmarks: &[f32], out: &mut [u8]) {
-    let d2 = |p: &[f32], l: &[f32]| (p[0] - l[0]).powi(2) + (p[1] - l[1]).powi(2);
     for (l, count) in landmarks.chunks_exact(2).zip(out.iter_mut()) {
-        let mine = d2(&pos[2 * i..2 * i + 2], l);
-        let nearer = pos.chunks_exact(2).enumerate().filter(|&(k, p)| k != i && d2(p, l) < mine).count();
+        let mine = squared_distance(&pos[2 * i..2 * i + 2], l);
+        let nearer = pos.chunks_exact(2).enumerate().filter(|&(k, p)| k != i && squared_distance(p, l) < mine).count();
         *count = u8::try_from(nearer).unwrap_or(u8::MAX);
     }
 }
@@ -233,7 +238,7 @@ mod tests {
         write_count_one_hots(&counts, &[3, 0, 2], &mut out);
         assert_eq!(out, [0., 0., 0., 1., 1., 0., 0., 0., 0., 0., 1., 0.]);
         assert_eq!(
-            nearest_first(0.0, 0.0, &[&[0.5, 0.0], &[0.0, 0.2], &[-0.2, 0.0]]),
+            nearest_first(&[0.0, 0.0], &[&[0.5, 0.0], &[0.0, 0.2], &[-0.2, 0.0]]),
             [1, 2, 0],
             "ties in index order"
         );
