@@ -283,8 +283,7 @@ impl CnVecEnv {
         let geometric = rules::obs_dim(self.config.landmarks, n);
         let time_left = self.time_left(e);
         // Only computed where asked for: the plain observation stays allocation-free.
-        let (mut counts, mut ranks, mut index_order, mut landmark_points) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut counts, mut ranks, mut index_order) = (Vec::new(), Vec::new(), Vec::new());
         let (occupancy, rank) = (
             self.config.per_landmark_width(self.config.obs_occupancy),
             self.config.per_landmark_width(self.config.obs_rank),
@@ -294,29 +293,25 @@ impl CnVecEnv {
             ranks.resize(self.config.landmarks, 0u8);
             rules::count_occupants(pos, landmarks, &mut counts);
             index_order.extend(0..self.config.landmarks);
-            landmark_points.extend(landmarks.chunks_exact(2));
         }
         let env_obs = &mut obs[e * n * d..(e + 1) * n * d];
         for (i, agent_obs) in env_obs.chunks_exact_mut(d).enumerate() {
             let (geo, extras) = agent_obs.split_at_mut(geometric);
-            match self.config.obs_order {
-                ObsOrder::Index => rules::write_observation(i, pos, vel, landmarks, geo),
-                ObsOrder::Nearest => rules::write_observation_nearest_first(i, pos, vel, landmarks, geo),
-            }
+            // The nearest-first order of the landmarks, which the per-landmark extras follow too.
+            let nearest = match self.config.obs_order {
+                ObsOrder::Index => {
+                    rules::write_observation(i, pos, vel, landmarks, geo);
+                    None
+                }
+                ObsOrder::Nearest => Some(rules::write_observation_nearest_first(i, pos, vel, landmarks, geo)),
+            };
             let id = if self.config.obs_agent_id { n } else { 0 };
             for (k, x) in extras[..id].iter_mut().enumerate() {
                 *x = f32::from(u8::from(k == i));
             }
             if occupancy + rank > 0 {
                 // The landmarks in the order the geometric part lists them.
-                let nearest;
-                let order: &[usize] = match self.config.obs_order {
-                    ObsOrder::Index => &index_order,
-                    ObsOrder::Nearest => {
-                        nearest = rules::nearest_first(&pos[2 * i..2 * i + 2], &landmark_points);
-                        &nearest
-                    }
-                };
+                let order = nearest.as_deref().unwrap_or(&index_order);
                 if self.config.obs_occupancy {
                     rules::write_count_one_hots(&counts, order, &mut extras[id..id + occupancy]);
                 }

@@ -117,17 +117,28 @@ fn write_own_state(i: usize, pos: &[f32], vel: &[f32], out: &mut [f32]) -> (f32,
 
 /// Like [`write_observation`], but the landmarks and the other agents come nearest first (ties
 /// in index order): the same numbers in an order that means "the nearest one", whichever it is.
-pub fn write_observation_nearest_first(i: usize, pos: &[f32], vel: &[f32], landmarks: &[f32], out: &mut [f32]) {
+/// Returns the landmarks' order, for the per-landmark extras that follow it.
+pub fn write_observation_nearest_first(
+    i: usize,
+    pos: &[f32],
+    vel: &[f32],
+    landmarks: &[f32],
+    out: &mut [f32],
+) -> Vec<usize> {
     let (px, py) = write_own_state(i, pos, vel, out);
     let mut k = 4;
-    let others: Vec<&[f32]> = pos.chunks_exact(2).enumerate().filter(|&(j, _)| j != i).map(|(_, p)| p).collect();
-    for points in [landmarks.chunks_exact(2).collect::<Vec<_>>(), others] {
-        for j in nearest_first(&[px, py], &points) {
+    let mut write = |points: &[&[f32]]| {
+        let order = nearest_first(&[px, py], points);
+        for &j in &order {
             out[k] = points[j][0] - px;
             out[k + 1] = points[j][1] - py;
             k += 2;
         }
-    }
+        order
+    };
+    let landmark_order = write(&landmarks.chunks_exact(2).collect::<Vec<_>>());
+    write(&pos.chunks_exact(2).enumerate().filter(|&(j, _)| j != i).map(|(_, p)| p).collect::<Vec<_>>());
+    landmark_order
 }
 
 /// The indices of `points` (each `[2]`) ordered by their distance from `from` (`[2]`), nearest
@@ -219,7 +230,8 @@ mod tests {
         let vel = [1.0, 2.0, 0.0, 0.0, 0.0, 0.0];
         let landmarks = [0.5, 0.0, 0.0, 0.2, -0.9, 0.0];
         let mut out = vec![f32::NAN; obs_dim(3, 3)];
-        write_observation_nearest_first(0, &pos, &vel, &landmarks, &mut out);
+        let landmark_order = write_observation_nearest_first(0, &pos, &vel, &landmarks, &mut out);
+        assert_eq!(landmark_order, [1, 0, 2], "the landmarks' order it wrote");
         let want = [1.0, 2.0, 0.0, 0.0, 0.0, 0.2, 0.5, 0.0, -0.9, 0.0, 0.0, -0.1, 0.3, 0.0];
         assert_eq!(out, want);
         // The same multiset of numbers as the index-ordered observation.
