@@ -9,6 +9,7 @@ use crate::bench::cn::{self as cn_bench, BenchSpec};
 use crate::config::Variant;
 use crate::device::DeviceChoice;
 use crate::env::cn::CnActions;
+use crate::model::policy::GroupChoice;
 use crate::scenario::Scenario;
 use crate::train::{self, checkpoint, RunConfig, Start};
 
@@ -134,6 +135,12 @@ pub struct EvalArgs {
     /// Allow a checkpoint trained on another scenario of the same shapes (transfer).
     #[arg(long)]
     cross_scenario: bool,
+    /// The groups the policy acts with (VQ variants): `learned`, `shuffle` (a random other
+    /// entry for every agent at every step) or `fixed:K` (entry K for all). With a replacement
+    /// the same episodes are also played with the learned groups, and both results are printed
+    /// with the mean KL between the two action distributions: do the groups matter to the policy?
+    #[arg(long, default_value = "learned", value_name = "learned|shuffle|fixed:K")]
+    groups: GroupChoice,
     /// Where the policy runs (auto, cpu, cuda, cuda:N), whatever device it was trained on.
     #[arg(long, default_value = "auto")]
     device: DeviceChoice,
@@ -447,19 +454,29 @@ fn run_random_eval(args: &EvalArgs) -> Result<()> {
     let seed = args.eval_seed.unwrap_or(config.eval_seed);
     let results = train::random_episodes(&scenario, args.episodes, seed, &train::Hosting::of(&config, None))?;
     let what = format!("random actions on {}", scenario.name);
-    report_evaluation(args, &scenario, &what, seed, 0, &results, "uniform random")
+    let played = Played { what: &what, seed, step: 0, actions: "uniform random", entries: None };
+    report_evaluation(args, &scenario, &played, &results)
 }
 
-/// Prints the summary of evaluation episodes and, with `--out`, writes its files.
+/// What an evaluation reports on: the episodes of which policy, how they were played.
+struct Played<'a> {
+    what: &'a str,
+    seed: u64,
+    step: u64,
+    actions: &'a str,
+    /// The codebook's K, for the groups of traced episodes (VQ variants).
+    entries: Option<usize>,
+}
+
+/// Prints the summary of evaluation episodes (with the groups of traced ones) and, with
+/// `--out`, writes its files.
 fn report_evaluation(
     args: &EvalArgs,
     scenario: &Scenario,
-    what: &str,
-    seed: u64,
-    step: u64,
+    played: &Played<'_>,
     results: &[train::rollout::Evaluated],
-    actions: &str,
 ) -> Result<()> {
+    let Played { what, seed, step, actions, entries } = *played;
     let row = train::summarise(step, &train::evaluation::stats(results), actions == "greedy");
     println!("{what}, {} episodes ({actions}, evaluation seed {seed}): {}", row.episodes, row.describe());
     // CN only, and empty unless the episodes were traced (`--trace`).
@@ -473,8 +490,12 @@ fn report_evaluation(
             println!("  {ends}");
         }
     }
+    if let Some(labels) = entries.and_then(|k| train::group_measures::group_labels(&scenario.env, results, k)) {
+        println!("{}", labels.describe());
+    }
     if let Some(dir) = &args.out {
-        let files = train::evaluation::EvaluationFiles { dir, scenario, seed, step, greedy: actions == "greedy" };
+        let greedy = actions == "greedy";
+        let files = train::evaluation::EvaluationFiles { dir, scenario, seed, step, greedy, entries };
         train::evaluation::write_evaluation(&files, results, &splits)?;
         println!("wrote {}", dir.display());
     }
@@ -525,13 +546,63 @@ fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
     if let Some(seed) = args.eval_seed {
         run.train.eval_seed = seed;
     }
-    crate::seeding::seed_torch(run.train.eval_seed, crate::seeding::Stream::EvalActions, 0);
     let greedy = args.greedy;
-    let results =
-        train::run_episodes(&scenario, &learner.policy, &run.train, args.episodes, greedy, meta.step, args.trace)?;
-    let what = format!("{} on {} after {} steps", meta.variant.name(), scenario.name, meta.step);
+    let entries = learner.policy.vq.as_ref().map(|vq| vq.shape.entries);
+    match (args.groups, entries) {
+        (GroupChoice::Learned, _) => {}
+        (_, None) => bail!(
+            "--groups {} replaces a VQ variant's groups, and {} has none: evaluate a cos, cos-no-gcp or cos-no-ggp run",
+            args.groups,
+            meta.variant.name()
+        ),
+        (GroupChoice::Fixed(k), Some(entries)) if k >= entries => {
+            bail!("--groups fixed:{k}: this codebook has {entries} entries, 0 to {}", entries - 1)
+        }
+        _ => {}
+    }
+    let spec = train::evaluation::EpisodeSpec { episodes: args.episodes, greedy, step: meta.step, trace: args.trace };
+    // Every play of the episodes draws the same action noise, whatever the groups.
+    let play = |groups, spec: &train::evaluation::EpisodeSpec| {
+        crate::seeding::seed_torch(run.train.eval_seed, crate::seeding::Stream::EvalActions, 0);
+        train::evaluation::run_episodes_with_groups(&scenario, &learner.policy, &run.train, spec, groups)
+    };
     let actions = if greedy { "greedy" } else { "sampled" };
-    report_evaluation(args, &scenario, &what, run.train.eval_seed, meta.step, &results, actions)
+    let what = format!("{} on {} after {} steps", meta.variant.name(), scenario.name, meta.step);
+    let entries = entries.map(|k| k as usize);
+    let seed = run.train.eval_seed;
+    if args.groups == GroupChoice::Learned {
+        let results = play(GroupChoice::Learned, &spec)?;
+        let played = Played { what: &what, seed, step: meta.step, actions, entries };
+        return report_evaluation(args, &scenario, &played, &results);
+    }
+    let learned = play(GroupChoice::Learned, &train::evaluation::EpisodeSpec { trace: false, ..spec })?;
+    let learned_row = train::summarise(meta.step, &train::evaluation::stats(&learned), greedy);
+    println!("{what}, learned groups, {} episodes ({actions}): {}", learned_row.episodes, learned_row.describe());
+    let replaced = play(args.groups, &spec)?;
+    let what = format!("{what}, groups {}", args.groups);
+    let played = Played { what: &what, seed, step: meta.step, actions, entries };
+    report_evaluation(args, &scenario, &played, &replaced)?;
+    let replaced_row = train::summarise(meta.step, &train::evaluation::stats(&replaced), greedy);
+    println!("{}", describe_group_cost(&learned_row, &replaced_row, &replaced, args.groups));
+    Ok(())
+}
+
+/// What replacing the groups cost: the change of end step, and of win rate (GRF) or solved share
+/// (CN), and the mean KL between the two action distributions.
+fn describe_group_cost(
+    learned: &train::EvalRow,
+    replaced: &train::EvalRow,
+    episodes: &[train::rollout::Evaluated],
+    groups: GroupChoice,
+) -> String {
+    let kls: Vec<f64> = episodes.iter().filter_map(|e| e.group_kl).collect();
+    let kl = if kls.is_empty() { f64::NAN } else { kls.iter().sum::<f64>() / kls.len() as f64 };
+    let success = if learned.goals_for_mean.is_some() { "win rate" } else { "solved" };
+    format!(
+        "groups {groups} against learned: end step {:+.2}, {success} {:+.0} points; mean KL(learned || {groups}) {kl:.4} nats per agent-step",
+        replaced.end_step_mean - learned.end_step_mean,
+        100.0 * (replaced.success_rate - learned.success_rate)
+    )
 }
 
 fn doctor() -> Result<()> {

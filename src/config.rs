@@ -117,6 +117,98 @@ pub enum PoincareForm {
     Softplus,
 }
 
+/// Where the VQGC quantises and what the policies and `L_P` see of the entries.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum VqSpace {
+    /// The paper's reading: `z_e` and the entries as the encoder makes them, nearest by
+    /// Euclidean distance; the policies and `L_P` see the entries mapped into the Poincaré ball
+    /// by `tanh` (which saturates at the boundary once the entries grow).
+    Raw,
+    /// `z_e` and the entries l2-normalised onto the sphere of radius `vq_radius` inside the
+    /// ball: distances and the policies' input stay informative whatever scale the encoder
+    /// settles on, and `L_P` pushes apart only the entries in use.
+    Sphere,
+}
+
+/// How the codebook entries learn.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum CodebookUpdate {
+    /// By the gradient of the codebook loss `||sg[z_e] - e||^2` (and `L_P`), with the VQ
+    /// optimiser.
+    Gradient,
+    /// By exponential moving averages of the assigned `z_e` (VQ-VAE's EMA k-means, Laplace
+    /// smoothed), with a restart of the entries whose share falls below `vq_dead_share`.
+    Ema,
+}
+
+/// How the codebook starts, at the first update.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum VqInit {
+    /// K distinct encoder outputs of the first rollout, drawn at random.
+    Sample,
+    /// k-means (k-means++ seeding, Lloyd iterations) on the first rollout's encoder outputs.
+    Kmeans,
+}
+
+/// What the VQGC encoder reads of the observation (the policies always read the observation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum VqToken {
+    /// The observation itself (the paper's `o`).
+    Observation,
+    /// CN only: own velocity and position and every landmark's displacement, the landmarks in
+    /// one order shared by all agents of an episode (by their x coordinate), so that a group
+    /// can stand for a destination; the nearest-first observation names no landmark.
+    Intention,
+}
+
+/// Named bundles of the VQGC settings (`--set vq_preset=NAME`, or `vq_preset = "NAME"` in a
+/// scenario's `[train]` table, where the table's own keys win over the bundle's).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum VqPreset {
+    /// The paper's settings as this project reads them (the defaults).
+    Paper,
+    /// Normalised space, EMA k-means codebook with restarts, commitment 0.25 and the
+    /// assignment terms (`docs/method.md`, "Grouping").
+    Grouped,
+}
+
+impl VqPreset {
+    /// The bundle as `key = value` assignments (values in TOML syntax).
+    pub fn assignments(self) -> Vec<(&'static str, &'static str)> {
+        match self {
+            VqPreset::Paper => vec![
+                ("vq_space", "\"raw\""),
+                ("codebook_update", "\"gradient\""),
+                ("vq_init", "\"sample\""),
+                ("vq_dead_share", "0.0"),
+                ("vq_beta", "1.0"),
+                ("vq_usage_coef", "0.0"),
+                ("vq_split_coef", "0.0"),
+                ("vq_consistency_coef", "0.0"),
+                ("vq_token", "\"observation\""),
+                ("context_length", "1"),
+            ],
+            VqPreset::Grouped => vec![
+                ("vq_space", "\"sphere\""),
+                ("codebook_update", "\"ema\""),
+                ("vq_init", "\"kmeans\""),
+                ("vq_dead_share", "0.01"),
+                ("vq_beta", "0.25"),
+                ("vq_usage_coef", "0.1"),
+                ("vq_split_coef", "0.1"),
+                ("vq_consistency_coef", "0.1"),
+                ("vq_token", "\"observation\""),
+                ("context_length", "1"),
+            ],
+        }
+    }
+}
+
 /// How the policy and critic weights start.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
 #[serde(rename_all = "snake_case")]
@@ -224,6 +316,32 @@ pub struct TrainConfig {
     /// 3-4 entries in use where CoS otherwise ends on one, but the end step at 1M did not move
     /// measurably (`results/summaries/cn-learning/study-codebook-restart/`).
     pub vq_restart_unused: bool,
+    /// Where quantisation happens (`raw`: the paper's; `sphere`: normalised, see [`VqSpace`]).
+    pub vq_space: VqSpace,
+    /// The sphere's radius in the unit (Poincaré) ball, with `vq_space = "sphere"`.
+    pub vq_radius: f64,
+    /// How the entries learn: `gradient` (the paper's) or `ema` (see [`CodebookUpdate`]).
+    pub codebook_update: CodebookUpdate,
+    /// The EMA's decay per VQ minibatch step (VQ-VAE: 0.99).
+    pub vq_ema_decay: f64,
+    /// How the codebook starts (see [`VqInit`]).
+    pub vq_init: VqInit,
+    /// With the EMA codebook: an entry whose moving share falls below this fraction of a fair
+    /// share (1 / K) restarts at the worst-quantised encoder output of the batch (0: never).
+    pub vq_dead_share: f64,
+    /// Weights of the assignment terms, on soft assignments `softmax(-|z - e|^2 / vq_temperature)`:
+    /// `usage`, `log K` minus the entropy of the entries' mean use over the batch (every entry
+    /// used); `split`, the probability that all agents of an env-step share one group; and
+    /// `consistency`, one minus the probability that an agent keeps its group from one step to
+    /// the next within an episode.
+    pub vq_usage_coef: f64,
+    pub vq_split_coef: f64,
+    pub vq_consistency_coef: f64,
+    /// Temperature of the soft assignments (squared distances; on the sphere they lie in
+    /// `[0, 4 vq_radius^2]`).
+    pub vq_temperature: f64,
+    /// What the encoder reads (see [`VqToken`]).
+    pub vq_token: VqToken,
 
     // Policies (`docs/method.md`, "Which network is which").
     /// `product` by default: measured on dcn-4, the mixture's group-only half made CoS worse
@@ -416,6 +534,17 @@ impl Default for TrainConfig {
             snapshot_buffer: 10,
             rl_grad_to_codebook: false,
             vq_restart_unused: false,
+            vq_space: VqSpace::Raw,
+            vq_radius: 0.5,
+            codebook_update: CodebookUpdate::Gradient,
+            vq_ema_decay: 0.99,
+            vq_init: VqInit::Sample,
+            vq_dead_share: 0.0,
+            vq_usage_coef: 0.0,
+            vq_split_coef: 0.0,
+            vq_consistency_coef: 0.0,
+            vq_temperature: 0.1,
+            vq_token: VqToken::Observation,
             combine: Combine::Product,
             jump: 0.3,
             jump_ramp: 0.1,
@@ -481,6 +610,33 @@ impl Default for TrainConfig {
     }
 }
 
+/// The key that names a [`VqPreset`]: not a field, it expands into the bundle's fields.
+pub const PRESET_KEY: &str = "vq_preset";
+
+fn preset_of(name: &toml::Value) -> Result<VqPreset> {
+    let text = name.as_str().unwrap_or_default();
+    VqPreset::from_str(text, false).map_err(|_| {
+        let valid: Vec<String> = VqPreset::value_variants()
+            .iter()
+            .filter_map(|p| p.to_possible_value().map(|v| v.get_name().to_string()))
+            .collect();
+        anyhow::anyhow!("{PRESET_KEY} = {name}: unknown preset; valid: {}", valid.join(", "))
+    })
+}
+
+/// A `[train]` table with its `vq_preset` (if any) expanded: the bundle's keys, then the
+/// table's own, which win.
+pub fn expand_preset(table: &mut toml::Table) -> Result<()> {
+    let Some(name) = table.remove(PRESET_KEY) else { return Ok(()) };
+    for (key, value) in preset_of(&name)?.assignments() {
+        if !table.contains_key(key) {
+            let value: toml::Table = toml::from_str(&format!("v = {value}"))?;
+            table.insert(key.to_string(), value["v"].clone());
+        }
+    }
+    Ok(())
+}
+
 impl TrainConfig {
     /// K for `n_agents` agents.
     pub fn codebook_entries(&self, n_agents: usize) -> usize {
@@ -508,9 +664,13 @@ impl TrainConfig {
             anyhow::bail!("--set {assignment:?}: expected KEY=VALUE, e.g. --set combine=product");
         };
         let key = key.trim();
+        if key == PRESET_KEY {
+            return self.with_preset(&toml::Value::String(value.trim().trim_matches('"').to_string()));
+        }
         let mut table = toml::Table::try_from(self)?;
         if !table.contains_key(key) {
             let mut keys: Vec<_> = table.keys().cloned().collect();
+            keys.push(PRESET_KEY.to_string());
             keys.sort();
             anyhow::bail!("--set {key}: unknown training option; valid: {}", keys.join(", "));
         }
@@ -524,6 +684,15 @@ impl TrainConfig {
             .map_err(|e| anyhow::anyhow!("--set {assignment}: {}", e.to_string().trim_end()))
     }
 
+    /// This configuration with a VQGC preset's bundle applied (see [`VqPreset`]).
+    pub fn with_preset(&self, name: &toml::Value) -> Result<TrainConfig> {
+        let mut config = self.clone();
+        for (key, value) in preset_of(name)?.assignments() {
+            config = config.with_assignment(&format!("{key}={value}"))?;
+        }
+        Ok(config)
+    }
+
     /// The settings that decide what a run learns, as a table: everything but how it is run
     /// (threads, device, workers, timeouts, checkpoint spacing, `eval_both`) and the options its variant
     /// never reads (MAPPO has no codebook and no GCP, so their settings, and their defaults of
@@ -531,7 +700,7 @@ impl TrainConfig {
     pub fn learning_settings(&self) -> Result<toml::Table> {
         const HOW_IT_RUNS: [&str; 7] =
             ["threads", "update_threads", "device", "workers", "worker_timeout_s", "checkpoint_interval", "eval_both"];
-        const VQ_ONLY: [&str; 13] = [
+        const VQ_ONLY: [&str; 24] = [
             "vq_lr",
             "vq_weight_decay",
             "codebook_size",
@@ -544,6 +713,17 @@ impl TrainConfig {
             "snapshot_buffer",
             "rl_grad_to_codebook",
             "vq_restart_unused",
+            "vq_space",
+            "vq_radius",
+            "codebook_update",
+            "vq_ema_decay",
+            "vq_init",
+            "vq_dead_share",
+            "vq_usage_coef",
+            "vq_split_coef",
+            "vq_consistency_coef",
+            "vq_temperature",
+            "vq_token",
             "group_window",
         ];
         // The mixing of the two policies and the jump exist only where both act.
@@ -745,6 +925,9 @@ impl TrainConfig {
             ("vq_beta", self.vq_beta),
             ("poincare_coef", self.poincare_coef),
             ("vq_weight_decay", self.vq_weight_decay),
+            ("vq_usage_coef", self.vq_usage_coef),
+            ("vq_split_coef", self.vq_split_coef),
+            ("vq_consistency_coef", self.vq_consistency_coef),
             ("noise_start", self.noise_start),
             ("noise_finish", self.noise_finish),
             ("td3_target_noise", self.td3_target_noise),
@@ -766,6 +949,42 @@ impl TrainConfig {
             self.attention_heads
         );
         ensure!(self.snapshot_buffer >= 1, "train.snapshot_buffer must be at least 1");
+        ensure!(
+            self.vq_radius > 0.0 && self.vq_radius < 1.0,
+            "train.vq_radius = {}: must be inside the unit ball, in (0, 1)",
+            self.vq_radius
+        );
+        ensure!(
+            (0.0..1.0).contains(&self.vq_ema_decay),
+            "train.vq_ema_decay = {}: must be in [0, 1)",
+            self.vq_ema_decay
+        );
+        ensure!(
+            (0.0..1.0).contains(&self.vq_dead_share),
+            "train.vq_dead_share = {}: must be in [0, 1) (a fraction of a fair share)",
+            self.vq_dead_share
+        );
+        ensure!(
+            self.vq_temperature > 0.0 && self.vq_temperature.is_finite(),
+            "train.vq_temperature = {}: must be a positive number",
+            self.vq_temperature
+        );
+        if self.vq_usage_coef > 0.0 || self.vq_split_coef > 0.0 || self.vq_consistency_coef > 0.0 {
+            // The VQ epochs then take minibatches of whole chunks of consecutive env-steps.
+            let chunks = self.rollout_length / self.chunk_length;
+            ensure!(
+                !self.rl_grad_to_codebook,
+                "train.rl_grad_to_codebook = true trains the VQ module in the PPO minibatches, which do not hold \
+                 whole env-steps: the assignment terms (train.vq_usage_coef, train.vq_split_coef, \
+                 train.vq_consistency_coef) need them; set those to 0 or rl_grad_to_codebook = false"
+            );
+            ensure!(
+                self.minibatches <= chunks,
+                "train.minibatches = {}: with the assignment terms the VQ epochs split the {chunks} chunks of \
+                 train.chunk_length steps of a rollout, so at most {chunks}",
+                self.minibatches
+            );
+        }
         ensure!(self.eval_interval > 0, "train.eval_interval must be positive");
         ensure!(self.checkpoint_interval > 0, "train.checkpoint_interval must be positive");
         ensure!(

@@ -119,8 +119,17 @@ impl Scenario {
 
     /// Parses and validates the text of a scenario file.
     pub fn parse(name: &str, text: &str) -> Result<Scenario> {
-        let mut scenario: Scenario =
-            toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
+        let plain = |e: toml::de::Error| anyhow::anyhow!("{}", e.to_string().trim_end());
+        let mut table: toml::Table = toml::from_str(text).map_err(plain)?;
+        let mut scenario: Scenario = match table.get_mut("train") {
+            // A preset expands into its fields first (the table's own keys win).
+            Some(toml::Value::Table(train)) if train.contains_key(crate::config::PRESET_KEY) => {
+                crate::config::expand_preset(train).context("in [train]")?;
+                toml::Value::Table(table).try_into().map_err(plain)?
+            }
+            // Straight from the text otherwise, so that errors point at its lines.
+            _ => toml::from_str(text).map_err(plain)?,
+        };
         scenario.name = name.to_string();
         match &scenario.env {
             EnvConfig::Cn(cn) => cn.validate()?,

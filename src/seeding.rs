@@ -26,6 +26,9 @@ pub enum Stream {
     /// sampled evaluations), from the evaluation seed: the same evaluation of the same policy
     /// gives the same episodes with the same actions.
     EvalActions,
+    /// The replaced groups of `eval --groups shuffle`, apart from the actions' stream, so that
+    /// the same episodes are played with the same action noise whatever the groups.
+    Groups,
 }
 
 impl Stream {
@@ -37,6 +40,7 @@ impl Stream {
             Stream::Torch => 0x746f_7263,
             Stream::Resume => 0x7265_7375,
             Stream::EvalActions => 0x6576_6163,
+            Stream::Groups => 0x6772_6f75,
         }
     }
 }

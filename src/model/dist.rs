@@ -165,6 +165,24 @@ impl ActionDist {
             ActionDist::Deterministic { action, .. } => action.zeros_like().sum_dim_intlist(-1i64, false, Kind::Float),
         }
     }
+
+    /// `[B]` KL divergence `KL(self || other)` row by row, between distributions of one kind (a
+    /// Gaussian pair shares its log-std: the policy's is state-independent); `None` for kinds
+    /// without a density that anything reads (deterministic actors) or a pair of two kinds.
+    pub fn kl(&self, other: &ActionDist) -> Option<Tensor> {
+        match (self, other) {
+            (ActionDist::Categorical { log_probs: p }, ActionDist::Categorical { log_probs: q }) => {
+                Some((p.exp() * (p - q)).sum_dim_intlist(-1i64, false, Kind::Float))
+            }
+            (ActionDist::Gaussian { mean: m1, log_std: s1 }, ActionDist::Gaussian { mean: m2, log_std: s2 }) => {
+                // Per dimension: log(s2 / s1) + (s1^2 + (m1 - m2)^2) / (2 s2^2) - 1/2.
+                let (v1, v2) = ((s1 * 2.0).exp(), (s2 * 2.0).exp());
+                let per = (s2 - s1) + ((m1 - m2).square() + &v1) / (&v2 * 2.0) - 0.5;
+                Some(per.sum_dim_intlist(-1i64, false, Kind::Float))
+            }
+            _ => None,
+        }
+    }
 }
 
 /// A value for actions (or roles) that may not be chosen: far below any real value, finite so
@@ -328,5 +346,21 @@ mod tests {
         let z = logits(&[0.5, -1.0]);
         assert!(gaussian.sample_from(&z).allclose(&logits(&[1.5, -4.0]), 1e-6, 1e-6, false));
         assert_eq!(gaussian.noise(&[3]).size(), vec![3, 1, 2]);
+    }
+
+    #[test]
+    fn kl_matches_its_closed_forms() {
+        let p = ActionDist::Categorical { log_probs: logits(&[0.5f32.ln(), 0.5f32.ln()]) };
+        let q = ActionDist::Categorical { log_probs: logits(&[0.25f32.ln(), 0.75f32.ln()]) };
+        let want = 0.5 * (0.5f64 / 0.25).ln() + 0.5 * (0.5f64 / 0.75).ln();
+        assert!((p.kl(&q).unwrap().double_value(&[0]) - want).abs() < 1e-6);
+        assert!(p.kl(&p).unwrap().double_value(&[0]).abs() < 1e-7);
+        let log_std = Tensor::from_slice(&[0.5f32.ln(), 0.0]);
+        let g = |m: &[f32]| ActionDist::Gaussian { mean: logits(m), log_std: log_std.shallow_clone() };
+        // Same spread: sum of (m1 - m2)^2 / (2 s^2) = 1 / (2 * 0.25) + 4 / 2.
+        let kl = g(&[0.0, 0.0]).kl(&g(&[1.0, 2.0])).unwrap().double_value(&[0]);
+        assert!((kl - 4.0).abs() < 1e-5, "{kl}");
+        let det = ActionDist::Deterministic { action: logits(&[0.0]), noise_std: 0.1, low: -1.0, high: 1.0 };
+        assert!(det.kl(&det).is_none() && p.kl(&g(&[0.0, 0.0])).is_none());
     }
 }

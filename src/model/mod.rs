@@ -4,6 +4,8 @@ pub mod ddpg;
 pub mod dist;
 pub mod gru;
 pub mod hyper;
+pub mod intention;
+pub mod kmeans;
 pub mod layers;
 pub mod optim;
 pub mod poincare;

@@ -28,7 +28,8 @@ pub fn distance(x: &Tensor, y: &Tensor) -> Tensor {
     (&z + (z.square() - 1.0).sqrt()).log()
 }
 
-/// `L_P` for the current codebook `[K, D]` against snapshots `[L, K, D]` of past codebooks.
+/// `L_P` for the current codebook `[K, D]` against snapshots `[L, K, D]` of past codebooks, both
+/// mapped into the ball by [`to_ball`] (the paper's raw space).
 ///
 /// For anchor `e^j`: `D_pos` is the smallest distance to the snapshots of entry j, `D_neg` the
 /// smallest distance to the snapshots of the other entries. Minimised, both forms pull positives
@@ -40,28 +41,56 @@ pub fn distance(x: &Tensor, y: &Tensor) -> Tensor {
 ///
 /// With K = 1 there are no negatives and only the positive term remains.
 pub fn regulariser(codebook: &Tensor, snapshots: &Tensor, form: PoincareForm) -> Tensor {
-    let (d_pos, d_neg) = nearest_distances(codebook, snapshots);
+    regulariser_in_ball(&to_ball(codebook), &to_ball(snapshots), form, None)
+}
+
+/// [`regulariser`] for entries `[K, D]` and snapshots `[L, K, D]` already inside the ball. With
+/// `in_use` (`[K]` booleans), the push acts among the entries in use alone: an unused entry is
+/// neither pushed nor a negative for the others (the pull still holds every entry).
+pub fn regulariser_in_ball(
+    entries: &Tensor,
+    snapshots: &Tensor,
+    form: PoincareForm,
+    in_use: Option<&Tensor>,
+) -> Tensor {
+    let (d_pos, d_neg) = distances_in_ball(entries, snapshots, in_use);
     let (pull, push) = match form {
         PoincareForm::Literal => (d_pos.log_sigmoid(), d_neg.map(|d| (-d).log_sigmoid())),
         PoincareForm::Softplus => (d_pos.softplus(), d_neg.map(|d| (-d).softplus())),
     };
     let mut loss = pull.sum(Kind::Float);
     if let Some(push) = push {
+        let push = match in_use {
+            // An anchor not in use, or one with no negative in use (its distance is infinite),
+            // adds nothing.
+            Some(used) => push.where_self(&used.logical_and(&push.isfinite()), &Tensor::zeros_like(&push)),
+            None => push,
+        };
         loss += push.sum(Kind::Float);
     }
     loss
 }
 
-/// `(D_pos [K], D_neg [K])` of every anchor; `D_neg` is `None` when K = 1.
+/// `(D_pos [K], D_neg [K])` of every anchor of a raw codebook; `D_neg` is `None` when K = 1.
 pub fn nearest_distances(codebook: &Tensor, snapshots: &Tensor) -> (Tensor, Option<Tensor>) {
-    let (k, _d) = codebook.size2().expect("codebook is [K, D]");
-    let anchors = to_ball(codebook).view([1, k, 1, -1]);
-    let past = to_ball(snapshots).unsqueeze(1); // [L, 1, K, D]
+    distances_in_ball(&to_ball(codebook), &to_ball(snapshots), None)
+}
+
+/// [`nearest_distances`] of points already in the ball; with `in_use`, the negatives are only
+/// the snapshots of entries in use.
+fn distances_in_ball(entries: &Tensor, snapshots: &Tensor, in_use: Option<&Tensor>) -> (Tensor, Option<Tensor>) {
+    let (k, _d) = entries.size2().expect("codebook is [K, D]");
+    let anchors = entries.view([1, k, 1, -1]);
+    let past = snapshots.unsqueeze(1); // [L, 1, K, D]
     let dist = distance(&anchors, &past); // [L, K (anchor), K (entry)]
-    let same = Tensor::eye(k, (Kind::Bool, codebook.device()));
-    let inf = Tensor::from(f32::INFINITY).to_device(codebook.device());
+    let same = Tensor::eye(k, (Kind::Bool, entries.device()));
+    let inf = Tensor::from(f32::INFINITY).to_device(entries.device());
     let d_pos = dist.where_self(&same, &inf).amin([0, 2], false);
-    let d_neg = (k > 1).then(|| dist.where_self(&same.logical_not(), &inf).amin([0, 2], false));
+    let negatives = match in_use {
+        Some(used) => same.logical_not().logical_and(&used.view([1, k])),
+        None => same.logical_not(),
+    };
+    let d_neg = (k > 1).then(|| dist.where_self(&negatives, &inf).amin([0, 2], false));
     (d_pos, d_neg)
 }
 
@@ -152,5 +181,24 @@ mod tests {
         let ((pos0, _, loss0), (pos1, neg1, loss1)) = descend(PoincareForm::Literal, 300, 0.02);
         assert!(loss1 < loss0 && neg1 > 2.0, "loss {loss0} -> {loss1}, negatives -> {neg1}");
         assert!(pos1 > 2.0 * pos0, "positives {pos0} -> {pos1}");
+    }
+
+    #[test]
+    fn with_in_use_only_the_entries_in_use_push_each_other() {
+        // Entry 2 sits on entry 0; only entries 0 and 1 are in use.
+        let entries = t(&[0.3, 0.0, -0.3, 0.0, 0.3, 0.0]).view([3, 2]).set_requires_grad(true);
+        let snapshots = entries.detach().unsqueeze(0);
+        let used = Tensor::from_slice(&[true, true, false]);
+        let loss = regulariser_in_ball(&entries, &snapshots, PoincareForm::Softplus, Some(&used));
+        let grad = Tensor::run_backward(&[loss], &[&entries], false, false).pop().unwrap();
+        let g = Vec::<f32>::try_from(grad.flatten(0, -1)).unwrap();
+        // Entries 0 and 1 are pushed apart along x (0 to +x, 1 to -x: gradient signs opposite).
+        assert!(g[0] < 0.0 && g[2] > 0.0, "{g:?}");
+        // The unused entry is no negative of entry 0 (else entry 0 would be pushed hard from
+        // it, in place), and is itself not pushed: only its pull (zero at its snapshot) acts.
+        assert!(g[4].abs() < 1e-6 && g[5].abs() < 1e-6, "{g:?}");
+        let all = regulariser_in_ball(&entries.detach(), &snapshots, PoincareForm::Softplus, None).double_value(&[]);
+        let some = regulariser_in_ball(&entries.detach(), &snapshots, PoincareForm::Softplus, Some(&used));
+        assert!(some.double_value(&[]) < all, "the coincident unused entry adds push terms only without in_use");
     }
 }

@@ -12,9 +12,9 @@ use super::{
     hyper::HyperPolicy,
     layers::{HiddenLayer, Layers},
     qnet::QAgent,
-    vq::{VqShape, Vqgc},
+    vq::{VqSettings, VqShape, Vqgc},
 };
-use crate::config::{Combine, TrainConfig, Variant};
+use crate::config::{Combine, TrainConfig, Variant, VqToken};
 use crate::env::{ActionSpace, EnvInfo};
 
 #[derive(Debug)]
@@ -64,6 +64,46 @@ pub struct Acting {
     pub gcp_weight: f64,
     pub epsilon: f64,
     pub noise_std: f64,
+    /// Which groups the policies are given (VQ variants): the learned ones, or replacements
+    /// that ask whether the groups matter to the policy (`eval --groups`).
+    pub groups: GroupChoice,
+}
+
+/// The groups a VQ variant acts with.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum GroupChoice {
+    /// The entry each agent's history is nearest to.
+    #[default]
+    Learned,
+    /// At every step, a random other entry for every agent.
+    Shuffle,
+    /// Entry K for every agent at every step.
+    Fixed(i64),
+}
+
+impl std::str::FromStr for GroupChoice {
+    type Err = anyhow::Error;
+
+    fn from_str(s: &str) -> anyhow::Result<GroupChoice> {
+        match s {
+            "learned" => Ok(GroupChoice::Learned),
+            "shuffle" => Ok(GroupChoice::Shuffle),
+            _ => match s.strip_prefix("fixed:").map(str::parse::<i64>) {
+                Some(Ok(k)) if k >= 0 => Ok(GroupChoice::Fixed(k)),
+                _ => anyhow::bail!("--groups {s:?}: expected learned, shuffle or fixed:K (K an entry, from 0)"),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for GroupChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            GroupChoice::Learned => write!(f, "learned"),
+            GroupChoice::Shuffle => write!(f, "shuffle"),
+            GroupChoice::Fixed(k) => write!(f, "fixed:{k}"),
+        }
+    }
 }
 
 impl Acting {
@@ -84,14 +124,23 @@ pub struct QStep<'a> {
     pub draws: Option<&'a Tensor>,
 }
 
-/// One history token: the observation, the previous action (one-hot when discrete) and the
+/// One history token: what the encoder reads of the observation (the observation itself, or
+/// its intention features: `vq_token`), the previous action (one-hot when discrete) and the
 /// previous reward.
-pub fn token_dim(info: &EnvInfo) -> i64 {
+pub fn token_dim(info: &EnvInfo, token: VqToken) -> i64 {
     let action = match info.action_space {
         ActionSpace::Discrete { n } => n,
         ActionSpace::Continuous { dim, .. } => dim,
     };
-    (info.obs_dim + action + 1) as i64
+    observed_width(info, token) + action as i64 + 1
+}
+
+/// How many numbers of a history token come from the observation.
+pub fn observed_width(info: &EnvInfo, token: VqToken) -> i64 {
+    match token {
+        VqToken::Observation => info.obs_dim as i64,
+        VqToken::Intention => super::intention::width(info.n_agents),
+    }
 }
 
 impl Policy {
@@ -112,13 +161,13 @@ impl Policy {
         };
         let vq = variant.uses_vq().then(|| {
             let shape = VqShape {
-                token_dim: token_dim(info),
+                token_dim: token_dim(info, config.vq_token),
                 context: config.context_length as i64,
                 dim: d,
                 heads: config.attention_heads as i64,
                 entries: config.codebook_entries(info.n_agents) as i64,
             };
-            Vqgc::new(root / "vq", shape, config.snapshot_buffer)
+            Vqgc::new(root / "vq", shape, config.snapshot_buffer, VqSettings::of(config))
         });
         let actor = root / "actor";
         let gcp = variant.uses_gcp().then(|| HyperPolicy::new(&actor / "gcp", d, config.gcp_hidden as i64, head_dim));
@@ -205,7 +254,7 @@ impl Policy {
     pub fn acting(&self, step: u64, config: &TrainConfig) -> Acting {
         let epsilon = if self.q.is_some() { config.epsilon(step) } else { 0.0 };
         let noise_std = if self.deterministic.is_some() { config.noise_std(step) } else { 0.0 };
-        Acting { gcp_weight: self.gcp_weight(step, config), epsilon, noise_std }
+        Acting { gcp_weight: self.gcp_weight(step, config), epsilon, noise_std, groups: GroupChoice::Learned }
     }
 
     /// Whether acting reads each agent's previous action (the agent Q-network's input).
@@ -402,7 +451,10 @@ mod tests {
                 let policy = Policy::new(&vs.root(), &info(discrete), &config);
                 let (l, b) = (4, 3);
                 let obs = Tensor::randn([l, b, 6], (Kind::Float, Device::Cpu));
-                let tokens = Tensor::randn([l * b, 1, token_dim(&info(discrete))], (Kind::Float, Device::Cpu));
+                let tokens = Tensor::randn(
+                    [l * b, 1, token_dim(&info(discrete), VqToken::Observation)],
+                    (Kind::Float, Device::Cpu),
+                );
                 let q = policy.vq.as_ref().map(|vq| vq.forward(&tokens));
                 let group = q.as_ref().map(|q| q.entry.detach().view([l, b, -1]));
                 // Acting finds the distinct entries by value, evaluating by their index: the same.
@@ -465,7 +517,8 @@ mod tests {
             let config = TrainConfig { combine, ..Default::default() };
             let policy = Policy::new(&vs.root(), &info(true), &config);
             let obs = Tensor::randn([8, 6], (Kind::Float, Device::Cpu));
-            let tokens = Tensor::randn([8, 1, token_dim(&info(true))], (Kind::Float, Device::Cpu));
+            let tokens =
+                Tensor::randn([8, 1, token_dim(&info(true), VqToken::Observation)], (Kind::Float, Device::Cpu));
             let vq = policy.vq.as_ref().unwrap();
             let group = vq.policy_embedding(&vq.forward(&tokens), false);
             let h = policy.initial_hidden(8);

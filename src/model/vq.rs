@@ -6,7 +6,8 @@ use std::collections::VecDeque;
 
 use tch::{nn, Kind, Tensor};
 
-use super::poincare;
+use super::{kmeans, poincare};
+use crate::config::{CodebookUpdate, TrainConfig, VqInit, VqSpace};
 
 #[derive(Clone, Copy, Debug)]
 pub struct VqShape {
@@ -21,11 +22,75 @@ pub struct VqShape {
     pub entries: i64,
 }
 
+/// How the module quantises and learns (the `vq_*` settings of a run; see `config::VqPreset`).
+#[derive(Clone, Copy, Debug)]
+pub struct VqSettings {
+    pub space: VqSpace,
+    pub radius: f64,
+    pub update: CodebookUpdate,
+    pub ema_decay: f64,
+    pub init: VqInit,
+    pub dead_share: f64,
+    pub beta: f64,
+    pub poincare_coef: f64,
+    pub poincare_form: poincare::PoincareForm,
+    pub usage_coef: f64,
+    pub split_coef: f64,
+    pub consistency_coef: f64,
+    pub temperature: f64,
+    pub token: crate::config::VqToken,
+}
+
+impl VqSettings {
+    pub fn of(config: &TrainConfig) -> VqSettings {
+        VqSettings {
+            space: config.vq_space,
+            radius: config.vq_radius,
+            update: config.codebook_update,
+            ema_decay: config.vq_ema_decay,
+            init: config.vq_init,
+            dead_share: config.vq_dead_share,
+            beta: config.vq_beta,
+            poincare_coef: config.poincare_coef,
+            poincare_form: config.poincare_form,
+            usage_coef: config.vq_usage_coef,
+            split_coef: config.vq_split_coef,
+            consistency_coef: config.vq_consistency_coef,
+            temperature: config.vq_temperature,
+            token: config.vq_token,
+        }
+    }
+
+    /// Whether any assignment term is on: the module then trains on whole env-steps and
+    /// consecutive steps (see [`Layout`]).
+    pub fn assignment_terms(&self) -> bool {
+        self.usage_coef > 0.0 || self.split_coef > 0.0 || self.consistency_coef > 0.0
+    }
+}
+
+impl Default for VqSettings {
+    fn default() -> Self {
+        VqSettings::of(&TrainConfig::default())
+    }
+}
+
+/// How a batch of token windows lies, for the assignment terms: `[steps, envs * agents]` rows
+/// in time order (rows of one env-step side by side, agent by agent), with `masks [steps,
+/// envs * agents]` (0 where an episode starts: that step does not continue the one before).
+pub struct Layout<'a> {
+    pub steps: i64,
+    pub agents: i64,
+    pub masks: &'a Tensor,
+}
+
 /// What quantising a batch of histories gives.
 #[derive(Debug)]
 pub struct Quantised {
-    /// `[B, D]` encoder output.
+    /// `[B, D]` encoder output, in the space where it is quantised (on the sphere with
+    /// `vq_space = "sphere"`).
     pub z_e: Tensor,
+    /// `[B, K]` squared distances from `z_e` to every entry.
+    pub distances: Tensor,
     /// `[B]` index j of the nearest entry.
     pub index: Tensor,
     /// `[B, D]` the entries `e^j` themselves (gradient reaches the codebook).
@@ -42,6 +107,14 @@ pub struct VqLosses {
     pub codebook: f64,
     pub commit: f64,
     pub poincare: f64,
+    /// The assignment terms, unweighted (0 when their weight is).
+    pub usage: f64,
+    pub split: f64,
+    pub consistency: f64,
+    /// The batch's encoder outputs and choices (detached), for the EMA codebook.
+    pub z_e: Tensor,
+    pub index: Tensor,
+    pub distances: Tensor,
 }
 
 #[derive(Debug)]
@@ -59,11 +132,28 @@ pub struct Vqgc {
     /// The last L codebooks, detached, for the Poincaré regulariser.
     snapshots: VecDeque<Tensor>,
     snapshot_capacity: usize,
+    pub settings: VqSettings,
+    /// The EMA codebook's moving counts `[K]` and sums `[K, D]` (saved with the parameters).
+    ema: Option<(Tensor, Tensor)>,
 }
 
+/// Laplace smoothing of the EMA counts (VQ-VAE's epsilon).
+const EMA_EPS: f64 = 1e-5;
+
 impl Vqgc {
-    pub fn new(p: nn::Path, shape: VqShape, snapshot_capacity: usize) -> Vqgc {
+    pub fn new(p: nn::Path, shape: VqShape, snapshot_capacity: usize, settings: VqSettings) -> Vqgc {
         let VqShape { token_dim, context, dim, entries, .. } = shape;
+        let init = nn::Init::Uniform { lo: -1.0 / entries as f64, up: 1.0 / entries as f64 };
+        // The EMA codebook learns no gradient: it is not among the optimiser's parameters.
+        let (codebook, ema) = match settings.update {
+            CodebookUpdate::Gradient => (p.var("codebook", &[entries, dim], init), None),
+            CodebookUpdate::Ema => {
+                let codebook = p.zeros_no_train("codebook", &[entries, dim]);
+                let _ = tch::no_grad(|| codebook.shallow_clone().uniform_(-1.0 / entries as f64, 1.0 / entries as f64));
+                let ema = (p.zeros_no_train("ema_count", &[entries]), p.zeros_no_train("ema_sum", &[entries, dim]));
+                (codebook, Some(ema))
+            }
+        };
         let hidden = 64;
         let decoder = nn::seq()
             .add(nn::linear(&p / "dec1", dim, hidden, Default::default()))
@@ -78,16 +168,27 @@ impl Vqgc {
             norm: nn::layer_norm(&p / "norm", vec![dim], Default::default()),
             qkv: nn::linear(&p / "qkv", dim, 3 * dim, Default::default()),
             out: nn::linear(&p / "attn_out", dim, dim, Default::default()),
-            codebook: p.var(
-                "codebook",
-                &[entries, dim],
-                nn::Init::Uniform { lo: -1.0 / entries as f64, up: 1.0 / entries as f64 },
-            ),
+            codebook,
             initialised: p.zeros_no_train("initialised", &[1]),
             decoder,
             snapshots: VecDeque::new(),
             snapshot_capacity,
+            settings,
+            ema,
         }
+    }
+
+    /// Points of the encoder's space `[.., D]` in the space where quantisation happens.
+    pub fn project(&self, x: &Tensor) -> Tensor {
+        match self.settings.space {
+            VqSpace::Raw => x.shallow_clone(),
+            VqSpace::Sphere => x * (self.settings.radius / x.norm_scalaropt_dim(2.0, [-1], true).clamp_min(1e-8)),
+        }
+    }
+
+    /// The entries `[K, D]` where quantisation happens (the codebook itself in the raw space).
+    pub fn entries(&self) -> Tensor {
+        self.project(&self.codebook)
     }
 
     /// The history encoder: one causal self-attention layer over the c tokens `[B, c, token]`;
@@ -124,70 +225,173 @@ impl Vqgc {
         attention.matmul(&v).permute([0, 2, 1, 3]).reshape([b, c, d])
     }
 
-    /// Nearest codebook entry of each row of `z_e [B, D]`.
+    /// Nearest codebook entry of each row of `z_e [B, D]` (the encoder's output, projected first).
     pub fn quantise(&self, z_e: &Tensor) -> Quantised {
-        let distances = z_e.square().sum_dim_intlist(1i64, true, Kind::Float) - z_e.matmul(&self.codebook.tr()) * 2.0
-            + self.codebook.square().sum_dim_intlist(1i64, false, Kind::Float).unsqueeze(0);
+        let z_e = self.project(z_e);
+        let codebook = self.entries();
+        let distances = z_e.square().sum_dim_intlist(1i64, true, Kind::Float) - z_e.matmul(&codebook.tr()) * 2.0
+            + codebook.square().sum_dim_intlist(1i64, false, Kind::Float).unsqueeze(0);
         let index = distances.argmin(1, false);
-        let entry = self.codebook.index_select(0, &index);
-        let straight_through = z_e + (&entry - z_e).detach();
-        Quantised { z_e: z_e.shallow_clone(), index, entry, straight_through }
+        let entry = codebook.index_select(0, &index);
+        let straight_through = &z_e + (&entry - &z_e).detach();
+        Quantised { z_e, distances, index, entry, straight_through }
     }
 
     pub fn forward(&self, tokens: &Tensor) -> Quantised {
         self.quantise(&self.encode(tokens))
     }
 
-    /// What the policies are given of `e^j`: the entry mapped into the Poincaré ball (the space the
-    /// regulariser shapes). Its norm stays below 1, so it never drowns the observation in the
-    /// GGP's input whatever scale the encoder settles on. Detached unless the policy loss is
-    /// meant to reach the VQ module (then through the straight-through estimator).
+    /// What the policies are given of `e^j`: in the raw space, the entry mapped into the
+    /// Poincaré ball (the space the regulariser shapes), so its norm stays below 1 and never
+    /// drowns the observation in the GGP's input whatever scale the encoder settles on; on the
+    /// sphere, the entry itself. Detached unless the policy loss is meant to reach the VQ module
+    /// (then through the straight-through estimator).
     pub fn policy_embedding(&self, q: &Quantised, rl_grad: bool) -> Tensor {
-        if rl_grad {
-            poincare::to_ball(&q.straight_through)
-        } else {
-            poincare::to_ball(&q.entry.detach())
+        let e = if rl_grad { q.straight_through.shallow_clone() } else { q.entry.detach() };
+        match self.settings.space {
+            VqSpace::Raw => poincare::to_ball(&e),
+            VqSpace::Sphere => e,
         }
     }
 
-    /// The first time it sees data, sets the codebook to K distinct encoder outputs, so that no
-    /// entry starts out of reach of every history (the usual cause of dead entries).
-    pub fn initialise_from(&mut self, tokens: &Tensor) {
+    /// What the policies are given of the entries `index [B]` (detached): as
+    /// [`Vqgc::policy_embedding`] gives them, for groups chosen otherwise than by nearness
+    /// (`eval --groups`).
+    pub fn embedding_of(&self, index: &Tensor) -> Tensor {
+        let e = self.entries().detach().index_select(0, index);
+        match self.settings.space {
+            VqSpace::Raw => poincare::to_ball(&e),
+            VqSpace::Sphere => e,
+        }
+    }
+
+    /// The first time it sees data, sets the codebook from the encoder outputs of `tokens`, so
+    /// that no entry starts out of reach of every history (the usual cause of dead entries): K
+    /// distinct outputs drawn at random, or the centres of a k-means on them. The EMA codebook's
+    /// counts start at a fair share of `rows_per_step` (the rows of one VQ minibatch).
+    pub fn initialise_from(&mut self, tokens: &Tensor, rows_per_step: i64) {
         if self.initialised.double_value(&[0]) > 0.0 {
             return;
         }
         tch::no_grad(|| {
-            let z = self.encode(tokens);
-            let b = z.size()[0];
             let k = self.shape.entries;
-            let pick = Tensor::randperm(b, (Kind::Int64, z.device())).narrow(0, 0, k.min(b));
-            let rows = z.index_select(0, &pick);
+            let rows = match self.settings.init {
+                VqInit::Sample => {
+                    let z = self.encode(tokens);
+                    let b = z.size()[0];
+                    let pick = Tensor::randperm(b, (Kind::Int64, z.device())).narrow(0, 0, k.min(b));
+                    z.index_select(0, &pick)
+                }
+                VqInit::Kmeans => {
+                    let z = self.project(&self.encode(tokens));
+                    let radius = (self.settings.space == VqSpace::Sphere).then_some(self.settings.radius);
+                    kmeans::kmeans(&z, k, KMEANS_ITERATIONS, radius)
+                }
+            };
             self.codebook.narrow(0, 0, rows.size()[0]).shallow_clone().copy_(&rows);
+            if let Some((count, sum)) = &self.ema {
+                let fair = rows_per_step as f64 / k as f64;
+                let _ = count.shallow_clone().fill_(fair);
+                sum.shallow_clone().copy_(&(&self.codebook * fair));
+            }
             let _ = self.initialised.fill_(1.0);
         });
     }
 
-    /// `recon + ||sg[z_e] - e||^2 + beta ||z_e - sg[e]||^2 + poincare_coef * L_P`, from a batch of
-    /// token windows `[B, c, token]`.
-    pub fn losses(&self, tokens: &Tensor, beta: f64, poincare_coef: f64, form: poincare::PoincareForm) -> VqLosses {
+    /// `recon + ||sg[z_e] - e||^2 + beta ||z_e - sg[e]||^2 + poincare_coef * L_P` plus the
+    /// weighted assignment terms, from a batch of token windows `[B, c, token]`. The codebook
+    /// term and `L_P` train gradient codebooks only (the EMA codebook follows its data; its
+    /// `L_P` is still measured). The assignment terms need the batch's [`Layout`].
+    pub fn losses(&self, tokens: &Tensor, layout: Option<&Layout<'_>>) -> VqLosses {
+        let s = &self.settings;
         let q = self.forward(tokens);
         let b = tokens.size()[0];
         let recon =
             q.straight_through.apply(&self.decoder).mse_loss(&tokens.view([b, -1]).detach(), tch::Reduction::Mean);
         let codebook = q.entry.mse_loss(&q.z_e.detach(), tch::Reduction::Mean);
         let commit = q.z_e.mse_loss(&q.entry.detach(), tch::Reduction::Mean);
+        let gradient = s.update == CodebookUpdate::Gradient;
         let poincare = match self.snapshot_tensor() {
-            Some(snapshots) if poincare_coef > 0.0 => poincare::regulariser(&self.codebook, &snapshots, form),
+            Some(snapshots) if s.poincare_coef > 0.0 => match s.space {
+                VqSpace::Raw => poincare::regulariser(&self.codebook, &snapshots, s.poincare_form),
+                VqSpace::Sphere => {
+                    let used = q.index.bincount::<Tensor>(None, self.shape.entries).gt(0);
+                    let entries = self.entries();
+                    poincare::regulariser_in_ball(&entries, &self.project(&snapshots), s.poincare_form, Some(&used))
+                }
+            },
             _ => Tensor::zeros([], (Kind::Float, tokens.device())),
         };
-        let total = &recon + &codebook + &commit * beta + &poincare * poincare_coef;
+        let mut total = if gradient {
+            &recon + &codebook + &commit * s.beta + &poincare * s.poincare_coef
+        } else {
+            &recon + &commit * s.beta
+        };
+        let (mut usage, mut split, mut consistency) = (0.0, 0.0, 0.0);
+        if let Some(layout) = layout.filter(|_| s.assignment_terms()) {
+            let terms = assignment_terms(&q.distances, s.temperature, self.shape.entries, layout);
+            total +=
+                &terms.usage * s.usage_coef + &terms.split * s.split_coef + &terms.consistency * s.consistency_coef;
+            usage = terms.usage.double_value(&[]);
+            split = terms.split.double_value(&[]);
+            consistency = terms.consistency.double_value(&[]);
+        }
         VqLosses {
             recon: recon.double_value(&[]),
-            codebook: codebook.double_value(&[]),
+            codebook: if gradient { codebook.double_value(&[]) } else { 0.0 },
             commit: commit.double_value(&[]),
             poincare: poincare.double_value(&[]),
+            usage,
+            split,
+            consistency,
             total,
+            z_e: q.z_e.detach(),
+            index: q.index,
+            distances: q.distances.detach(),
         }
+    }
+
+    /// One EMA k-means step of the codebook from a batch's encoder outputs and choices (what
+    /// [`Vqgc::losses`] returned), then the restart of dead entries; returns how many restarted.
+    /// Nothing for a gradient codebook.
+    pub fn ema_step(&self, losses: &VqLosses) -> usize {
+        let Some((count, sum)) = &self.ema else { return 0 };
+        let (count, sum) = (count.shallow_clone(), sum.shallow_clone());
+        let k = self.shape.entries;
+        let gamma = self.settings.ema_decay;
+        tch::no_grad(|| {
+            let one_hot = losses.index.one_hot(k).to_kind(Kind::Float);
+            let counted = one_hot.sum_dim_intlist(0i64, false, Kind::Float);
+            count.shallow_clone().copy_(&(&count * gamma + counted * (1.0 - gamma)));
+            sum.shallow_clone().copy_(&(&sum * gamma + one_hot.tr().matmul(&losses.z_e) * (1.0 - gamma)));
+            let n = count.sum(Kind::Float);
+            let smoothed = (&count + EMA_EPS) / (&n + EMA_EPS * k as f64) * &n;
+            self.codebook.shallow_clone().copy_(&(&sum / smoothed.unsqueeze(1)));
+            self.restart_dead(&count, &sum, losses)
+        })
+    }
+
+    /// Entries whose moving count fell below `dead_share` of a fair share restart at the batch's
+    /// worst-quantised encoder outputs (one each, the worst first), with a fair share of count.
+    fn restart_dead(&self, count: &Tensor, sum: &Tensor, losses: &VqLosses) -> usize {
+        if self.settings.dead_share <= 0.0 {
+            return 0;
+        }
+        let k = self.shape.entries;
+        let fair = count.sum(Kind::Float).double_value(&[]) / k as f64;
+        let dead = count.lt(self.settings.dead_share * fair).nonzero().squeeze_dim(-1);
+        let n = dead.size()[0].min(losses.z_e.size()[0]);
+        if n == 0 {
+            return 0;
+        }
+        let dead = dead.narrow(0, 0, n);
+        let own = losses.distances.gather(1, &losses.index.unsqueeze(1), false).squeeze_dim(1);
+        let worst = own.topk(n, 0, true, true).1;
+        let fresh = losses.z_e.index_select(0, &worst);
+        let _ = self.codebook.shallow_clone().index_copy_(0, &dead, &fresh);
+        let _ = sum.shallow_clone().index_copy_(0, &dead, &(&fresh * fair));
+        let _ = count.shallow_clone().index_fill_(0, &dead, fair);
+        n as usize
     }
 
     /// Moves every entry that no row of `index` chose (a rollout's choices) to the encoder output
@@ -234,6 +438,44 @@ impl Vqgc {
     }
 }
 
+/// Lloyd iterations of the k-means that starts a codebook.
+const KMEANS_ITERATIONS: usize = 25;
+
+/// The assignment terms of one batch, unweighted.
+struct AssignmentTerms {
+    usage: Tensor,
+    split: Tensor,
+    consistency: Tensor,
+}
+
+/// The assignment terms on the soft assignments `softmax(-distances / temperature)` of a batch
+/// laid out as `layout` says (`distances [steps * envs * agents, K]`):
+/// - usage: `log K - H(mean assignment)`, 0 when every entry is used alike;
+/// - split: the mean over env-steps of `sum_k prod_i q_ik`, the probability that all agents of
+///   the step share one group;
+/// - consistency: the mean over an agent's consecutive steps of one episode of `1 - q_t . q_t+1`.
+fn assignment_terms(distances: &Tensor, temperature: f64, entries: i64, layout: &Layout<'_>) -> AssignmentTerms {
+    let q = (-distances / temperature).softmax(-1, Kind::Float);
+    let mean = q.mean_dim(0i64, false, Kind::Float);
+    let entropy = -(&mean * mean.clamp_min(1e-12).log()).sum(Kind::Float);
+    let usage = -entropy + (entries as f64).ln();
+    let (t, n) = (layout.steps, layout.agents);
+    let per_step = q.view([t, -1, n, entries]);
+    let split =
+        per_step.prod_dim_int(2, false, Kind::Float).sum_dim_intlist(-1i64, false, Kind::Float).mean(Kind::Float);
+    let consistency = if t > 1 {
+        let q = q.view([t, -1, entries]);
+        let kept = (q.narrow(0, 1, t - 1) * q.narrow(0, 0, t - 1)).sum_dim_intlist(-1i64, false, Kind::Float);
+        let same_episode = layout.masks.narrow(0, 1, t - 1).to_kind(Kind::Float);
+        let pairs = same_episode.sum(Kind::Float).clamp_min(1.0);
+        let lost: Tensor = -kept + 1.0;
+        (lost * &same_episode).sum(Kind::Float) / pairs
+    } else {
+        Tensor::zeros([], (Kind::Float, distances.device()))
+    };
+    AssignmentTerms { usage, split, consistency }
+}
+
 /// Fraction of the K entries chosen at least once, and the perplexity of the choices.
 pub fn codebook_usage(index: &Tensor, entries: i64) -> (f64, f64) {
     let counts = index.flatten(0, -1).bincount::<Tensor>(None, entries).to_kind(Kind::Float);
@@ -250,7 +492,12 @@ mod tests {
 
     fn module(vs: &nn::VarStore, context: i64) -> Vqgc {
         let shape = VqShape { token_dim: 5, context, dim: 8, heads: 4, entries: 3 };
-        Vqgc::new(vs.root() / "vq", shape, 4)
+        Vqgc::new(
+            vs.root() / "vq",
+            shape,
+            4,
+            VqSettings { poincare_form: poincare::PoincareForm::Literal, ..Default::default() },
+        )
     }
 
     #[test]
@@ -354,17 +601,17 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let mut vq = module(&vs, 1);
         let tokens = Tensor::randn([64, 1, 5], (Kind::Float, Device::Cpu));
-        vq.initialise_from(&tokens);
+        vq.initialise_from(&tokens, 64);
         let mut opt = crate::model::optim::Adam::new(&vs, "vq", 5e-3, 1e-8, 0.0);
-        let first = vq.losses(&tokens, 1.0, 1.0, poincare::PoincareForm::Literal);
+        let first = vq.losses(&tokens, None);
         for _ in 0..300 {
             vq.push_snapshot();
-            let l = vq.losses(&tokens, 1.0, 1.0, poincare::PoincareForm::Literal);
+            let l = vq.losses(&tokens, None);
             opt.zero_grad();
             l.total.backward();
             opt.clip_and_step(10.0);
         }
-        let last = vq.losses(&tokens, 1.0, 1.0, poincare::PoincareForm::Literal);
+        let last = vq.losses(&tokens, None);
         assert!(last.recon < 0.7 * first.recon, "reconstruction {} -> {}", first.recon, last.recon);
         let (used, _) = codebook_usage(&vq.forward(&tokens).index, 3);
         assert!(used > 0.6, "codebook usage {used}");
@@ -375,5 +622,88 @@ mod tests {
         let (used, perplexity) = codebook_usage(&Tensor::from_slice(&[0i64, 0, 2, 2]), 4);
         assert_eq!(used, 0.5);
         assert!((perplexity - 2.0).abs() < 1e-6);
+    }
+
+    /// Tokens of `k` Gaussian clusters whose centres drift together along a fixed direction:
+    /// `[rows, 1, dim]` with each row's cluster. `at` in [0, 1] is how far the drift has gone.
+    fn drifting_clusters(k: i64, dim: i64, rows: i64, at: f64) -> (Tensor, Vec<i64>) {
+        let opts = (Kind::Float, tch::Device::Cpu);
+        // Centres 4 apart on the first k axes; the whole set drifts by 12 along the last axis.
+        let centres = Tensor::eye(k, opts).pad([0, dim - k], "constant", None) * 4.0;
+        let drift = Tensor::zeros([dim], opts);
+        let _ = drift.get(dim - 1).fill_(12.0 * at);
+        let labels = Tensor::arange(rows, (Kind::Int64, tch::Device::Cpu)).remainder(k);
+        let x = centres.index_select(0, &labels) + drift + Tensor::randn([rows, dim], opts) * 0.3;
+        (x.unsqueeze(1), Vec::<i64>::try_from(&labels).unwrap())
+    }
+
+    /// Trains a fresh module on drifting clusters for `updates` updates of 4 steps each (as the
+    /// VQ epochs of a run: EMA step and snapshot after each), then returns, on fresh data at the
+    /// end of the drift, the share of entries in use, the perplexity and NMI(code, cluster),
+    /// and the same NMI on data of the halfway point, measured at the halfway update.
+    fn fit(settings: VqSettings, updates: usize) -> (f64, f64, f64, f64) {
+        tch::manual_seed(7);
+        let (k, dim) = (4, 8);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let shape = VqShape { token_dim: dim, context: 1, dim: 16, heads: 4, entries: k };
+        let mut vq = Vqgc::new(vs.root() / "vq", shape, 10, settings);
+        let mut opt = crate::model::optim::Adam::new(&vs, "vq", 5e-4, 1e-8, 0.01);
+        let measure = |vq: &Vqgc, at: f64| {
+            let (tokens, labels) = drifting_clusters(k, dim, 512, at);
+            let index = tch::no_grad(|| vq.forward(&tokens).index);
+            let codes = Vec::<i64>::try_from(&index).unwrap();
+            let pairs: Vec<(i64, i64)> = codes.iter().copied().zip(labels).collect();
+            let (used, perplexity) = codebook_usage(&index, k);
+            (used, perplexity, crate::train::group_measures::nmi(&pairs))
+        };
+        let mut halfway = 0.0;
+        for u in 0..updates {
+            let at = u as f64 / updates as f64;
+            let (tokens, _) = drifting_clusters(k, dim, 256, at);
+            vq.initialise_from(&tokens, 256);
+            for _ in 0..4 {
+                let losses = vq.losses(&tokens, None);
+                opt.zero_grad();
+                losses.total.backward();
+                opt.clip_and_step(10.0);
+                vq.ema_step(&losses);
+            }
+            vq.push_snapshot();
+            if u == updates / 2 {
+                halfway = measure(&vq, at).2;
+            }
+        }
+        let (used, perplexity, nmi) = measure(&vq, 1.0);
+        (used, perplexity, nmi, halfway)
+    }
+
+    fn grouped() -> VqSettings {
+        VqSettings {
+            space: VqSpace::Sphere,
+            update: CodebookUpdate::Ema,
+            init: VqInit::Kmeans,
+            dead_share: 0.01,
+            beta: 0.25,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_grouped_module_keeps_every_entry_on_drifting_clusters_and_follows_them() {
+        let (used, perplexity, nmi, halfway) = fit(grouped(), 200);
+        eprintln!("grouped: used {used}, perplexity {perplexity}, NMI {nmi} (halfway {halfway})");
+        assert_eq!(used, 1.0, "every entry in use");
+        assert!(perplexity >= 0.9 * 4.0, "perplexity {perplexity}");
+        assert!(nmi >= 0.9 && halfway >= 0.9, "NMI(code, cluster) {nmi} at the end, {halfway} halfway");
+    }
+
+    /// What the paper's settings (raw space, gradient codebook, beta = 1, `L_P`) do on the same
+    /// data: they lose entries, and the codes no longer tell the clusters apart.
+    #[test]
+    fn the_paper_module_loses_entries_on_drifting_clusters() {
+        let (used, perplexity, nmi, halfway) = fit(VqSettings::default(), 200);
+        let seen = format!("used {used}, perplexity {perplexity}, NMI {nmi} (halfway {halfway})");
+        assert!(used <= 0.5 && perplexity < 0.6 * 4.0, "entries lost: {seen}");
+        assert!(nmi < 0.9 && halfway < 0.9, "clusters merged: {seen}");
     }
 }

@@ -23,7 +23,7 @@ use crate::env::{
     scene::{nearest_split, occupancy, scene_of},
     VecEnv,
 };
-use crate::model::policy::Policy;
+use crate::model::policy::{Acting, GroupChoice, Policy};
 use crate::scenario::Scenario;
 use crate::seeding::{self, Stream};
 
@@ -78,12 +78,42 @@ pub fn run_episodes(
     step: u64,
     trace: bool,
 ) -> Result<Vec<Evaluated>> {
-    let env = eval_env(scenario, episodes, config.eval_seed, &Hosting::of(config, None))?;
+    run_episodes_with_groups(
+        scenario,
+        policy,
+        config,
+        &EpisodeSpec { episodes, greedy, step, trace },
+        GroupChoice::Learned,
+    )
+}
+
+/// What [`run_episodes`] plays: how many episodes, greedy or sampled, as at which step of
+/// training, traced or not.
+#[derive(Clone, Copy, Debug)]
+pub struct EpisodeSpec {
+    pub episodes: usize,
+    pub greedy: bool,
+    pub step: u64,
+    pub trace: bool,
+}
+
+/// [`run_episodes`] with the groups the policy acts with chosen by `groups` (`eval --groups`);
+/// the replacements are drawn from the evaluation seed's own stream.
+pub fn run_episodes_with_groups(
+    scenario: &Scenario,
+    policy: &Policy,
+    config: &TrainConfig,
+    spec: &EpisodeSpec,
+    groups: GroupChoice,
+) -> Result<Vec<Evaluated>> {
+    let env = eval_env(scenario, spec.episodes, config.eval_seed, &Hosting::of(config, None))?;
     let info = env.info().clone();
     let mut runner = Runner::new(env, policy, config.context_length as i64)?;
+    runner.seed_groups(config.eval_seed);
     let scene = |obs: &[f32]| scene_of(&scenario.env, &info, obs);
-    let scene: Option<crate::env::scene::SceneOf<'_>> = if trace { Some(&scene) } else { None };
-    runner.evaluate(policy, episodes, policy.acting(step, config).for_evaluation(), greedy, scene)
+    let scene: Option<crate::env::scene::SceneOf<'_>> = if spec.trace { Some(&scene) } else { None };
+    let acting = Acting { groups, ..policy.acting(spec.step, config).for_evaluation() };
+    runner.evaluate(policy, spec.episodes, acting, spec.greedy, scene)
 }
 
 /// `episodes` episodes of uniformly random actions on the evaluation environments of `seed`:
@@ -112,7 +142,7 @@ pub fn random_episodes(scenario: &Scenario, episodes: usize, seed: u64, hosting:
         }
         for stats in &out.episodes {
             if let Some(env_episode) = quota.accept(stats) {
-                done.push(Evaluated { stats: *stats, env_episode, trace: None });
+                done.push(Evaluated { stats: *stats, env_episode, trace: None, group_kl: None });
             }
         }
     }
@@ -141,6 +171,10 @@ pub struct EpisodeRow {
     /// GRF only.
     pub goals_for: Option<u32>,
     pub goals_against: Option<u32>,
+    /// With replaced groups (`eval --groups`), the mean KL from the learned groups' action
+    /// distribution to the acting one over the episode's agent-steps (nats); empty otherwise.
+    #[serde(default)]
+    pub group_kl: Option<f64>,
 }
 
 /// One row of `groups.csv`: an agent (with its group), a landmark (CN) or the ball (GRF) at
@@ -331,6 +365,7 @@ pub fn episode_rows(seed: u64, episodes: &[Evaluated]) -> Vec<EpisodeRow> {
             success: e.stats.success,
             goals_for: e.stats.score.map(|s| s.goals_for),
             goals_against: e.stats.score.map(|s| s.goals_against),
+            group_kl: e.group_kl,
         })
         .collect()
 }
@@ -377,11 +412,14 @@ pub struct EvaluationFiles<'a> {
     pub seed: u64,
     pub step: u64,
     pub greedy: bool,
+    /// The codebook's K (VQ variants): traced episodes then also give `group_labels.csv`.
+    pub entries: Option<usize>,
 }
 
 /// Writes `episodes.csv`, `summary.csv` and, for traced episodes, `groups.csv`, (discrete
-/// actions) `actions.csv` and (CN) `splits.csv`, whose rows are `splits` ([`splits_of`] the
-/// episodes, which the caller may have printed).
+/// actions) `actions.csv`, (CN) `splits.csv`, whose rows are `splits` ([`splits_of`] the
+/// episodes, which the caller may have printed), and (VQ variants) `group_labels.csv`, the
+/// groups against what the agents were doing (`group_measures::group_labels`).
 pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated], splits: &[SplitRow]) -> Result<EvalRow> {
     super::write_csv(&files.dir.join("episodes.csv"), &episode_rows(files.seed, episodes))?;
     let summary = summarise(files.step, &stats(episodes), files.greedy);
@@ -394,6 +432,10 @@ pub fn write_evaluation(files: &EvaluationFiles<'_>, episodes: &[Evaluated], spl
         }
         if !splits.is_empty() {
             super::write_csv(&files.dir.join("splits.csv"), splits)?;
+        }
+        let labels = files.entries.and_then(|k| super::group_measures::group_labels(&files.scenario.env, episodes, k));
+        if let Some(labels) = labels {
+            super::write_csv(&files.dir.join("group_labels.csv"), &labels.rows())?;
         }
     }
     Ok(summary)
@@ -424,6 +466,7 @@ mod tests {
             stats: EpisodeStats { env_index: 0, episode_return: 0.0, length: end_step, end_step, success, score: None },
             env_episode: 0,
             trace: Some(Trace { scenes: vec![Scene { agents, marks: marks.clone() }], ..Trace::default() }),
+            group_kl: None,
         };
         let even = vec![[0.05, 0.0], [0.0, 0.05], [0.95, 0.0], [1.0, 0.05]];
         // Ends with two on the first landmark, one on the second, one 0.2 beside the first.

@@ -93,6 +93,7 @@ pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, ste
         seed: config.eval_seed,
         step,
         greedy: config.eval_greedy,
+        entries: policy.vq.as_ref().map(|vq| vq.shape.entries as usize),
     };
     write_evaluation(&files, &episode, &splits_of(&run.scenario, &episode))?;
     Ok(())

@@ -8,6 +8,7 @@ pub mod checkpoint;
 pub mod ddpg;
 pub mod evaluation;
 pub mod gae;
+pub mod group_measures;
 pub mod groups;
 pub mod ppo;
 pub mod qlearn;
@@ -55,6 +56,15 @@ impl RunConfig {
     pub fn validate(&self) -> Result<()> {
         self.train.validate()?;
         let variant = self.train.variant;
+        if variant.uses_vq() && self.train.vq_token == crate::config::VqToken::Intention {
+            if let EnvConfig::Grf(_) = self.scenario.env {
+                bail!(
+                    "train.vq_token = \"intention\" reads CN's landmarks, and {} is a GRF scenario: use \
+                     vq_token = \"observation\" (GRF's observation already lists every player in a fixed order)",
+                    self.scenario.name
+                );
+            }
+        }
         let discrete = !self.scenario.env.action_names().is_empty();
         if let Some(needs) = variant.discrete_actions().filter(|&needs| needs != discrete) {
             let (kind, other, scenarios) =
@@ -108,6 +118,23 @@ pub struct TrainRow {
     pub poincare_loss: f64,
     pub codebook_usage: f64,
     pub codebook_perplexity: f64,
+    /// The VQ module's assignment terms, unweighted (0 when off), and the entries restarted in
+    /// this update (dead EMA entries, or unused ones with `vq_restart_unused`).
+    pub usage_loss: f64,
+    pub split_loss: f64,
+    pub consistency_loss: f64,
+    pub vq_restarts: u64,
+    /// The groups of the rollout and the codebook (VQ variants; empty otherwise): each entry's
+    /// share of the agent-steps and how far each entry moved in the update (space-separated,
+    /// entry by entry), the spread of the encoder outputs, the smallest gap between two entries,
+    /// the share of env-steps whose agents all share one group, and the share of an agent's
+    /// consecutive steps that keep their group (`docs/outputs.md`).
+    pub group_shares: Option<String>,
+    pub entry_shift: Option<String>,
+    pub z_spread: Option<f64>,
+    pub entry_gap_min: Option<f64>,
+    pub one_group_share: Option<f64>,
+    pub group_keep_rate: Option<f64>,
     pub gcp_active: bool,
     /// The GCP's share in the acting policy (0 before the jump, rising to 1 over the ramp).
     pub gcp_weight: f64,
@@ -703,6 +730,16 @@ fn train_row(
         poincare_loss: stats.poincare_loss,
         codebook_usage: stats.codebook_usage,
         codebook_perplexity: stats.codebook_perplexity,
+        usage_loss: stats.usage_loss,
+        split_loss: stats.split_loss,
+        consistency_loss: stats.consistency_loss,
+        vq_restarts: stats.vq_restarts,
+        group_shares: stats.groups.as_ref().map(|g| spaced(&g.shares)),
+        entry_shift: stats.groups.as_ref().map(|g| spaced(&g.entry_shift)),
+        z_spread: stats.groups.as_ref().map(|g| g.z_spread),
+        entry_gap_min: stats.groups.as_ref().map(|g| g.entry_gap_min),
+        one_group_share: stats.groups.as_ref().map(|g| g.one_group_share),
+        group_keep_rate: stats.groups.as_ref().map(|g| g.group_keep_rate),
         gcp_active: acting.gcp_weight > 0.0,
         gcp_weight: acting.gcp_weight,
         epsilon: variant.is_value_based().then_some(acting.epsilon),
@@ -731,6 +768,11 @@ fn train_row(
         worker_restarts: health.restarts,
         dropped_episodes: health.dropped_episodes,
     }
+}
+
+/// Numbers as one CSV cell, space-separated, four decimals each.
+fn spaced(values: &[f64]) -> String {
+    values.iter().map(|v| format!("{v:.4}")).collect::<Vec<_>>().join(" ")
 }
 
 fn progress_bar(total: u64, position: u64, quiet: bool) -> indicatif::ProgressBar {

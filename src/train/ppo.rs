@@ -44,6 +44,13 @@ pub struct UpdateStats {
     pub poincare_loss: f64,
     pub codebook_usage: f64,
     pub codebook_perplexity: f64,
+    /// The VQ module's assignment terms (unweighted) and the entries it restarted.
+    pub usage_loss: f64,
+    pub split_loss: f64,
+    pub consistency_loss: f64,
+    pub vq_restarts: u64,
+    /// What the groups of the rollout and the codebook were (see `group_measures`).
+    pub groups: Option<super::group_measures::UpdateGroups>,
     /// Seconds of the update spent in the VQ module's own epochs (0 without them).
     pub vq_update_s: f64,
     /// The value-based family's, under `TrainRow`'s names and meanings (none in the PPO family).
@@ -206,8 +213,11 @@ pub fn update(
     let per_minibatch = total_chunks / config.minibatches as i64;
 
     if let Some(vq) = policy.vq.as_mut() {
-        vq.initialise_from(&rollout.tokens.as_ref().expect("VQ variants record tokens").flatten(0, 1));
+        let tokens = rollout.tokens.as_ref().expect("VQ variants record tokens").flatten(0, 1);
+        let rows_per_step = tokens.size()[0] / config.minibatches as i64;
+        vq.initialise_from(&tokens, rows_per_step);
     }
+    let entries_before = policy.vq.as_ref().map(|vq| tch::no_grad(|| vq.entries().detach().copy()));
     let joint_vq = config.rl_grad_to_codebook && policy.vq.is_some();
     // Every shuffle drawn up front, the PPO epochs' and then the VQ epochs', in the order the
     // two loops would draw them one after the other: the generator is process-wide, so this
@@ -215,9 +225,14 @@ pub fn update(
     let ppo_orders: Vec<(Option<Tensor>, Option<Tensor>)> = (0..config.epochs)
         .map(|_| (shuffled(total_chunks, config.minibatches, device), shuffled(env_rows, config.minibatches, device)))
         .collect();
-    let vq_tokens = rollout.tokens.as_ref().filter(|_| policy.vq.is_some() && !joint_vq).map(|t| t.flatten(0, 1));
-    let vq_orders: Vec<Option<Tensor>> = match &vq_tokens {
-        Some(tokens) => (0..config.epochs).map(|_| shuffled(tokens.size()[0], config.minibatches, device)).collect(),
+    let vq_data = policy
+        .vq
+        .as_ref()
+        .filter(|_| !joint_vq)
+        .zip(rollout.tokens.as_ref())
+        .map(|(vq, tokens)| VqData::of(tokens, &rollout.masks, vq.settings.assignment_terms(), l, n));
+    let vq_orders: Vec<Option<Tensor>> = match &vq_data {
+        Some(data) => (0..config.epochs).map(|_| shuffled(data.units(), config.minibatches, device)).collect(),
         None => Vec::new(),
     };
 
@@ -239,7 +254,8 @@ pub fn update(
                             let tokens = take(c_tokens.as_ref().unwrap(), ids);
                             let (steps, rows) = (tokens.size()[0], tokens.size()[1]);
                             let flat = tokens.flatten(0, 1);
-                            let losses = vq.losses(&flat, config.vq_beta, config.poincare_coef, config.poincare_form);
+                            let losses = vq.losses(&flat, None);
+                            stats.vq_restarts += vq.ema_step(&losses) as u64;
                             record_vq(stats, &losses);
                             vq_total = Some(losses.total);
                             Some(vq.policy_embedding(&vq.forward(&flat), true).view([steps, rows, -1]))
@@ -297,7 +313,7 @@ pub fn update(
 
     let mut stats = UpdateStats { explained_variance, ..Default::default() };
     let threads = config.update_thread_count();
-    let (count, vq_stats) = match vq_tokens {
+    let (count, vq_stats) = match vq_data {
         // The VQ module's own epochs read nothing the PPO epochs write (these take the groups
         // the rollout recorded), so with cores to spare they run beside the first half of the
         // PPO's minibatch steps, each side on one core; the second half then takes every core.
@@ -348,11 +364,15 @@ pub fn update(
             stats.recon_loss = vq.recon_loss;
             stats.commit_loss = vq.commit_loss;
             stats.poincare_loss = vq.poincare_loss;
+            stats.usage_loss = vq.usage_loss;
+            stats.split_loss = vq.split_loss;
+            stats.consistency_loss = vq.consistency_loss;
+            stats.vq_restarts = vq.vq_restarts;
             stats.vq_update_s = vq.vq_update_s;
         }
         // With the VQ losses in the PPO loss, the PPO steps summed them.
         None if joint_vq => {
-            for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
+            for v in vq_means(&mut stats) {
                 *v /= count;
             }
         }
@@ -372,12 +392,27 @@ pub fn update(
     if let (Some(vq), Some(tokens)) = (policy.vq.as_mut(), rollout.tokens.as_ref()) {
         let index = rollout.group_index.as_ref().expect("VQ variants record indices");
         if config.vq_restart_unused {
-            vq.restart_unused(index, &tokens.flatten(0, 1));
+            stats.vq_restarts += vq.restart_unused(index, &tokens.flatten(0, 1)) as u64;
         }
         vq.push_snapshot();
         (stats.codebook_usage, stats.codebook_perplexity) = codebook_usage(index, vq.shape.entries);
+        let before = entries_before.as_ref().expect("taken with the VQ module");
+        stats.groups = Some(super::group_measures::of_update(vq, tokens, index, &rollout.masks, n, before));
     }
     stats
+}
+
+/// The VQ losses an update averages over its steps.
+fn vq_means(stats: &mut UpdateStats) -> [&mut f64; 7] {
+    [
+        &mut stats.vq_loss,
+        &mut stats.recon_loss,
+        &mut stats.commit_loss,
+        &mut stats.poincare_loss,
+        &mut stats.usage_loss,
+        &mut stats.split_loss,
+        &mut stats.consistency_loss,
+    ]
 }
 
 fn record_vq(stats: &mut UpdateStats, losses: &crate::model::vq::VqLosses) {
@@ -385,35 +420,92 @@ fn record_vq(stats: &mut UpdateStats, losses: &crate::model::vq::VqLosses) {
     stats.recon_loss += losses.recon;
     stats.commit_loss += losses.commit;
     stats.poincare_loss += losses.poincare;
+    stats.usage_loss += losses.usage;
+    stats.split_loss += losses.split;
+    stats.consistency_loss += losses.consistency;
 }
 
-/// The VQGC's own update: one pass of `minibatches` minibatches of token windows per order in
-/// `orders` (drawn by the caller; none: every window as it lies). Returns its averaged losses
-/// and its time (`vq_update_s`).
+/// What the VQ module's own epochs train on: token windows as rows in any order (without the
+/// assignment terms), or, with them, whole env-steps in chunks of consecutive steps, so that a
+/// minibatch holds every agent of each of its steps and each agent's next step.
+enum VqData {
+    Rows(Tensor),
+    /// `tokens [T / L, L, B, c, token]`, `masks [T / L, L, B]`, with `agents` rows per env-step.
+    Chunks {
+        tokens: Tensor,
+        masks: Tensor,
+        agents: i64,
+    },
+}
+
+impl VqData {
+    fn of(tokens: &Tensor, masks: &Tensor, structured: bool, chunk: i64, agents: i64) -> VqData {
+        if !structured {
+            return VqData::Rows(tokens.flatten(0, 1));
+        }
+        let size = tokens.size();
+        let (t, b) = (size[0], size[1]);
+        let mut shape = vec![t / chunk, chunk];
+        shape.extend_from_slice(&size[1..]);
+        VqData::Chunks { tokens: tokens.view(shape.as_slice()), masks: masks.view([t / chunk, chunk, b]), agents }
+    }
+
+    /// What a minibatch order shuffles: rows, or chunks.
+    fn units(&self) -> i64 {
+        match self {
+            VqData::Rows(tokens) | VqData::Chunks { tokens, .. } => tokens.size()[0],
+        }
+    }
+
+    /// The losses of the minibatch of `ids` (of [`VqData::units`]; none: all of them).
+    fn losses(&self, vq: &crate::model::vq::Vqgc, ids: Option<&Tensor>) -> crate::model::vq::VqLosses {
+        match self {
+            VqData::Rows(tokens) => vq.losses(&pick(tokens, 0, ids), None),
+            VqData::Chunks { tokens, masks, agents } => {
+                // [m, L, B, ...] -> [L, m * B, ...]: time first, every chunk's rows side by side.
+                let time_first = |t: &Tensor| {
+                    let t = pick(t, 0, ids).transpose(0, 1);
+                    let size = t.size();
+                    let mut shape = vec![size[0], size[1] * size[2]];
+                    shape.extend_from_slice(&size[3..]);
+                    t.contiguous().view(shape.as_slice())
+                };
+                let (tokens, masks) = (time_first(tokens), time_first(masks));
+                let steps = tokens.size()[0];
+                let layout = crate::model::vq::Layout { steps, agents: *agents, masks: &masks };
+                vq.losses(&tokens.flatten(0, 1), Some(&layout))
+            }
+        }
+    }
+}
+
+/// The VQGC's own update: one pass of `minibatches` minibatches of its data per order in
+/// `orders` (drawn by the caller; none: all of it as it lies), each step followed by the EMA
+/// codebook's. Returns its averaged losses, its restarts and its time (`vq_update_s`).
 fn train_vq(
     vq: &crate::model::vq::Vqgc,
     opt: &mut Adam,
-    tokens: &Tensor,
+    data: &VqData,
     orders: Vec<Option<Tensor>>,
     config: &TrainConfig,
 ) -> UpdateStats {
     let started = std::time::Instant::now();
     let mut stats = UpdateStats::default();
-    let per = tokens.size()[0] / config.minibatches as i64;
+    let per = data.units() / config.minibatches as i64;
     let mut count = 0.0;
     for order in &orders {
         for m in 0..config.minibatches as i64 {
             let ids = order.as_ref().map(|o| o.narrow(0, m * per, per));
-            let batch = pick(tokens, 0, ids.as_ref());
-            let losses = vq.losses(&batch, config.vq_beta, config.poincare_coef, config.poincare_form);
+            let losses = data.losses(vq, ids.as_ref());
             opt.zero_grad();
             losses.total.backward();
             opt.clip_and_step(config.max_grad_norm);
+            stats.vq_restarts += vq.ema_step(&losses) as u64;
             record_vq(&mut stats, &losses);
             count += 1.0;
         }
     }
-    for v in [&mut stats.vq_loss, &mut stats.recon_loss, &mut stats.commit_loss, &mut stats.poincare_loss] {
+    for v in vq_means(&mut stats) {
         *v /= count;
     }
     stats.vq_update_s = started.elapsed().as_secs_f64();

@@ -7,12 +7,13 @@ use std::ops::Range;
 use anyhow::Result;
 use tch::{Device, Kind, Tensor};
 
+use crate::config::VqToken;
 use crate::env::{
     scene::{Scene, SceneOf},
     Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv,
 };
 use crate::model::dist::action_noise;
-use crate::model::policy::{token_dim, Acting, Policy, QStep};
+use crate::model::policy::{observed_width, token_dim, Acting, GroupChoice, Policy, QStep};
 use crate::train::gae::ValueNorm;
 
 /// One rollout of T steps of E environments of N agents (B = E * N agent rows).
@@ -75,6 +76,10 @@ pub struct Runner<E: VecEnv> {
     env_seconds: f64,
     /// Whether the policy reads history windows (the VQ variants); without, they are not kept.
     keeps_history: bool,
+    /// What the history tokens hold of the observation (`vq_token`).
+    source: VqToken,
+    /// Draws of replaced groups (`eval --groups shuffle`).
+    group_rng: crate::seeding::Rng,
     /// `[B]` or `[B, A]`: the actions last sent (they enter the next history token).
     last_actions: Tensor,
     /// Parts sent and not yet answered.
@@ -96,7 +101,9 @@ impl<E: VecEnv> Runner<E> {
         let mut out = StepBuffers::new(&info, env.num_envs());
         env.reset(&mut out)?;
         let b = (env.num_envs() * info.n_agents) as i64;
-        let token = token_dim(&info);
+        let source = policy.vq.as_ref().map_or(VqToken::Observation, |vq| vq.settings.token);
+        let token = token_dim(&info, source);
+        let observed = observed_width(&info, source);
         let device = policy.device;
         let last_actions = match info.action_space {
             crate::env::ActionSpace::Discrete { .. } => Tensor::zeros([b], (Kind::Int64, device)),
@@ -114,7 +121,9 @@ impl<E: VecEnv> Runner<E> {
             hidden: policy.initial_hidden(b),
             masks: Tensor::zeros([b], (Kind::Float, device)),
             window: Tensor::zeros([b, context, token], (Kind::Float, device)),
-            previous: Tensor::zeros([b, token - info.obs_dim as i64], (Kind::Float, device)),
+            previous: Tensor::zeros([b, token - observed], (Kind::Float, device)),
+            source,
+            group_rng: crate::seeding::rng(0, crate::seeding::Stream::Groups, 0),
             device,
             info,
             env,
@@ -154,13 +163,38 @@ impl<E: VecEnv> Runner<E> {
     fn advanced_window(&self, obs: &Tensor) -> Tensor {
         let c = self.window.size()[1];
         let previous = &self.previous * self.masks.unsqueeze(-1);
-        let token = Tensor::cat(&[obs, &previous], -1).unsqueeze(1);
+        let observed = match self.source {
+            VqToken::Observation => obs.shallow_clone(),
+            VqToken::Intention => crate::model::intention::features(obs, self.info.n_agents),
+        };
+        let token = Tensor::cat(&[&observed, &previous], -1).unsqueeze(1);
         let old = &self.window * self.masks.view([-1, 1, 1]);
         if c == 1 {
             token
         } else {
             Tensor::cat(&[old.narrow(1, 1, c - 1), token], 1)
         }
+    }
+
+    /// The groups that replace the learned ones `index [B]` (of `entries`), or none to keep them.
+    fn replaced_groups(&mut self, choice: GroupChoice, index: &Tensor, entries: i64) -> Option<Tensor> {
+        match choice {
+            GroupChoice::Learned => None,
+            GroupChoice::Fixed(k) => Some(index.full_like(k)),
+            GroupChoice::Shuffle if entries < 2 => Some(index.shallow_clone()),
+            GroupChoice::Shuffle => {
+                use rand::RngExt;
+                // Another entry: the learned one plus 1 to K - 1, around the codebook.
+                let offsets: Vec<i64> = (0..index.size()[0]).map(|_| self.group_rng.random_range(1..entries)).collect();
+                let offsets = Tensor::from_slice(&offsets).to_device(index.device());
+                Some((index + offsets).remainder(entries))
+            }
+        }
+    }
+
+    /// Seeds the draws of replaced groups (`GroupChoice::Shuffle`) from the evaluation seed.
+    pub fn seed_groups(&mut self, seed: u64) {
+        self.group_rng = crate::seeding::rng(seed, crate::seeding::Stream::Groups, 0);
     }
 
     /// One policy step of the agents in `rows`: the actions, their log-probs, `e^j` and j, and
@@ -180,12 +214,17 @@ impl<E: VecEnv> Runner<E> {
         draws: Option<&Tensor>,
     ) -> StepOut {
         let window = if self.keeps_history { self.advanced_window(obs) } else { self.window.shallow_clone() };
-        let (group, group_index) = match &policy.vq {
+        // The groups the policy acts with, and (when they are replaced) the learned ones.
+        let (group, group_index, learned) = match &policy.vq {
             Some(vq) => {
                 let q = vq.forward(&window);
-                (Some(vq.policy_embedding(&q, false)), Some(q.index))
+                let embedding = vq.policy_embedding(&q, false);
+                match self.replaced_groups(acting.groups, &q.index, vq.shape.entries) {
+                    Some(index) => (Some(vq.embedding_of(&index)), Some(index), Some((embedding, q.index))),
+                    None => (Some(embedding), Some(q.index), None),
+                }
             }
-            None => (None, None),
+            None => (None, None, None),
         };
         let (hidden_in, masks) = (self.hidden.shallow_clone(), self.masks.shallow_clone());
         let masked = &hidden_in * masks.unsqueeze(-1);
@@ -193,6 +232,12 @@ impl<E: VecEnv> Runner<E> {
         let q_step = previous.as_ref().map(|previous| QStep { previous, started: &masks, draws });
         let (dist, hidden, roles) =
             policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, q_step, acting);
+        // How far the replaced groups moved each agent's action distribution from the one its
+        // learned groups give, from the same state.
+        let group_kl = learned.and_then(|(embedding, index)| {
+            let (own, _, _) = policy.act_agents(obs, Some(&embedding), Some(&index), &masked, q_step, acting);
+            own.kl(&dist).map(|kl| rows.take(&kl))
+        });
         // RODE's roles stand where CoS's groups do: kept in the rollout, drawn in traces.
         let group_index = group_index.or(roles);
         let actions = match noise {
@@ -208,6 +253,7 @@ impl<E: VecEnv> Runner<E> {
         rows.put(&mut self.last_actions, actions.shallow_clone());
         StepOut {
             actions,
+            group_kl,
             log_probs: rows.take(&log_probs),
             group: group.map(|g| rows.take(&g)),
             group_index: group_index.map(|j| rows.take(&j)),
@@ -486,11 +532,20 @@ impl<E: VecEnv> Runner<E> {
             let width = self.info.n_agents * self.info.obs_dim;
             let mut quota = EpisodeQuota::new(episodes, envs);
             let mut traces: Vec<Trace> = vec![Trace::default(); envs];
+            // Per environment, the KL of replaced groups summed over its episode's agent-steps.
+            let mut kl: Vec<(f64, usize)> = vec![(0.0, 0); envs];
             let mut done = Vec::with_capacity(episodes);
             while !quota.full() {
                 let (obs, _) = self.observe();
                 let noise = (!greedy).then(|| self.action_noise(&[]));
                 let step = self.policy_step(policy, &obs, &Rows::All, acting, noise.as_ref(), None);
+                if let Some(step_kl) = &step.group_kl {
+                    let n = self.info.n_agents;
+                    for (row, value) in Vec::<f32>::try_from(step_kl)?.into_iter().enumerate() {
+                        kl[row / n].0 += f64::from(value);
+                        kl[row / n].1 += 1;
+                    }
+                }
                 if let Some(scene) = scene {
                     let per_agent = |t: Option<&Tensor>| -> Result<Vec<i64>> {
                         Ok(match t {
@@ -514,8 +569,11 @@ impl<E: VecEnv> Runner<E> {
                 self.env_step(&step.actions)?;
                 for stats in &self.out.episodes {
                     let trace = std::mem::take(&mut traces[stats.env_index]);
+                    let (sum, count) = std::mem::take(&mut kl[stats.env_index]);
                     if let Some(env_episode) = quota.accept(stats) {
-                        done.push(Evaluated { stats: *stats, env_episode, trace: scene.is_some().then_some(trace) });
+                        let group_kl = (count > 0).then(|| sum / count as f64);
+                        let trace = scene.is_some().then_some(trace);
+                        done.push(Evaluated { stats: *stats, env_episode, trace, group_kl });
                     }
                 }
             }
@@ -536,6 +594,9 @@ impl<E: VecEnv> Runner<E> {
 
 struct StepOut {
     actions: Tensor,
+    /// `[rows]` KL(learned groups' action distribution || the acting one), when the groups
+    /// are replaced (`GroupChoice`).
+    group_kl: Option<Tensor>,
     log_probs: Tensor,
     group: Option<Tensor>,
     group_index: Option<Tensor>,
@@ -649,6 +710,9 @@ pub struct Evaluated {
     /// 0 for the environment's first episode, 1 for its second, ...
     pub env_episode: usize,
     pub trace: Option<Trace>,
+    /// With replaced groups (`GroupChoice`), the mean over the episode's agent-steps of
+    /// KL(the learned groups' action distribution || the acting one), in nats.
+    pub group_kl: Option<f64>,
 }
 
 /// Every step of one episode (the state each action was taken in).

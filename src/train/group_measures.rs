@@ -1,0 +1,411 @@
+//! What the groups are, measured: per update from the rollout and the codebook (the columns of
+//! `train.csv`), and from traced episodes against what each agent was doing (the destination
+//! landmark on CN, the role on GRF) by normalised mutual information. A codebook can keep K
+//! entries in use and still label only the moment (all agents in one group at each step), or
+//! split the team by whatever: these measures tell those apart.
+
+use serde::Serialize;
+use tch::{Kind, Tensor};
+
+use super::rollout::Evaluated;
+use crate::env::scene::Scene;
+use crate::model::vq::Vqgc;
+use crate::scenario::EnvConfig;
+
+/// The groups of one update (VQ variants).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct UpdateGroups {
+    /// Each entry's share of the rollout's agent-steps.
+    pub shares: Vec<f64>,
+    /// How far each entry moved during the update (Euclidean, where quantisation happens).
+    pub entry_shift: Vec<f64>,
+    /// The spread of the encoder outputs over the rollout: the root mean squared distance from
+    /// their mean (after the update, where quantisation happens).
+    pub z_spread: f64,
+    /// The smallest distance between two entries (after the update).
+    pub entry_gap_min: f64,
+    /// The share of env-steps whose agents all share one group.
+    pub one_group_share: f64,
+    /// The share of an agent's consecutive steps within an episode that keep its group.
+    pub group_keep_rate: f64,
+}
+
+/// The measures of an update from the rollout's tokens `[T, B, c, token]`, groups `[T, B]` and
+/// masks `[T, B]` (0 where an episode starts), `agents` rows per env-step, and the entries
+/// before the update `[K, D]`.
+pub fn of_update(
+    vq: &Vqgc,
+    tokens: &Tensor,
+    index: &Tensor,
+    masks: &Tensor,
+    agents: i64,
+    before: &Tensor,
+) -> UpdateGroups {
+    tch::no_grad(|| {
+        let entries = vq.entries().detach();
+        let z = vq.project(&vq.encode(&tokens.flatten(0, 1)));
+        let spread = (&z - z.mean_dim(0i64, true, Kind::Float)).square().sum_dim_intlist(1i64, false, Kind::Float);
+        let shift = (&entries - before).square().sum_dim_intlist(1i64, false, Kind::Float).sqrt();
+        let (t, b) = (index.size()[0], index.size()[1]);
+        let groups = Vec::<i64>::try_from(index.flatten(0, -1)).unwrap_or_default();
+        let masks = Vec::<f32>::try_from(masks.to_kind(Kind::Float).flatten(0, -1)).unwrap_or_default();
+        UpdateGroups {
+            shares: shares(&groups, vq.shape.entries as usize),
+            entry_shift: Vec::<f64>::try_from(shift.to_kind(Kind::Double)).unwrap_or_default(),
+            z_spread: spread.mean(Kind::Float).sqrt().double_value(&[]),
+            entry_gap_min: smallest_gap(&entries),
+            one_group_share: one_group_share(&groups, agents as usize),
+            group_keep_rate: keep_rate(&groups, &masks, t as usize, b as usize),
+        }
+    })
+}
+
+/// Each of `entries` groups' share of `groups`.
+pub fn shares(groups: &[i64], entries: usize) -> Vec<f64> {
+    let mut counts = vec![0usize; entries];
+    for &g in groups {
+        counts[g as usize] += 1;
+    }
+    let total = groups.len().max(1) as f64;
+    counts.iter().map(|&c| c as f64 / total).collect()
+}
+
+/// The share of consecutive runs of `agents` groups (one env-step each) that are all one group.
+pub fn one_group_share(groups: &[i64], agents: usize) -> f64 {
+    let steps: Vec<&[i64]> = groups.chunks_exact(agents).collect();
+    let one = steps.iter().filter(|s| s.iter().all(|&g| g == s[0])).count();
+    one as f64 / steps.len().max(1) as f64
+}
+
+/// Of `groups [T, B]` (row-major) with `masks [T, B]`, the share of pairs (t, t + 1) of one row
+/// within an episode (`masks[t + 1] = 1`) whose groups are equal.
+pub fn keep_rate(groups: &[i64], masks: &[f32], steps: usize, rows: usize) -> f64 {
+    let (mut pairs, mut kept) = (0usize, 0usize);
+    for t in 1..steps {
+        for r in 0..rows {
+            if masks[t * rows + r] > 0.5 {
+                pairs += 1;
+                kept += usize::from(groups[t * rows + r] == groups[(t - 1) * rows + r]);
+            }
+        }
+    }
+    kept as f64 / pairs.max(1) as f64
+}
+
+/// The smallest Euclidean distance between two rows of `entries [K, D]` (0 with one row).
+fn smallest_gap(entries: &Tensor) -> f64 {
+    let k = entries.size()[0];
+    if k < 2 {
+        return 0.0;
+    }
+    let d = crate::model::kmeans::squared_distances(entries, entries).sqrt();
+    let off_diagonal = Tensor::eye(k, (Kind::Bool, entries.device())).logical_not();
+    d.masked_select(&off_diagonal).min().double_value(&[])
+}
+
+/// Entropy (nats) of a distribution given by counts.
+fn entropy(counts: impl Iterator<Item = usize> + Clone) -> f64 {
+    let total: usize = counts.clone().sum();
+    if total == 0 {
+        return 0.0;
+    }
+    counts.filter(|&c| c > 0).map(|c| c as f64 / total as f64).map(|p| -p * p.ln()).sum()
+}
+
+/// The normalised mutual information `I(X; Y) / sqrt(H(X) H(Y))` of paired labels (0 when either
+/// is constant): 1 when each determines the other, 0 when they are independent.
+pub fn nmi(pairs: &[(i64, i64)]) -> f64 {
+    let (mi, hx, hy) = information(pairs);
+    if hx <= 0.0 || hy <= 0.0 {
+        return 0.0;
+    }
+    (mi / (hx * hy).sqrt()).clamp(0.0, 1.0)
+}
+
+/// `(I(X; Y), H(X), H(Y))` of paired labels, in nats.
+fn information(pairs: &[(i64, i64)]) -> (f64, f64, f64) {
+    use std::collections::BTreeMap;
+    let mut joint: BTreeMap<(i64, i64), usize> = BTreeMap::new();
+    let (mut xs, mut ys): (BTreeMap<i64, usize>, BTreeMap<i64, usize>) = Default::default();
+    for &(x, y) in pairs {
+        *joint.entry((x, y)).or_default() += 1;
+        *xs.entry(x).or_default() += 1;
+        *ys.entry(y).or_default() += 1;
+    }
+    let (hx, hy) = (entropy(xs.values().copied()), entropy(ys.values().copied()));
+    let hxy = entropy(joint.values().copied());
+    (hx + hy - hxy, hx, hy)
+}
+
+/// The NMI of paired labels within each of several sets (episodes), pooled: `sum_e w_e I_e /
+/// sqrt(sum_e w_e H_e(X) * sum_e w_e H_e(Y))` with `w_e` each set's share of the pairs. How much
+/// an agent's group says about its label within an episode, whatever the labels mean across
+/// episodes (a group may stand for "the landmark on the left" in one and another in the next).
+pub fn nmi_within(sets: &[Vec<(i64, i64)>]) -> f64 {
+    let total: usize = sets.iter().map(Vec::len).sum();
+    if total == 0 {
+        return 0.0;
+    }
+    let (mut mi, mut hx, mut hy) = (0.0, 0.0, 0.0);
+    for set in sets {
+        let w = set.len() as f64 / total as f64;
+        let (m, x, y) = information(set);
+        mi += w * m;
+        hx += w * x;
+        hy += w * y;
+    }
+    if hx <= 0.0 || hy <= 0.0 {
+        return 0.0;
+    }
+    (mi / (hx * hy).sqrt()).clamp(0.0, 1.0)
+}
+
+/// From this step of a CN episode on, an agent's group is compared with its destination: the
+/// first steps are the agents' choosing.
+pub const DESTINATION_FROM_STEP: usize = 10;
+
+/// Traced episodes' groups against what each agent was doing: on CN its destination (the
+/// landmark nearest it at the episode's end, the landmarks named by their x order: the same
+/// name means the same place relative to the others in every episode), at steps from
+/// [`DESTINATION_FROM_STEP`]; on GRF its role at that step (nearest the ball of the agents, else
+/// nearest the goal, else other).
+#[derive(Clone, Debug, PartialEq)]
+pub struct GroupLabels {
+    /// `destination` or `role`.
+    pub kind: &'static str,
+    pub label_names: Vec<String>,
+    /// `[group][label]` agent-steps.
+    pub counts: Vec<Vec<usize>>,
+    /// NMI(group, label) over all the agent-steps, and within episodes (see [`nmi_within`]).
+    pub nmi: f64,
+    pub nmi_within: f64,
+    /// The share of traced steps whose agents all share one group, and of an agent's
+    /// consecutive steps that keep its group.
+    pub one_group_share: f64,
+    pub group_keep_rate: f64,
+}
+
+/// One row of `group_labels.csv`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct GroupLabelRow {
+    pub kind: &'static str,
+    pub group: usize,
+    pub label: String,
+    pub agent_steps: usize,
+    /// The group's share of its agent-steps with this label.
+    pub share_of_group: f64,
+    pub nmi: f64,
+    pub nmi_within: f64,
+    pub one_group_share: f64,
+    pub group_keep_rate: f64,
+}
+
+impl GroupLabels {
+    pub fn rows(&self) -> Vec<GroupLabelRow> {
+        let mut rows = Vec::new();
+        for (group, counts) in self.counts.iter().enumerate() {
+            let total = counts.iter().sum::<usize>().max(1) as f64;
+            for (label, &agent_steps) in counts.iter().enumerate() {
+                rows.push(GroupLabelRow {
+                    kind: self.kind,
+                    group,
+                    label: self.label_names[label].clone(),
+                    agent_steps,
+                    share_of_group: agent_steps as f64 / total,
+                    nmi: self.nmi,
+                    nmi_within: self.nmi_within,
+                    one_group_share: self.one_group_share,
+                    group_keep_rate: self.group_keep_rate,
+                });
+            }
+        }
+        rows
+    }
+
+    /// A few lines for a terminal: the NMIs, then each group's labels.
+    pub fn describe(&self) -> String {
+        let against = if self.kind == "destination" {
+            format!("destination landmark (by x order; steps from {DESTINATION_FROM_STEP})")
+        } else {
+            "role (nearest the ball, nearest the goal, other)".to_string()
+        };
+        let mut text = format!(
+            "groups against {against}: NMI {:.3}, within episodes {:.3}; all agents in one group in {:.0}% of steps, \
+             an agent keeps its group in {:.0}% of its steps",
+            self.nmi,
+            self.nmi_within,
+            100.0 * self.one_group_share,
+            100.0 * self.group_keep_rate
+        );
+        for (group, counts) in self.counts.iter().enumerate() {
+            let total: usize = counts.iter().sum();
+            let parts: Vec<String> = counts
+                .iter()
+                .zip(&self.label_names)
+                .map(|(&c, name)| format!("{name} {:.0}%", 100.0 * c as f64 / total.max(1) as f64))
+                .collect();
+            text += &format!("\n  group {group}: {total} agent-steps, {}", parts.join(", "));
+        }
+        text
+    }
+}
+
+/// [`GroupLabels`] of traced episodes with groups; none without them (variants without groups).
+pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> Option<GroupLabels> {
+    let traces: Vec<&super::rollout::Trace> =
+        episodes.iter().filter_map(|e| e.trace.as_ref()).filter(|t| !t.groups.is_empty()).collect();
+    if traces.is_empty() {
+        return None;
+    }
+    let (kind, label_names): (&'static str, Vec<String>) = match env {
+        EnvConfig::Cn(cn) => ("destination", (0..cn.landmarks).map(|l| format!("landmark {} by x", l + 1)).collect()),
+        EnvConfig::Grf(_) => ("role", ["nearest ball", "nearest goal", "other"].map(String::from).to_vec()),
+    };
+    let mut counts = vec![vec![0usize; label_names.len()]; entries];
+    let mut sets = Vec::new();
+    let (mut steps, mut one_group, mut pairs, mut kept) = (0usize, 0usize, 0usize, 0usize);
+    for trace in traces {
+        let mut set = Vec::new();
+        let destinations = match env {
+            EnvConfig::Cn(_) => trace.scenes.last().map(destinations_by_x),
+            EnvConfig::Grf(_) => None,
+        };
+        for (t, groups) in trace.groups.iter().enumerate() {
+            steps += 1;
+            one_group += usize::from(groups.iter().all(|&g| g == groups[0]));
+            if t > 0 {
+                for (a, &g) in groups.iter().enumerate() {
+                    pairs += 1;
+                    kept += usize::from(trace.groups[t - 1][a] == g);
+                }
+            }
+            let labels = match (&destinations, env) {
+                (Some(d), _) if t >= DESTINATION_FROM_STEP => d.clone(),
+                (None, EnvConfig::Grf(_)) => roles(&trace.scenes[t]),
+                _ => continue,
+            };
+            for (&g, &label) in groups.iter().zip(&labels) {
+                counts[g as usize][label] += 1;
+                set.push((g, label as i64));
+            }
+        }
+        sets.push(set);
+    }
+    let all: Vec<(i64, i64)> = sets.concat();
+    Some(GroupLabels {
+        kind,
+        label_names,
+        counts,
+        nmi: nmi(&all),
+        nmi_within: nmi_within(&sets),
+        one_group_share: one_group as f64 / steps.max(1) as f64,
+        group_keep_rate: kept as f64 / pairs.max(1) as f64,
+    })
+}
+
+/// Each agent's nearest landmark in `scene`, as the landmark's rank by x (0: leftmost).
+fn destinations_by_x(scene: &Scene) -> Vec<usize> {
+    let mut by_x: Vec<usize> = (0..scene.marks.len()).collect();
+    by_x.sort_by(|&a, &b| scene.marks[a][0].total_cmp(&scene.marks[b][0]));
+    let marks = scene.marks.concat();
+    scene
+        .agents
+        .iter()
+        .map(|agent| {
+            let (nearest, _) = crate::env::cn::rules::nearest_landmark(agent, &marks);
+            by_x.iter().position(|&m| m == nearest).unwrap_or(0)
+        })
+        .collect()
+}
+
+/// Each agent's role in a GRF scene (the ball is its one mark): 0 the agent nearest the ball, 1
+/// of the others the one nearest the opponents' goal (largest x), 2 the rest.
+fn roles(scene: &Scene) -> Vec<usize> {
+    let ball = scene.marks.first().copied().unwrap_or([0.0, 0.0]);
+    let d2 = |p: &[f32; 2]| (p[0] - ball[0]).powi(2) + (p[1] - ball[1]).powi(2);
+    let n = scene.agents.len();
+    let carrier = (0..n).min_by(|&a, &b| d2(&scene.agents[a]).total_cmp(&d2(&scene.agents[b])));
+    let forward =
+        (0..n).filter(|&a| Some(a) != carrier).max_by(|&a, &b| scene.agents[a][0].total_cmp(&scene.agents[b][0]));
+    (0..n)
+        .map(|a| {
+            if Some(a) == carrier {
+                0
+            } else if Some(a) == forward {
+                1
+            } else {
+                2
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nmi_is_one_for_a_relabelling_and_zero_for_independence() {
+        let relabelled: Vec<(i64, i64)> = (0..40).map(|i| (i % 4, (i % 4 + 1) % 4)).collect();
+        assert!((nmi(&relabelled) - 1.0).abs() < 1e-12);
+        // X cycles through 0..4, Y through 0..2 independently of it (every pair equally often).
+        let independent: Vec<(i64, i64)> = (0..80).map(|i| (i % 4, (i / 4) % 2)).collect();
+        assert!(nmi(&independent).abs() < 1e-12, "{}", nmi(&independent));
+        assert_eq!(nmi(&[(0, 1), (0, 2)]), 0.0, "a constant group says nothing");
+        // Half determined: X = (Y, noise) has I = H(Y) = ln 2, H(X) = ln 4.
+        let half: Vec<(i64, i64)> = (0..80).map(|i| (2 * (i % 2) + (i / 2) % 2, i % 2)).collect();
+        let want = 2f64.ln() / (4f64.ln() * 2f64.ln()).sqrt();
+        assert!((nmi(&half) - want).abs() < 1e-12, "{} {want}", nmi(&half));
+    }
+
+    #[test]
+    fn within_episodes_a_relabelling_per_episode_still_counts() {
+        // Each episode maps groups to labels its own way: pooled, they look independent; within
+        // each episode, the group determines the label.
+        let episode = |shift: i64| (0..20).map(|i| ((i % 2 + shift) % 2, i % 2)).collect::<Vec<_>>();
+        let sets = vec![episode(0), episode(1)];
+        let pooled: Vec<(i64, i64)> = sets.concat();
+        assert!(nmi(&pooled).abs() < 1e-12);
+        assert!((nmi_within(&sets) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn step_measures_count_what_they_say() {
+        // Two env-steps of two agents, two rows each step: [[0, 0], [0, 1]].
+        let groups = [0i64, 0, 0, 1];
+        assert_eq!(one_group_share(&groups, 2), 0.5);
+        assert_eq!(shares(&groups, 3), vec![0.75, 0.25, 0.0]);
+        // Row 0 keeps its group, row 1 changes; with row 1's episode restarting at t = 1, only
+        // row 0's pair counts.
+        assert_eq!(keep_rate(&groups, &[1.0, 1.0, 1.0, 1.0], 2, 2), 0.5);
+        assert_eq!(keep_rate(&groups, &[1.0, 1.0, 1.0, 0.0], 2, 2), 1.0);
+    }
+
+    #[test]
+    fn cn_groups_are_compared_with_each_agents_final_landmark_by_x() {
+        use crate::env::{scene::Scene, EpisodeStats};
+        use crate::train::rollout::Trace;
+        let env = crate::scenario::Scenario::load("dcn-4").unwrap().env;
+        // Landmarks at x = 0.5 (listed first) and x = -0.5; agents 0, 1 end at the right one,
+        // 2, 3 at the left one. Groups: 1 for agents going right, 0 for left, from step 0.
+        let marks = vec![[0.5f32, 0.0], [-0.5, 0.0]];
+        let end = Scene { agents: vec![[0.5, 0.0], [0.5, 0.05], [-0.5, 0.0], [-0.45, 0.0]], marks: marks.clone() };
+        let trace = Trace { groups: vec![vec![1, 1, 0, 0]; 12], actions: vec![], scenes: vec![end; 12] };
+        let stats =
+            EpisodeStats { env_index: 0, episode_return: 0.0, length: 12, end_step: 12, success: true, score: None };
+        let episode = Evaluated { stats, env_episode: 0, trace: Some(trace), group_kl: None };
+        let labels = group_labels(&env, &[episode.clone(), episode], 4).unwrap();
+        // Steps 10 and 11 of two episodes, four agents: 16 agent-steps; the left landmark is
+        // "landmark 1 by x".
+        assert_eq!(labels.counts, vec![vec![8, 0], vec![0, 8], vec![0, 0], vec![0, 0]]);
+        assert!((labels.nmi - 1.0).abs() < 1e-12 && (labels.nmi_within - 1.0).abs() < 1e-12);
+        assert_eq!((labels.one_group_share, labels.group_keep_rate), (0.0, 1.0));
+        assert!(labels.describe().contains("NMI 1.000"), "{}", labels.describe());
+    }
+
+    #[test]
+    fn grf_roles_follow_the_ball_and_the_goal() {
+        let scene = Scene { agents: vec![[0.1, 0.0], [0.8, 0.1], [0.5, -0.2]], marks: vec![[0.12, 0.01]] };
+        assert_eq!(roles(&scene), vec![0, 1, 2]);
+    }
+}
