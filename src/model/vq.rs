@@ -143,17 +143,6 @@ const EMA_EPS: f64 = 1e-5;
 impl Vqgc {
     pub fn new(p: nn::Path, shape: VqShape, snapshot_capacity: usize, settings: VqSettings) -> Vqgc {
         let VqShape { token_dim, context, dim, entries, .. } = shape;
-        let init = nn::Init::Uniform { lo: -1.0 / entries as f64, up: 1.0 / entries as f64 };
-        // The EMA codebook learns no gradient: it is not among the optimiser's parameters.
-        let (codebook, ema) = match settings.update {
-            CodebookUpdate::Gradient => (p.var("codebook", &[entries, dim], init), None),
-            CodebookUpdate::Ema => {
-                let codebook = p.zeros_no_train("codebook", &[entries, dim]);
-                let _ = tch::no_grad(|| codebook.shallow_clone().uniform_(-1.0 / entries as f64, 1.0 / entries as f64));
-                let ema = (p.zeros_no_train("ema_count", &[entries]), p.zeros_no_train("ema_sum", &[entries, dim]));
-                (codebook, Some(ema))
-            }
-        };
         let hidden = 64;
         let decoder = nn::seq()
             .add(nn::linear(&p / "dec1", dim, hidden, Default::default()))
@@ -161,13 +150,31 @@ impl Vqgc {
             .add(nn::linear(&p / "dec2", hidden, hidden, Default::default()))
             .add_fn(|x| x.relu())
             .add(nn::linear(&p / "dec3", hidden, context * token_dim, Default::default()));
+        // Created in this order: each draws its start from libtorch's generator, so the order
+        // decides every value a seeded run starts from.
+        let token_in = nn::linear(&p / "token_in", token_dim, dim, Default::default());
+        let position = p.var("position", &[context, dim], nn::Init::Randn { mean: 0.0, stdev: 0.02 });
+        let norm = nn::layer_norm(&p / "norm", vec![dim], Default::default());
+        let qkv = nn::linear(&p / "qkv", dim, 3 * dim, Default::default());
+        let out = nn::linear(&p / "attn_out", dim, dim, Default::default());
+        let (lo, up) = (-1.0 / entries as f64, 1.0 / entries as f64);
+        // The EMA codebook learns no gradient: it is not among the optimiser's parameters.
+        let (codebook, ema) = match settings.update {
+            CodebookUpdate::Gradient => (p.var("codebook", &[entries, dim], nn::Init::Uniform { lo, up }), None),
+            CodebookUpdate::Ema => {
+                let codebook = p.zeros_no_train("codebook", &[entries, dim]);
+                let _ = tch::no_grad(|| codebook.shallow_clone().uniform_(lo, up));
+                let ema = (p.zeros_no_train("ema_count", &[entries]), p.zeros_no_train("ema_sum", &[entries, dim]));
+                (codebook, Some(ema))
+            }
+        };
         Vqgc {
             shape,
-            token_in: nn::linear(&p / "token_in", token_dim, dim, Default::default()),
-            position: p.var("position", &[context, dim], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
-            norm: nn::layer_norm(&p / "norm", vec![dim], Default::default()),
-            qkv: nn::linear(&p / "qkv", dim, 3 * dim, Default::default()),
-            out: nn::linear(&p / "attn_out", dim, dim, Default::default()),
+            token_in,
+            position,
+            norm,
+            qkv,
+            out,
             codebook,
             initialised: p.zeros_no_train("initialised", &[1]),
             decoder,
