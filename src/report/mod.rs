@@ -30,6 +30,7 @@ pub mod compare;
 pub mod pca;
 pub mod plot;
 pub mod student_t;
+pub mod tsne;
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -533,7 +534,12 @@ fn draw_groups(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Ve
         if run.dir.join("embeddings.csv").exists() && run.config.train.variant != Variant::Mappo {
             let path = out.join(format!("{name}_embeddings.png"));
             let roles = run.config.train.variant == Variant::Roma;
-            draw_embeddings(&run.dir, &path, &name, roles)?;
+            written.extend(draw_embeddings(&run.dir, &path, &name, roles)?);
+        }
+        let labels = run.dir.join("group_labels.csv");
+        if labels.exists() {
+            let path = out.join(format!("{name}_group_labels.png"));
+            draw_group_labels(&labels, &path, &name)?;
             written.push(path);
         }
         let trace = run.dir.join("final_episode").join("groups.csv");
@@ -565,9 +571,10 @@ fn numeric_csv(path: &Path) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
     Ok((header, rows))
 }
 
-/// The PCA scatter of a run's group embeddings, coloured by group, entries marked; with `roles`
-/// (ROMA), its agents' roles coloured by agent, each agent's mean role marked.
-pub fn draw_embeddings(dir: &Path, path: &Path, name: &str, roles: bool) -> Result<()> {
+/// The PCA and t-SNE scatters of a run's group embeddings (`{path}` and the same name ending in
+/// `_tsne.png`), coloured by group, entries marked; with `roles` (ROMA), its agents' roles
+/// coloured by agent, each agent's mean role marked.
+pub fn draw_embeddings(dir: &Path, path: &Path, name: &str, roles: bool) -> Result<Vec<PathBuf>> {
     let (header, rows) = numeric_csv(&dir.join("embeddings.csv"))?;
     let first_z = header.iter().position(|h| h == "z0").context("embeddings.csv has no z0 column")?;
     let group_col = header.iter().position(|h| h == "group").context("embeddings.csv has no group column")?;
@@ -575,16 +582,57 @@ pub fn draw_embeddings(dir: &Path, path: &Path, name: &str, roles: bool) -> Resu
     let (_, book) = numeric_csv(&dir.join("codebook.csv"))?;
     let used: Vec<&Vec<f64>> = book.iter().filter(|r| r[1] > 0.0).collect();
     let entries: Vec<Vec<f64>> = used.iter().map(|r| r[2..].to_vec()).collect();
-    let (points, centres) = pca::project_2d(&z, &entries);
-    let points: Vec<(f64, f64, usize)> =
-        points.iter().zip(&rows).map(|(p, r)| (p[0], p[1], r[group_col] as usize)).collect();
-    let centres: Vec<(f64, f64, usize)> = centres.iter().zip(&used).map(|(p, r)| (p[0], p[1], r[0] as usize)).collect();
-    let title = if roles {
-        format!("{name}: role means by agent (PCA), {} agent-steps", points.len())
-    } else {
-        format!("{name}: group embeddings z_e (PCA), {} agent-steps", points.len())
-    };
-    plot::scatter(path, &title, &points, &centres, if roles { "agent" } else { "group" })
+    let what = if roles { "role means by agent" } else { "group embeddings z_e" };
+    let legend = if roles { "agent" } else { "group" };
+    let tsne_path = path
+        .with_file_name(path.file_name().map(|n| n.to_string_lossy().replace(".png", "_tsne.png")).unwrap_or_default());
+    let keep = tsne::even_subsample(z.len(), tsne::MAX_POINTS);
+    let kept: Vec<Vec<f64>> = keep.iter().map(|&i| z[i].clone()).collect();
+    let maps: [(&Path, &str, (&str, &str), (Vec<[f64; 2]>, Vec<[f64; 2]>), Vec<usize>); 2] = [
+        (path, "PCA", ("PC 1", "PC 2"), pca::project_2d(&z, &entries), (0..z.len()).collect()),
+        (&tsne_path, "t-SNE", ("t-SNE 1", "t-SNE 2"), tsne::project_2d(&kept, &entries), keep.clone()),
+    ];
+    for (file, method, axes, (points, centres), members) in &maps {
+        let points: Vec<(f64, f64, usize)> =
+            points.iter().zip(members).map(|(p, &i)| (p[0], p[1], rows[i][group_col] as usize)).collect();
+        let centres: Vec<(f64, f64, usize)> =
+            centres.iter().zip(&used).map(|(p, r)| (p[0], p[1], r[0] as usize)).collect();
+        let title = format!("{name}: {what} ({method}), {} agent-steps", points.len());
+        plot::scatter(file, &title, &points, &centres, legend, *axes)?;
+    }
+    Ok(vec![path.to_path_buf(), tsne_path])
+}
+
+/// A run's groups against what its agents were doing (`group_labels.csv`), as a table picture.
+pub fn draw_group_labels(csv_path: &Path, path: &Path, name: &str) -> Result<()> {
+    #[derive(serde::Deserialize)]
+    struct Row {
+        kind: String,
+        group: usize,
+        label: String,
+        agent_steps: usize,
+        nmi: f64,
+        nmi_within: f64,
+    }
+    let rows: Vec<Row> = read_csv(csv_path)?;
+    let first = rows.first().with_context(|| format!("{} is empty", csv_path.display()))?;
+    let mut labels: Vec<String> = Vec::new();
+    for r in &rows {
+        if !labels.contains(&r.label) {
+            labels.push(r.label.clone());
+        }
+    }
+    let groups = rows.iter().map(|r| r.group + 1).max().unwrap_or(0);
+    let mut counts = vec![vec![0usize; labels.len()]; groups];
+    for r in &rows {
+        counts[r.group][labels.iter().position(|l| *l == r.label).unwrap_or(0)] += r.agent_steps;
+    }
+    let names: Vec<String> = (0..groups).map(|g| format!("group {g}")).collect();
+    let title = format!(
+        "{name}: groups against {} (NMI {:.2}, within episodes {:.2})",
+        first.kind, first.nmi, first.nmi_within
+    );
+    plot::heatmap(path, &title, &names, &labels, &counts)
 }
 
 /// The final traced episode: paths coloured by group, landmarks or the ball in black.

@@ -196,15 +196,16 @@ pub fn curves(
     })
 }
 
-/// A scatter of points coloured by group, with larger outlined markers for `centres`.
 /// A scatter of points coloured by their group, the groups' centres marked and named
-/// `"{legend} {g}"` in the legend (`legend`: what a group is, e.g. "group", "agent").
+/// `"{legend} {g}"` in the legend (`legend`: what a group is, e.g. "group", "agent"), the axes
+/// named `axes` (e.g. "PC 1", "PC 2").
 pub fn scatter(
     path: &Path,
     title: &str,
     points: &[(f64, f64, usize)],
     centres: &[(f64, f64, usize)],
     legend: &str,
+    axes: (&str, &str),
 ) -> Result<()> {
     if points.is_empty() {
         bail!("no points to draw for {title}");
@@ -221,8 +222,8 @@ pub fn scatter(
             .map_err(plot_error)?;
         chart
             .configure_mesh()
-            .x_desc("PC 1")
-            .y_desc("PC 2")
+            .x_desc(axes.0)
+            .y_desc(axes.1)
             .label_style(("sans-serif", 14))
             .draw()
             .map_err(plot_error)?;
@@ -312,6 +313,46 @@ pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
         }
         if !groups.is_empty() {
             draw_legend(&mut chart, 15)?;
+        }
+        Ok(())
+    })
+}
+
+/// A table of counts as a picture: one row per `rows` name, one column per `columns` name, each
+/// cell shaded and labelled by its share of its row (`counts[r][c]`), the row's total at its end.
+pub fn heatmap(path: &Path, title: &str, rows: &[String], columns: &[String], counts: &[Vec<usize>]) -> Result<()> {
+    if rows.is_empty() || columns.is_empty() {
+        bail!("no cells to draw for {title}");
+    }
+    let (nr, nc) = (rows.len(), columns.len());
+    render(path, |root| {
+        let (top, left, right, bottom) = (70i32, 150i32, 110i32, 60i32);
+        let (w, h) = (WIDTH as i32 - left - right, HEIGHT as i32 - top - bottom);
+        let (cw, ch) = (w / nc as i32, h / nr as i32);
+        root.draw(&Text::new(title.to_string(), (16, 20), ("sans-serif", 22).into_font())).map_err(plot_error)?;
+        for (c, name) in columns.iter().enumerate() {
+            let x = left + c as i32 * cw + 8;
+            root.draw(&Text::new(name.clone(), (x, top - 24), ("sans-serif", 16).into_font())).map_err(plot_error)?;
+        }
+        for (r, name) in rows.iter().enumerate() {
+            let y = top + r as i32 * ch;
+            let total: usize = counts[r].iter().sum();
+            root.draw(&Text::new(name.clone(), (16, y + ch / 2 - 8), ("sans-serif", 16).into_font()))
+                .map_err(plot_error)?;
+            for c in 0..nc {
+                let share = counts[r][c] as f64 / total.max(1) as f64;
+                let shade = (255.0 * (1.0 - 0.85 * share)) as u8;
+                let x = left + c as i32 * cw;
+                let cell = [(x, y), (x + cw - 2, y + ch - 2)];
+                root.draw(&Rectangle::new(cell, RGBColor(shade, shade, 255).filled())).map_err(plot_error)?;
+                let label = format!("{:.0}%", 100.0 * share);
+                let colour = if share > 0.6 { WHITE } else { BLACK };
+                let font = ("sans-serif", 18).into_font().color(&colour);
+                root.draw(&Text::new(label, (x + cw / 2 - 16, y + ch / 2 - 9), font)).map_err(plot_error)?;
+            }
+            let end = left + nc as i32 * cw + 10;
+            root.draw(&Text::new(format!("n = {total}"), (end, y + ch / 2 - 8), ("sans-serif", 15).into_font()))
+                .map_err(plot_error)?;
         }
         Ok(())
     })

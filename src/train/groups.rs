@@ -7,7 +7,9 @@
 //!   in that window: `group, used, e0 .. e{D-1}`;
 //! - RODE instead: `role_actions.csv`, each role's actions (its roles are in the traced episode);
 //! - `final_episode/`: one evaluation episode traced step by step (`episodes.csv`,
-//!   `summary.csv`, `groups.csv`: positions and groups), as `eval --trace` writes it.
+//!   `summary.csv`, `groups.csv`: positions and groups), as `eval --trace` writes it;
+//! - `group_labels.csv` (VQ variants): over a traced evaluation of `eval_episodes` episodes, the
+//!   groups against what the agents were doing (`group_measures::group_labels`).
 
 use std::path::Path;
 
@@ -15,6 +17,7 @@ use anyhow::Result;
 use tch::Kind;
 
 use super::evaluation::{run_episodes, splits_of, write_evaluation, EvaluationFiles};
+use super::group_measures::group_labels;
 use super::rollout::Rollout;
 use super::RunConfig;
 use crate::model::policy::Policy;
@@ -86,16 +89,23 @@ pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, ste
         None => return Ok(()),
     }
     let config = &run.train;
-    let episode = run_episodes(&run.scenario, policy, config, 1, config.eval_greedy, step, true)?;
+    // With a codebook, a whole evaluation is traced, for its groups against what the agents did.
+    let entries = policy.vq.as_ref().map(|vq| vq.shape.entries as usize);
+    let traced = if entries.is_some() { config.eval_episodes } else { 1 };
+    let episodes = run_episodes(&run.scenario, policy, config, traced, config.eval_greedy, step, true)?;
+    let episode = &episodes[..1];
     let files = EvaluationFiles {
         dir: &dir.join("final_episode"),
         scenario: &run.scenario,
         seed: config.eval_seed,
         step,
         greedy: config.eval_greedy,
-        entries: policy.vq.as_ref().map(|vq| vq.shape.entries as usize),
+        entries: None,
     };
-    write_evaluation(&files, &episode, &splits_of(&run.scenario, &episode))?;
+    write_evaluation(&files, episode, &splits_of(&run.scenario, episode))?;
+    if let Some(labels) = entries.and_then(|k| group_labels(&run.scenario.env, &episodes, k)) {
+        super::write_csv(&dir.join("group_labels.csv"), &labels.rows())?;
+    }
     Ok(())
 }
 
