@@ -11,6 +11,10 @@ pub struct Scene {
     pub agents: Vec<[f32; 2]>,
     /// CN: the landmarks; GRF: the ball.
     pub marks: Vec<[f32; 2]>,
+    /// GRF: the opponents and the left team's players no agent controls at this step, each with
+    /// its player number in its team (0: the keeper); empty on CN.
+    pub opponents: Vec<(usize, [f32; 2])>,
+    pub teammates: Vec<(usize, [f32; 2])>,
 }
 
 /// Reads the scene of one environment from its observations (for tracing episodes).
@@ -25,19 +29,23 @@ pub fn scene_of(env: &EnvConfig, info: &EnvInfo, obs: &[f32]) -> Scene {
             let agents: Vec<[f32; 2]> = rows.iter().map(|o| [o[2], o[3]]).collect();
             let first = rows[0];
             let marks = (0..cn.landmarks).map(|l| [first[2] + first[4 + 2 * l], first[3] + first[5 + 2 * l]]).collect();
-            Scene { agents, marks }
+            Scene { agents, marks, ..Scene::default() }
         }
         // GRF simple115v2: the active player's one-hot (97..108) indexes the left team's
         // positions (0..22); the ball is at 88..90.
+        // The right team's positions are at 44..66; a missing player reads -1, -1.
         EnvConfig::Grf(_) => {
-            let agents = rows
-                .iter()
-                .map(|o| {
-                    let active = (0..11).max_by(|&a, &b| o[97 + a].total_cmp(&o[97 + b])).unwrap_or(0);
-                    [o[2 * active], o[2 * active + 1]]
-                })
-                .collect();
-            Scene { agents, marks: vec![[rows[0][88], rows[0][89]]] }
+            let active: Vec<usize> =
+                rows.iter().map(|o| (0..11).max_by(|&a, &b| o[97 + a].total_cmp(&o[97 + b])).unwrap_or(0)).collect();
+            let agents = active.iter().zip(&rows).map(|(&a, o)| [o[2 * a], o[2 * a + 1]]).collect();
+            let present = |o: &[f32], base: usize, p: usize| {
+                let (x, y) = (o[base + 2 * p], o[base + 2 * p + 1]);
+                (!(x == -1.0 && y == -1.0)).then_some((p, [x, y]))
+            };
+            let first = rows[0];
+            let opponents = (0..11).filter_map(|p| present(first, 44, p)).collect();
+            let teammates = (0..11).filter(|p| !active.contains(p)).filter_map(|p| present(first, 0, p)).collect();
+            Scene { agents, marks: vec![[first[88], first[89]]], opponents, teammates }
         }
     }
 }
@@ -108,12 +116,15 @@ mod tests {
     #[test]
     fn the_split_counts_agents_by_their_nearest_mark_largest_first() {
         let marks = vec![[0.0, 0.0], [1.0, 0.0]];
-        let scene = |agents: Vec<[f32; 2]>| Scene { agents, marks: marks.clone() };
+        let scene = |agents: Vec<[f32; 2]>| Scene { agents, marks: marks.clone(), ..Scene::default() };
         assert_eq!(nearest_split(&scene(vec![[0.9, 0.1], [0.1, 0.0], [0.6, 0.0], [1.2, -0.3]])), "3-1");
         assert_eq!(nearest_split(&scene(vec![[0.1, 0.0], [0.2, 0.5], [0.9, 0.0], [1.0, 1.0]])), "2-2");
         assert_eq!(nearest_split(&scene(vec![[0.1, 0.0], [0.2, 0.5], [0.3, 0.0], [-1.0, 1.0]])), "4-0");
-        let three =
-            Scene { agents: vec![[0.0, 0.1], [2.0, 0.0], [2.1, 0.0]], marks: vec![[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]] };
+        let three = Scene {
+            agents: vec![[0.0, 0.1], [2.0, 0.0], [2.1, 0.0]],
+            marks: vec![[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]],
+            ..Scene::default()
+        };
         assert_eq!(nearest_split(&three), "2-1-0");
     }
 
@@ -121,13 +132,14 @@ mod tests {
     fn occupancy_counts_agents_within_the_radius_of_their_nearest_landmark_and_measures_the_rest() {
         let marks = vec![[0.0, 0.0], [1.0, 0.0]];
         // Two on the first landmark, one on the second, one 0.15 beside the first.
-        let scene = Scene { agents: vec![[0.05, 0.0], [0.0, -0.08], [1.0, 0.09], [-0.15, 0.0]], marks };
+        let scene =
+            Scene { agents: vec![[0.05, 0.0], [0.0, -0.08], [1.0, 0.09], [-0.15, 0.0]], marks, ..Scene::default() };
         let (name, idle) = occupancy(&scene);
         assert_eq!(name, "2-1");
         assert_eq!(idle.len(), 1);
         assert!((idle[0] - 0.15).abs() < 1e-6, "{idle:?}");
         assert_eq!(nearest_split(&scene), "3-1", "the split ignores the radius");
-        let nobody = Scene { agents: vec![[0.5, 0.5]], marks: vec![[0.0, 0.0], [1.0, 1.0]] };
+        let nobody = Scene { agents: vec![[0.5, 0.5]], marks: vec![[0.0, 0.0], [1.0, 1.0]], ..Scene::default() };
         assert_eq!(occupancy(&nobody).0, "0-0");
     }
 }

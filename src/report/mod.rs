@@ -640,8 +640,24 @@ pub fn draw_episode(trace: &Path, path: &Path, name: &str, env: &EnvConfig, lege
     let rows: Vec<GroupRow> = read_csv(trace)?;
     let episode = rows.first().map_or(0, |r| r.episode);
     let rows: Vec<&GroupRow> = rows.iter().filter(|r| r.episode == episode).collect();
-    let agents = rows.iter().filter(|r| r.kind == "agent").map(|r| r.index + 1).max().unwrap_or(0);
-    let marks = rows.iter().filter(|r| r.kind != "agent").map(|r| r.index + 1).max().unwrap_or(0);
+    let is_mark = |r: &GroupRow| r.kind == "landmark" || r.kind == "ball";
+    let count =
+        |keep: &dyn Fn(&GroupRow) -> bool| rows.iter().filter(|r| keep(r)).map(|r| r.index + 1).max().unwrap_or(0);
+    let agents = count(&|r| r.kind == "agent");
+    let marks = count(&is_mark);
+    let mut others: Vec<plot::OtherPlayer> = Vec::new();
+    for (kind, opponent) in [("opponent", true), ("teammate", false)] {
+        for index in 0..count(&|r| r.kind == kind) {
+            let track: Vec<(f64, f64)> = rows
+                .iter()
+                .filter(|r| r.kind == kind && r.index == index)
+                .map(|r| (f64::from(r.x), f64::from(r.y)))
+                .collect();
+            if !track.is_empty() {
+                others.push(plot::OtherPlayer { track, opponent, keeper: index == 0 });
+            }
+        }
+    }
     let mut picture = plot::EpisodePicture {
         title: String::new(),
         field: match env {
@@ -656,13 +672,15 @@ pub fn draw_episode(trace: &Path, path: &Path, name: &str, env: &EnvConfig, lege
         agents: vec![Vec::new(); agents],
         marks: vec![Vec::new(); marks],
         marks_move: matches!(env, EnvConfig::Grf(_)),
+        others,
+        pitch: matches!(env, EnvConfig::Grf(_)),
         legend,
     };
     for r in &rows {
         let (x, y) = (f64::from(r.x), f64::from(r.y));
         if r.kind == "agent" {
             picture.agents[r.index].push((x, y, r.group.map(|g| g as usize)));
-        } else {
+        } else if is_mark(r) {
             picture.marks[r.index].push((x, y));
         }
     }

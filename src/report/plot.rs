@@ -260,9 +260,50 @@ pub struct EpisodePicture {
     pub marks: Vec<Vec<(f64, f64)>>,
     /// Landmarks are fixed (crosses); the ball moves (a path).
     pub marks_move: bool,
+    /// GRF: the players no agent controls, `[player][step]`, with whether each is an opponent
+    /// and whether it is its team's keeper; the field is then drawn as a pitch.
+    pub others: Vec<OtherPlayer>,
+    pub pitch: bool,
     /// What the agents' colours are: "group" (CoS), "role" (RODE).
     pub legend: &'static str,
 }
+
+/// A player of a GRF episode that no agent controls.
+pub struct OtherPlayer {
+    pub track: Vec<(f64, f64)>,
+    pub opponent: bool,
+    pub keeper: bool,
+}
+
+/// The lines of gfootball's pitch in its coordinates (x in [-1, 1], y in [-0.42, 0.42]; a unit of
+/// x is 52.5 m, one of y 81 m): touch and goal lines, halfway line, centre circle, both penalty
+/// and goal areas, and the goals (7.32 m wide, drawn behind the goal lines).
+fn pitch_lines() -> Vec<Vec<(f64, f64)>> {
+    let (xl, yl) = (1.0, 0.42);
+    let rect = |x0: f64, x1: f64, h: f64| vec![(x0, -h), (x1, -h), (x1, h), (x0, h), (x0, -h)];
+    let mut lines = vec![rect(-xl, xl, yl), vec![(0.0, -yl), (0.0, yl)]];
+    let circle: Vec<(f64, f64)> = (0..=48)
+        .map(|k| {
+            let a = k as f64 / 48.0 * std::f64::consts::TAU;
+            (9.15 / 52.5 * a.cos(), 9.15 / 81.0 * a.sin())
+        })
+        .collect();
+    lines.push(circle);
+    for side in [-1.0, 1.0] {
+        let box_at = |depth_m: f64, half_width_m: f64| {
+            let x = side * (xl - depth_m / 52.5);
+            rect(side * xl, x, half_width_m / 81.0)
+        };
+        lines.push(box_at(16.5, 20.16));
+        lines.push(box_at(5.5, 9.16));
+        lines.push(rect(side * xl, side * (xl + 0.03), 3.66 / 81.0));
+    }
+    lines
+}
+
+/// A GRF agent's position moving this far in one step means its controlled player changed (a
+/// player runs about 0.015 a step).
+const SWITCH: f64 = 0.15;
 
 pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
     let (x0, x1, y0, y1) = picture.field;
@@ -274,7 +315,27 @@ pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
             .y_label_area_size(48)
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(plot_error)?;
-        chart.configure_mesh().label_style(("sans-serif", 14)).draw().map_err(plot_error)?;
+        if picture.pitch {
+            chart.plotting_area().fill(&RGBColor(226, 240, 222)).map_err(plot_error)?;
+            for line in pitch_lines() {
+                chart.draw_series(LineSeries::new(line, WHITE.stroke_width(2))).map_err(plot_error)?;
+            }
+            for other in &picture.others {
+                let c = if other.opponent { RGBColor(200, 40, 40) } else { RGBColor(90, 90, 90) };
+                // A teammate is listed only while no agent controls it: its track has gaps.
+                for pair in other.track.windows(2).filter(|p| (p[0].0 - p[1].0).hypot(p[0].1 - p[1].1) < SWITCH) {
+                    chart
+                        .draw_series(LineSeries::new(pair.iter().copied(), c.mix(0.4).stroke_width(1)))
+                        .map_err(plot_error)?;
+                }
+                if let Some(&(x, y)) = other.track.last() {
+                    let size = if other.keeper { 7 } else { 5 };
+                    chart.draw_series([TriangleMarker::new((x, y), size, c.filled())]).map_err(plot_error)?;
+                }
+            }
+        } else {
+            chart.configure_mesh().label_style(("sans-serif", 14)).draw().map_err(plot_error)?;
+        }
         for track in &picture.marks {
             if picture.marks_move {
                 chart.draw_series(LineSeries::new(track.iter().copied(), BLACK.stroke_width(1))).map_err(plot_error)?;
@@ -287,7 +348,9 @@ pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
             if let Some(&(x, y, g)) = track.first() {
                 chart.draw_series([Circle::new((x, y), 6, shade(g).stroke_width(2))]).map_err(plot_error)?;
             }
-            for pair in track.windows(2) {
+            // On GRF an agent controls whichever player is active: a switch is a jump, not a run.
+            for pair in track.windows(2).filter(|p| !picture.pitch || (p[0].0 - p[1].0).hypot(p[0].1 - p[1].1) < SWITCH)
+            {
                 let (a, b) = (pair[0], pair[1]);
                 chart
                     .draw_series([PathElement::new(vec![(a.0, a.1), (b.0, b.1)], shade(a.2).stroke_width(3))])
@@ -311,7 +374,23 @@ pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
                 .label(format!("{} {g}", picture.legend))
                 .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
         }
-        if !groups.is_empty() {
+        if picture.pitch {
+            for (name, c) in
+                [("opponents (last position)", RGBColor(200, 40, 40)), ("our other players", RGBColor(90, 90, 90))]
+            {
+                chart
+                    .draw_series(std::iter::empty::<Circle<(f64, f64), i32>>())
+                    .map_err(plot_error)?
+                    .label(name)
+                    .legend(move |(x, y)| TriangleMarker::new((x + 8, y), 5, c.filled()));
+            }
+            chart
+                .draw_series(std::iter::empty::<Circle<(f64, f64), i32>>())
+                .map_err(plot_error)?
+                .label("ball")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(1)));
+        }
+        if !groups.is_empty() || picture.pitch {
             draw_legend(&mut chart, 15)?;
         }
         Ok(())

@@ -183,7 +183,8 @@ pub struct EpisodeRow {
 pub struct GroupRow {
     pub episode: usize,
     pub step: usize,
-    /// `agent`, `landmark` or `ball`.
+    /// `agent`, `landmark` or `ball`, and on GRF `opponent` or `teammate` (a left-team player no
+    /// agent controls at that step), indexed by player number (0: the keeper).
     pub kind: String,
     pub index: usize,
     /// The codebook entry the agent was assigned (empty for variants without groups, and for
@@ -392,6 +393,11 @@ pub fn group_rows(episodes: &[Evaluated], marks: &str) -> Vec<GroupRow> {
             for (m, p) in scene.marks.iter().enumerate() {
                 rows.push(row(marks, m, None, None, p));
             }
+            for (kind, players) in [("opponent", &scene.opponents), ("teammate", &scene.teammates)] {
+                for (number, p) in players {
+                    rows.push(row(kind, *number, None, None, p));
+                }
+            }
         }
     }
     rows
@@ -465,7 +471,10 @@ mod tests {
         let episode = |agents: Vec<[f32; 2]>, success: bool, end_step: usize| Evaluated {
             stats: EpisodeStats { env_index: 0, episode_return: 0.0, length: end_step, end_step, success, score: None },
             env_episode: 0,
-            trace: Some(Trace { scenes: vec![Scene { agents, marks: marks.clone() }], ..Trace::default() }),
+            trace: Some(Trace {
+                scenes: vec![Scene { agents, marks: marks.clone(), ..Scene::default() }],
+                ..Trace::default()
+            }),
             group_kl: None,
         };
         let even = vec![[0.05, 0.0], [0.0, 0.05], [0.95, 0.0], [1.0, 0.05]];

@@ -389,7 +389,11 @@ mod tests {
         // Landmarks at x = 0.5 (listed first) and x = -0.5; agents 0, 1 end at the right one,
         // 2, 3 at the left one. Groups: 1 for agents going right, 0 for left, from step 0.
         let marks = vec![[0.5f32, 0.0], [-0.5, 0.0]];
-        let end = Scene { agents: vec![[0.5, 0.0], [0.5, 0.05], [-0.5, 0.0], [-0.45, 0.0]], marks: marks.clone() };
+        let end = Scene {
+            agents: vec![[0.5, 0.0], [0.5, 0.05], [-0.5, 0.0], [-0.45, 0.0]],
+            marks: marks.clone(),
+            ..Scene::default()
+        };
         let trace = Trace { groups: vec![vec![1, 1, 0, 0]; 12], actions: vec![], scenes: vec![end; 12] };
         let stats =
             EpisodeStats { env_index: 0, episode_return: 0.0, length: 12, end_step: 12, success: true, score: None };
@@ -405,7 +409,8 @@ mod tests {
 
     #[test]
     fn grf_roles_follow_the_ball_and_the_goal() {
-        let scene = Scene { agents: vec![[0.1, 0.0], [0.8, 0.1], [0.5, -0.2]], marks: vec![[0.12, 0.01]] };
+        let scene =
+            Scene { agents: vec![[0.1, 0.0], [0.8, 0.1], [0.5, -0.2]], marks: vec![[0.12, 0.01]], ..Scene::default() };
         assert_eq!(roles(&scene), vec![0, 1, 2]);
     }
 }
