@@ -1065,8 +1065,14 @@ mod tests {
             "gcp_hidden=7",
             "device=cpu",
             "eval_both=true",
+            "vq_space=sphere",
+            "codebook_update=ema",
+            "vq_split_coef=0.5",
         ] {
             assert!(same(Variant::Mappo, set), "mappo with {set}");
+        }
+        for set in ["vq_space=sphere", "codebook_update=ema", "vq_split_coef=0.5", "vq_token=intention"] {
+            assert!(!same(Variant::Cos, set), "cos with {set}");
         }
         for set in ["combine=mixture", "jump=0.5", "codebook_size=8", "vq_lr=0.1", "gcp_hidden=7", "actor_lr=0.1"] {
             assert!(!same(Variant::Cos, set), "cos with {set}");
@@ -1157,6 +1163,14 @@ mod tests {
             ("embedding_dim", "30"),
             ("attention_heads", "0"),
             ("snapshot_buffer", "0"),
+            ("vq_radius", "1.0"),
+            ("vq_radius", "0.0"),
+            ("vq_ema_decay", "1.0"),
+            ("vq_dead_share", "-0.1"),
+            ("vq_temperature", "0.0"),
+            ("vq_usage_coef", "-1.0"),
+            ("vq_split_coef", "nan"),
+            ("vq_consistency_coef", "-0.5"),
             ("eval_interval", "0"),
             ("checkpoint_interval", "0"),
             ("gcp_hidden", "0"),
@@ -1218,6 +1232,17 @@ mod tests {
             TrainConfig { variant: Variant::Rode, rode_pretrain_steps: 600, rode_epsilon_anneal_steps: 400, ..config };
         assert!(close(rode.epsilon(200), 0.525) && close(rode.epsilon(599), 0.05));
         assert!(close(rode.epsilon(600), 1.0) && close(rode.epsilon(800), 0.525) && close(rode.epsilon(5000), 0.05));
+    }
+
+    #[test]
+    fn the_assignment_terms_need_whole_env_steps() {
+        let terms = TrainConfig { vq_split_coef: 0.1, ..Default::default() };
+        assert!(terms.validate().is_ok());
+        let joint = TrainConfig { rl_grad_to_codebook: true, ..terms.clone() };
+        assert!(joint.validate().unwrap_err().to_string().contains("train.rl_grad_to_codebook = true"));
+        // A rollout of 100 steps holds 10 chunks of 10.
+        let split = TrainConfig { minibatches: 11, num_envs: 64, ..terms };
+        assert!(split.validate().unwrap_err().to_string().contains("train.minibatches = 11"), "{:?}", split.validate());
     }
 
     #[test]

@@ -588,7 +588,10 @@ pub fn draw_embeddings(dir: &Path, path: &Path, name: &str, roles: bool) -> Resu
         .with_file_name(path.file_name().map(|n| n.to_string_lossy().replace(".png", "_tsne.png")).unwrap_or_default());
     let keep = tsne::even_subsample(z.len(), tsne::MAX_POINTS);
     let kept: Vec<Vec<f64>> = keep.iter().map(|&i| z[i].clone()).collect();
-    let maps: [(&Path, &str, (&str, &str), (Vec<[f64; 2]>, Vec<[f64; 2]>), Vec<usize>); 2] = [
+    // Each map: its file, method, axes, the points and centres it places, and which rows of
+    // embeddings.csv its points are.
+    type Map<'a> = (&'a Path, &'a str, (&'a str, &'a str), (Vec<[f64; 2]>, Vec<[f64; 2]>), Vec<usize>);
+    let maps: [Map<'_>; 2] = [
         (path, "PCA", ("PC 1", "PC 2"), pca::project_2d(&z, &entries), (0..z.len()).collect()),
         (&tsne_path, "t-SNE", ("t-SNE 1", "t-SNE 2"), tsne::project_2d(&kept, &entries), keep.clone()),
     ];

@@ -418,8 +418,8 @@ pub fn heatmap(path: &Path, title: &str, rows: &[String], columns: &[String], co
             let total: usize = counts[r].iter().sum();
             root.draw(&Text::new(name.clone(), (16, y + ch / 2 - 8), ("sans-serif", 16).into_font()))
                 .map_err(plot_error)?;
-            for c in 0..nc {
-                let share = counts[r][c] as f64 / total.max(1) as f64;
+            for (c, &count) in counts[r].iter().enumerate() {
+                let share = count as f64 / total.max(1) as f64;
                 let shade = (255.0 * (1.0 - 0.85 * share)) as u8;
                 let x = left + c as i32 * cw;
                 let cell = [(x, y), (x + cw - 2, y + ch - 2)];
