@@ -10,6 +10,7 @@ pub mod cli;
 pub mod config;
 pub mod device;
 pub mod env;
+pub mod fault;
 pub mod io;
 pub mod model;
 pub mod python;

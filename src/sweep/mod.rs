@@ -65,7 +65,15 @@ pub fn parse_seeds(text: &str) -> Result<Vec<u64>> {
         }
         return Ok((a..b).collect());
     }
-    text.split(',').map(parse).collect()
+    // A seed named twice would be two runs writing one folder.
+    let mut seeds: Vec<u64> = Vec::new();
+    for seed in text.split(',').map(parse) {
+        let seed = seed?;
+        if !seeds.contains(&seed) {
+            seeds.push(seed);
+        }
+    }
+    Ok(seeds)
 }
 
 impl SweepSpec {
@@ -240,6 +248,10 @@ pub(crate) fn log_path(dir: &Path) -> PathBuf {
 
 /// What to do with the folder `dir` for a run of `config` on `scenario`.
 pub(crate) fn todo(dir: &Path, scenario: &Scenario, config: &TrainConfig) -> Result<Todo> {
+    // A folder a run is still writing is never planned over, whatever is in it.
+    if crate::train::run_lock::holder(dir).is_some() {
+        bail!("{}", crate::train::run_lock::in_use(dir));
+    }
     if !dir.join("config.toml").exists() {
         return Ok(Todo::Fresh);
     }
@@ -260,7 +272,7 @@ pub(crate) fn todo(dir: &Path, scenario: &Scenario, config: &TrainConfig) -> Res
             if differing.is_empty() { "the scenario's environment".to_string() } else { differing.join("; ") }
         );
     }
-    if !checkpoint::meta_path(dir).exists() {
+    if !checkpoint::exists(dir) {
         // Stopped before its first checkpoint: nothing to resume from, so it starts over.
         for file in ["config.toml", "train.csv", "eval.csv"] {
             let _ = std::fs::remove_file(dir.join(file));
@@ -281,5 +293,6 @@ mod tests {
         assert_eq!(parse_seeds("4,7").unwrap(), vec![4, 7]);
         assert!(parse_seeds("3..3").unwrap_err().to_string().contains("empty range"));
         assert!(parse_seeds("a").is_err());
+        assert_eq!(parse_seeds("0,0,3,0").unwrap(), vec![0, 3], "each seed once");
     }
 }

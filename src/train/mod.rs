@@ -14,6 +14,7 @@ pub mod ppo;
 pub mod qlearn;
 pub mod replay;
 pub mod rollout;
+pub mod run_lock;
 pub mod transitions;
 
 use std::path::{Path, PathBuf};
@@ -474,9 +475,13 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     // Each branch resolves the device before it writes `config.toml`, so a device that cannot
     // be had leaves no run folder behind and is never recorded; it resolves before libtorch
     // first looks for CUDA, which seeding does (see `device`).
-    let (dir, run, resumed, device) = match start {
+    let (dir, run, resumed, device, _lock) = match start {
         Start::Fresh { dir, run } => {
             let run = *run;
+            run.validate()?;
+            let device = run.train.device.resolve()?;
+            // Taken before anything in the folder is looked at or written, and held to the end.
+            let lock = run_lock::acquire(&dir)?;
             if dir.join("config.toml").exists() {
                 bail!(
                     "run folder {} already exists: continue it with --resume {}, or name another with --run-dir",
@@ -484,22 +489,42 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
                     dir.display()
                 );
             }
-            run.validate()?;
-            let device = run.train.device.resolve()?;
             crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
-            (dir, run, None, device)
+            (dir, run, None, device, lock)
         }
         Start::Resume { dir, total_steps, device } => {
+            if !dir.join("config.toml").is_file() {
+                bail!(
+                    "{} is not a run folder (no config.toml): start one with `cos-grf train SCENARIO`",
+                    dir.display()
+                );
+            }
+            let lock = run_lock::acquire(&dir)?;
             let mut run = RunConfig::read(&dir)?;
-            let meta = checkpoint::load_meta(&dir)?;
             run.train.total_steps = total_steps.unwrap_or(run.train.total_steps);
             run.train.device = device.unwrap_or(run.train.device);
             run.validate()?;
             let resolved = run.train.device.resolve()?;
+            let meta = if checkpoint::exists(&dir) {
+                Some(checkpoint::load_meta(&dir)?)
+            } else {
+                // Stopped before its first checkpoint: nothing in the folder is worth keeping.
+                eprintln!(
+                    "{} has no checkpoint yet (its run stopped before the first): starting it again from step 0",
+                    dir.display()
+                );
+                for file in ["train.csv", "eval.csv", "eval_greedy.csv", "eval_sampled.csv"] {
+                    let _ = std::fs::remove_file(dir.join(file));
+                }
+                None
+            };
+            if let Some(done) = meta.as_ref().filter(|m| m.update >= run.train.total_updates()) {
+                return already_done(&dir, &run, done);
+            }
             if total_steps.is_some() || device.is_some() {
                 crate::io::write_atomic(&dir.join("config.toml"), toml::to_string(&run)?.as_bytes())?;
             }
-            (dir, run, Some(meta), resolved)
+            (dir, run, meta, resolved, lock)
         }
     };
     let config = &run.train;
@@ -637,6 +662,23 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     }
     progress.finish_and_clear();
     Ok(RunSummary { dir, meta, last_evals: evals.iter().filter_map(|log| log.rows.last().cloned()).collect() })
+}
+
+/// A resumed run that has already trained its total: it says so, and its checkpoint says it
+/// is finished (a sweep then leaves it alone).
+fn already_done(dir: &Path, run: &RunConfig, meta: &CheckpointMeta) -> Result<RunSummary> {
+    eprintln!(
+        "{} has trained {} steps, at or past its total of {}: nothing to do (give a larger --steps to train on)",
+        dir.display(),
+        meta.step,
+        run.train.total_steps
+    );
+    let meta = if meta.finished { meta.clone() } else { checkpoint::mark_finished(dir)? };
+    let last_evals = evaluation::eval_files(&run.train)
+        .into_iter()
+        .filter_map(|(name, _)| read_csv::<EvalRow>(&dir.join(name)).ok()?.pop())
+        .collect();
+    Ok(RunSummary { dir: dir.to_path_buf(), meta, last_evals })
 }
 
 /// Ends a run on a stop signal: the checkpoint of the last finished update (its CSV rows are
