@@ -564,7 +564,9 @@ fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
     // Every play of the episodes draws the same action noise, whatever the groups.
     let play = |groups, spec: &train::evaluation::EpisodeSpec| {
         crate::seeding::seed_torch(run.train.eval_seed, crate::seeding::Stream::EvalActions, 0);
-        train::evaluation::run_episodes_with_groups(&scenario, &learner.policy, &run.train, spec, groups)
+        let played = train::evaluation::run_episodes_with_groups(&scenario, &learner.policy, &run.train, spec, groups)?;
+        train::evaluation::warn_of_losses(played.lost_episodes);
+        anyhow::Ok(played.episodes)
     };
     let actions = if greedy { "greedy" } else { "sampled" };
     let what = format!("{} on {} after {} steps", meta.variant.name(), scenario.name, meta.step);

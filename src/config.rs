@@ -257,6 +257,10 @@ pub struct TrainConfig {
     /// GRF: a worker that takes longer than this (seconds) over one batch step is killed and
     /// replaced.
     pub worker_timeout_s: f64,
+    /// GRF: a worker lost this many times in a row (no good step between) stops the run, with
+    /// the checkpoint of its last finished update and the worker's last stderr lines, instead of
+    /// being replaced again.
+    pub max_worker_losses: u32,
 
     // PPO (common MAPPO practice).
     pub gamma: f64,
@@ -505,6 +509,7 @@ impl Default for TrainConfig {
             device: DeviceChoice::Auto,
             workers: 0,
             worker_timeout_s: 60.0,
+            max_worker_losses: 5,
             gamma: 0.99,
             gae_lambda: 0.95,
             clip: 0.2,
@@ -698,8 +703,16 @@ impl TrainConfig {
     /// never reads (MAPPO has no codebook and no GCP, so their settings, and their defaults of
     /// other versions, say nothing about it). Runs that agree here are comparable.
     pub fn learning_settings(&self) -> Result<toml::Table> {
-        const HOW_IT_RUNS: [&str; 7] =
-            ["threads", "update_threads", "device", "workers", "worker_timeout_s", "checkpoint_interval", "eval_both"];
+        const HOW_IT_RUNS: [&str; 8] = [
+            "threads",
+            "update_threads",
+            "device",
+            "workers",
+            "worker_timeout_s",
+            "max_worker_losses",
+            "checkpoint_interval",
+            "eval_both",
+        ];
         const VQ_ONLY: [&str; 24] = [
             "vq_lr",
             "vq_weight_decay",
@@ -890,6 +903,16 @@ impl TrainConfig {
             self.update_threads
         );
         ensure!(self.workers <= 256, "train.workers = {}: at most 256 (0 means four per core)", self.workers);
+        ensure!(
+            self.num_envs <= 4096,
+            "train.num_envs = {}: at most 4096 environments stepped together",
+            self.num_envs
+        );
+        ensure!(
+            self.eval_episodes > 0,
+            "train.eval_episodes must be positive (an evaluation of no episodes says nothing)"
+        );
+        ensure!(self.max_worker_losses > 0, "train.max_worker_losses must be positive");
         ensure!(
             self.worker_timeout_s.is_finite() && self.worker_timeout_s >= 1.0,
             "train.worker_timeout_s = {}: must be at least 1 second",
@@ -1172,6 +1195,9 @@ mod tests {
             ("vq_split_coef", "nan"),
             ("vq_consistency_coef", "-0.5"),
             ("eval_interval", "0"),
+            ("eval_episodes", "0"),
+            ("num_envs", "100000"),
+            ("max_worker_losses", "0"),
             ("checkpoint_interval", "0"),
             ("gcp_hidden", "0"),
             ("critic_hidden", "0"),

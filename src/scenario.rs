@@ -42,6 +42,9 @@ impl GrfConfig {
         if self.representation != "simple115v2" {
             bail!("env.representation = {:?}: only \"simple115v2\" is supported", self.representation);
         }
+        if self.episode_limit == 0 {
+            bail!("env.episode_limit = 0: an episode must last at least one step (the academy scenarios end at 401)");
+        }
         Ok(())
     }
 }

@@ -1,7 +1,8 @@
 //! Stopping a run from the keyboard or a scheduler: the first SIGINT or SIGTERM asks the trainer
 //! to stop after the step in hand (it then writes its checkpoint and CSV rows, names the
 //! `--resume` command and exits 130 or 143); a second SIGINT exits at once. Engine workers ignore
-//! SIGINT, which a terminal sends to the whole foreground process group: the trainer stops them.
+//! both, which a terminal (SIGINT) and a scheduler (SIGTERM: Slurm, systemd) send to the whole
+//! process group: the trainer stops them, and never replaces a worker once a stop is asked for.
 
 use std::sync::atomic::{AtomicI32, Ordering};
 
@@ -32,11 +33,13 @@ pub fn install() {
     }
 }
 
-/// For engine workers: SIGINT is the trainer's to act on.
-pub fn ignore_interrupts() {
-    // SAFETY: setting a signal's disposition to ignored.
+/// For engine workers: SIGINT and SIGTERM are the trainer's to act on (a worker also dies with
+/// its trainer, see `env::grf::worker`).
+pub fn ignore_stop_signals() {
+    // SAFETY: setting signals' dispositions to ignored.
     unsafe {
         libc::signal(libc::SIGINT, libc::SIG_IGN);
+        libc::signal(libc::SIGTERM, libc::SIG_IGN);
     }
 }
 

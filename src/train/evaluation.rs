@@ -35,10 +35,18 @@ pub fn evaluate(
     step: u64,
     greedy: bool,
 ) -> Result<EvalRow> {
-    let run = || run_episodes(scenario, policy, config, config.eval_episodes, greedy, step, false);
+    let spec = EpisodeSpec { episodes: config.eval_episodes, greedy, step, trace: false };
+    let run = || run_episodes_with_groups(scenario, policy, config, &spec, GroupChoice::Learned);
     // A greedy evaluation draws no random numbers: it leaves the training stream alone.
-    let episodes = if greedy { run()? } else { seeding::on_eval_actions(config.eval_seed, run)? };
-    Ok(summarise(step, &stats(&episodes), greedy))
+    let played = if greedy { run()? } else { seeding::on_eval_actions(config.eval_seed, run)? };
+    Ok(EvalRow { lost_episodes: played.lost_episodes, ..summarise(step, &stats(&played.episodes), greedy) })
+}
+
+/// Evaluation episodes, and how many a lost worker took with it (they were played again from
+/// other starting states: the evaluation is then not on its usual episodes).
+pub struct Played {
+    pub episodes: Vec<Evaluated>,
+    pub lost_episodes: u64,
 }
 
 /// The file of a run's evaluations with greedy (or sampled) actions: `eval.csv` for the run's
@@ -78,13 +86,20 @@ pub fn run_episodes(
     step: u64,
     trace: bool,
 ) -> Result<Vec<Evaluated>> {
-    run_episodes_with_groups(
-        scenario,
-        policy,
-        config,
-        &EpisodeSpec { episodes, greedy, step, trace },
-        GroupChoice::Learned,
-    )
+    let spec = EpisodeSpec { episodes, greedy, step, trace };
+    let played = run_episodes_with_groups(scenario, policy, config, &spec, GroupChoice::Learned)?;
+    warn_of_losses(played.lost_episodes);
+    Ok(played.episodes)
+}
+
+/// Says on stderr that an evaluation lost episodes with a worker, if it did.
+pub fn warn_of_losses(lost: u64) {
+    if lost > 0 {
+        eprintln!(
+            "warning: {lost} evaluation episodes were lost with a worker and played again from other starting states: \
+             this evaluation is not on its usual episodes"
+        );
+    }
 }
 
 /// What [`run_episodes`] plays: how many episodes, greedy or sampled, as at which step of
@@ -105,7 +120,7 @@ pub fn run_episodes_with_groups(
     config: &TrainConfig,
     spec: &EpisodeSpec,
     groups: GroupChoice,
-) -> Result<Vec<Evaluated>> {
+) -> Result<Played> {
     let env = eval_env(scenario, spec.episodes, config.eval_seed, &Hosting::of(config, None))?;
     let info = env.info().clone();
     let mut runner = Runner::new(env, policy, config.context_length as i64)?;
@@ -113,7 +128,8 @@ pub fn run_episodes_with_groups(
     let scene = |obs: &[f32]| scene_of(&scenario.env, &info, obs);
     let scene: Option<crate::env::scene::SceneOf<'_>> = if spec.trace { Some(&scene) } else { None };
     let acting = Acting { groups, ..policy.acting(spec.step, config).for_evaluation() };
-    runner.evaluate(policy, spec.episodes, acting, spec.greedy, scene)
+    let episodes = runner.evaluate(policy, spec.episodes, acting, spec.greedy, scene)?;
+    Ok(Played { episodes, lost_episodes: runner.env.health().dropped_episodes })
 }
 
 /// `episodes` episodes of uniformly random actions on the evaluation environments of `seed`:

@@ -203,6 +203,9 @@ pub struct EvalRow {
     pub goals_for_mean: Option<f64>,
     pub goals_against_mean: Option<f64>,
     pub greedy: bool,
+    /// Episodes a lost worker took with it (GRF; they were played again from other starting
+    /// states, so this row is not on the evaluation's usual episodes when it is above 0).
+    pub lost_episodes: u64,
 }
 
 impl EvalRow {
@@ -248,6 +251,7 @@ pub fn summarise(step: u64, episodes: &[EpisodeStats], greedy: bool) -> EvalRow 
         goals_for_mean: mean_score(episodes, |s| s.goals_for),
         goals_against_mean: mean_score(episodes, |s| s.goals_against),
         greedy,
+        lost_episodes: 0,
     }
 }
 
@@ -264,17 +268,27 @@ pub struct Hosting {
     pub workers: usize,
     /// A worker silent for longer than this over one step is replaced; 0: the default.
     pub timeout_s: f64,
+    /// Losses of one worker in a row that end the batch; 0: the default.
+    pub max_losses: u32,
     /// Where the workers' stderr is appended.
     pub log: Option<PathBuf>,
 }
 
 impl Hosting {
     pub fn of(config: &TrainConfig, log: Option<PathBuf>) -> Hosting {
-        Hosting { workers: config.workers, timeout_s: config.worker_timeout_s, log }
+        Hosting {
+            workers: config.workers,
+            timeout_s: config.worker_timeout_s,
+            max_losses: config.max_worker_losses,
+            log,
+        }
     }
 
     fn placement(&self) -> Placement {
         let mut options = PoolOptions { log: self.log.clone(), ..PoolOptions::default() };
+        if self.max_losses > 0 {
+            options.max_consecutive_losses = self.max_losses;
+        }
         if self.timeout_s > 0.0 {
             options.step_timeout = std::time::Duration::from_secs_f64(self.timeout_s);
         }
@@ -600,7 +614,10 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
                 let signal = crate::stop::requested().unwrap_or(libc::SIGINT);
                 return Err(stop_run(&dir, &learner, &meta, &progress, signal));
             }
-            other => other?,
+            // The environments failed (an engine's exception, a worker lost too often): the
+            // learner is as its last update left it, and that is worth keeping.
+            Err(e) => return Err(fail_run(&dir, &learner, &meta, &progress, e)),
+            Ok(collected) => collected,
         };
         let collect_s = update_started.elapsed().as_secs_f64();
         // The environments wait during the update (GRF's engines sit idle in their workers), so
@@ -638,7 +655,27 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         let last = meta.update == total_updates;
         if meta.step >= next_eval || last {
             for log in &mut evals {
-                let eval = evaluate(&run.scenario, &learner.policy, config, meta.step, log.greedy)?;
+                let eval = match evaluate(&run.scenario, &learner.policy, config, meta.step, log.greedy) {
+                    Ok(eval) => eval,
+                    // Stopped or failed while evaluating: the update itself is finished and in
+                    // train.csv, so the checkpoint is of it (this evaluation is not redone).
+                    Err(e) if e.is::<crate::stop::Interrupted>() => {
+                        let signal = crate::stop::requested().unwrap_or(libc::SIGINT);
+                        return Err(stop_run(&dir, &learner, &meta, &progress, signal));
+                    }
+                    Err(e) => return Err(fail_run(&dir, &learner, &meta, &progress, e)),
+                };
+                if eval.lost_episodes > 0 {
+                    let warning = format!(
+                        "warning: the evaluation at step {} lost {} episodes with a worker (replaced on other starting \
+                         states; flagged in its lost_episodes column)",
+                        eval.step, eval.lost_episodes
+                    );
+                    match progress.is_hidden() {
+                        false => progress.println(warning),
+                        true => eprintln!("{warning}"),
+                    }
+                }
                 let actions = if log.greedy { "greedy" } else { "sampled" };
                 let line = format!("step {:>9}  eval ({actions}): {}", eval.step, eval.describe());
                 // Off a terminal the bar hides itself; the evaluation lines still belong in the log.
@@ -706,6 +743,31 @@ fn stop_run(
         ),
     }
     .into()
+}
+
+/// Ends a run whose environments failed: the checkpoint of the last finished update, and the
+/// error with the command that continues once its cause is mended.
+fn fail_run(
+    dir: &Path,
+    learner: &Learner,
+    meta: &CheckpointMeta,
+    progress: &indicatif::ProgressBar,
+    error: anyhow::Error,
+) -> anyhow::Error {
+    progress.finish_and_clear();
+    let meta = CheckpointMeta { finished: false, ..meta.clone() };
+    match checkpoint::save(dir, &learner.vs, learner.extra_state(), &meta) {
+        Ok(()) => error.context(format!(
+            "the run stopped at step {} (update {}), its checkpoint written; once the cause is mended, continue with: \
+             cos-grf train --resume {}",
+            meta.step,
+            meta.update,
+            dir.display()
+        )),
+        Err(save) => {
+            error.context(format!("the run stopped, and its checkpoint could not be written either: {save:#}"))
+        }
+    }
 }
 
 /// The progress bar's message: the last rollout's episodes and the speed.

@@ -536,6 +536,9 @@ impl<E: VecEnv> Runner<E> {
             let mut kl: Vec<(f64, usize)> = vec![(0.0, 0); envs];
             let mut done = Vec::with_capacity(episodes);
             while !quota.full() {
+                if crate::stop::requested().is_some() {
+                    return Err(crate::stop::Interrupted.into());
+                }
                 let (obs, _) = self.observe();
                 let noise = (!greedy).then(|| self.action_noise(&[]));
                 let step = self.policy_step(policy, &obs, &Rows::All, acting, noise.as_ref(), None);

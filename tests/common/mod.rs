@@ -23,11 +23,22 @@ pub fn train_then_signal(
     signal: i32,
     deadline: Duration,
 ) -> (Output, Vec<u32>) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_cos-grf"))
-        .arg("train")
+    let mut full: Vec<String> = std::iter::once("train").chain(args.iter().copied()).map(String::from).collect();
+    full.extend(["--run-dir".to_string(), dir.display().to_string()]);
+    command_then_signal(Command::new(env!("CARGO_BIN_EXE_cos-grf")), &full, dir, rows, signal, deadline)
+}
+
+/// [`train_then_signal`] for a prepared `command` (its environment set) with all of its `args`.
+pub fn command_then_signal(
+    mut command: Command,
+    args: &[String],
+    dir: &Path,
+    rows: usize,
+    signal: i32,
+    deadline: Duration,
+) -> (Output, Vec<u32>) {
+    let mut child = command
         .args(args)
-        .arg("--run-dir")
-        .arg(dir)
         .process_group(0)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

@@ -98,6 +98,8 @@ pub struct GrfVecEnv {
     health: Health,
     /// The last error a lost worker reported, for the log.
     last_loss: Option<String>,
+    /// Per worker, how many times in a row it was lost (a good reply sets it back to 0).
+    losses_in_a_row: Vec<u32>,
     /// Outcomes not yet taken by `receive`: in-process parts run as they are sent, and a worker
     /// that cannot be written to is lost at once.
     settled: Vec<(usize, Outcome)>,
@@ -135,6 +137,7 @@ impl GrfVecEnv {
             score: vec![Score::default(); num_envs],
             health: Health::default(),
             last_loss: None,
+            losses_in_a_row: Vec::new(),
             settled: Vec::new(),
         })
     }
@@ -221,13 +224,40 @@ impl GrfVecEnv {
     }
 
     /// What part `w`'s outcome amounts to; a lost worker is replaced and its environments reset.
+    /// What part `w`'s outcome amounts to; a lost worker is replaced and its environments reset,
+    /// unless a stop was asked for (the workers died with the process group, and the trainer is
+    /// ending) or it was lost too many times in a row.
     fn part(&mut self, w: usize, outcome: Outcome) -> Result<Part> {
         let range = self.range(w);
+        if self.losses_in_a_row.len() <= w {
+            self.losses_in_a_row.resize(w + 1, 0);
+        }
+        let outcome = match outcome {
+            Outcome::Done(Reply::Batch(step)) if !step.has_shape(range.len(), self.info.n_agents) => {
+                let Backend::Workers { pool, .. } = &mut self.backend else {
+                    bail!("the engines answered with arrays of the wrong sizes")
+                };
+                Outcome::Lost(pool.lose(w, "it answered with arrays of the wrong sizes"))
+            }
+            other => other,
+        };
         let (reply, lost) = match outcome {
-            Outcome::Done(reply) => (reply, false),
+            Outcome::Done(reply) => {
+                self.losses_in_a_row[w] = 0;
+                (reply, false)
+            }
             Outcome::Lost(why) => {
+                if crate::stop::requested().is_some() {
+                    return Err(crate::stop::Interrupted.into());
+                }
                 self.health.restarts += 1;
                 self.health.dropped_episodes += range.len() as u64;
+                self.losses_in_a_row[w] += 1;
+                let Backend::Workers { pool, .. } = &mut self.backend else { unreachable!("only workers are lost") };
+                let limit = pool.max_consecutive_losses();
+                if self.losses_in_a_row[w] >= limit {
+                    bail!("worker {w} was lost {limit} times in a row, the last time: {why}");
+                }
                 self.last_loss = Some(why);
                 let seeds = self.reset_seeds(range.clone());
                 let Backend::Workers { pool, .. } = &mut self.backend else { unreachable!("only workers are lost") };
@@ -236,7 +266,7 @@ impl GrfVecEnv {
         };
         match reply {
             Reply::Batch(step) if step.has_shape(range.len(), self.info.n_agents) => Ok(Part { range, step, lost }),
-            Reply::Batch(_) => bail!("worker {w} answered with arrays of the wrong sizes"),
+            Reply::Batch(_) => bail!("worker {w}'s replacement answered with arrays of the wrong sizes"),
             Reply::Failed { message } => bail!("the gfootball engine failed: {message}"),
         }
     }

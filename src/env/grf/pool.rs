@@ -2,10 +2,12 @@
 //! no engine waits for another), noticing a worker that died or hangs, and killing them all on
 //! drop.
 
-use std::io::{BufReader, BufWriter};
+use std::collections::VecDeque;
+use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::PathBuf;
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc::{channel, Receiver, RecvTimeoutError, Sender};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -24,8 +26,13 @@ pub struct PoolOptions {
     pub step_timeout: Duration,
     /// Time a new worker has to build its engines and answer its first reset.
     pub start_timeout: Duration,
-    /// Where the workers' stderr goes (appended); none: discarded.
+    /// Where the workers' stderr goes (appended); none: only its last lines are kept, for the
+    /// message of a lost worker.
     pub log: Option<PathBuf>,
+    /// A worker lost this many times in a row (no good reply between) ends the batch with an
+    /// error instead of being replaced again: one that fails at every step would otherwise
+    /// keep a run going with every episode dropped.
+    pub max_consecutive_losses: u32,
 }
 
 impl Default for PoolOptions {
@@ -35,6 +42,7 @@ impl Default for PoolOptions {
             step_timeout: Duration::from_secs(60),
             start_timeout: Duration::from_secs(180),
             log: None,
+            max_consecutive_losses: 5,
         }
     }
 }
@@ -55,7 +63,12 @@ struct Worker {
     /// When the reply to the request in flight is due, and the time it was given; none: nothing
     /// in flight.
     due: Option<(Instant, Duration)>,
+    /// The last lines the worker wrote to stderr.
+    stderr_tail: Arc<Mutex<VecDeque<String>>>,
 }
+
+/// Lines of a worker's stderr kept for the message that reports its loss.
+const STDERR_TAIL: usize = 12;
 
 type Message = (usize, u64, Result<Option<Reply>>);
 
@@ -100,23 +113,41 @@ impl WorkerPool {
             Some(exe) => exe.clone(),
             None => std::env::current_exe().context("cannot find the cos-grf executable to start workers")?,
         };
-        let stderr = match &self.options.log {
-            Some(path) => Stdio::from(
+        let mut log = match &self.options.log {
+            Some(path) => Some(
                 std::fs::OpenOptions::new()
                     .create(true)
                     .append(true)
                     .open(path)
                     .with_context(|| format!("cannot open the worker log {}", path.display()))?,
             ),
-            None => Stdio::null(),
+            None => None,
         };
         let mut child = Command::new(&exe)
             .args(worker_args(&self.config, envs)?)
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
-            .stderr(stderr)
+            .stderr(Stdio::piped())
             .spawn()
             .with_context(|| format!("cannot start worker {index} ({})", exe.display()))?;
+        // Its stderr to the log (if any), its last lines kept for the report of its loss.
+        let stderr_tail = Arc::new(Mutex::new(VecDeque::new()));
+        let (stderr, tail) = (child.stderr.take().expect("piped"), stderr_tail.clone());
+        std::thread::Builder::new()
+            .name(format!("grf-worker-{index}-stderr"))
+            .spawn(move || {
+                for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                    if let Some(log) = log.as_mut() {
+                        let _ = writeln!(log, "{line}");
+                    }
+                    let mut tail = tail.lock().unwrap_or_else(|e| e.into_inner());
+                    if tail.len() == STDERR_TAIL {
+                        tail.pop_front();
+                    }
+                    tail.push_back(line);
+                }
+            })
+            .context("cannot start a worker stderr thread")?;
         let stdout = child.stdout.take().expect("piped");
         let stdin = BufWriter::new(child.stdin.take().expect("piped"));
         let sender = self.sender.clone();
@@ -133,7 +164,7 @@ impl WorkerPool {
                 }
             })
             .context("cannot start a worker reader thread")?;
-        Ok(Worker { child, stdin, generation, envs, due: None })
+        Ok(Worker { child, stdin, generation, envs, due: None, stderr_tail })
     }
 
     /// Sends `request` to worker `w`, which must have none in flight; its reply is owed within
@@ -261,6 +292,11 @@ impl WorkerPool {
         outcomes
     }
 
+    /// Takes worker `w` as lost for `why` (it is killed; [`restart`](Self::restart) replaces it).
+    pub fn lose(&mut self, w: usize, why: &str) -> String {
+        self.kill(w, why)
+    }
+
     /// Kills worker `w` and reaps it; returns a description of what happened to it.
     fn kill(&mut self, w: usize, why: &str) -> String {
         let worker = &mut self.workers[w];
@@ -268,7 +304,20 @@ impl WorkerPool {
         worker.due = None;
         let status = worker.child.wait().map(|s| s.to_string()).unwrap_or_else(|e| e.to_string());
         worker.generation += 1;
-        format!("worker {w} (pid {}) was lost: {why}; {status}", worker.child.id())
+        // The stderr thread reads until the pipe closes: give it a moment to take the last lines.
+        std::thread::sleep(Duration::from_millis(50));
+        let tail: Vec<String> = worker.stderr_tail.lock().unwrap_or_else(|e| e.into_inner()).iter().cloned().collect();
+        let last = if tail.is_empty() {
+            String::new()
+        } else {
+            format!("; its last stderr lines:\n    {}", tail.join("\n    "))
+        };
+        format!("worker {w} (pid {}) was lost: {why}; {status}{last}", worker.child.id())
+    }
+
+    /// How many times in a row a worker may be lost before the batch gives up on it.
+    pub fn max_consecutive_losses(&self) -> u32 {
+        self.options.max_consecutive_losses
     }
 
     /// Replaces worker `w` (already killed by [`round`](Self::round)) and resets its

@@ -14,8 +14,9 @@ use crate::scenario::GrfConfig;
 /// Serves requests until the trainer closes stdin. Python and the engine may print whatever
 /// they like: stdout is moved to stderr first, and the protocol keeps the original stdout.
 pub fn serve(config: &GrfConfig, envs: usize) -> Result<()> {
-    // A terminal's Ctrl-C reaches the whole process group: the trainer decides what it means.
-    crate::stop::ignore_interrupts();
+    // A terminal's Ctrl-C and a scheduler's SIGTERM reach the whole process group: the trainer
+    // decides what they mean.
+    crate::stop::ignore_stop_signals();
     let protocol_out = detach_stdout()?;
     die_with_parent();
     let mut output = BufWriter::new(protocol_out);

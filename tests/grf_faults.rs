@@ -1,0 +1,141 @@
+//! Broken GRF workers, played by a stand-in that speaks the worker protocol with no engine
+//! behind it (`tests/fixtures/fake_grf_worker.py`, through the worker-executable override): a
+//! run replaces a worker that misbehaves once and says so, stops with its checkpoint and the
+//! worker's last stderr lines when one keeps failing, and on a scheduler's SIGTERM to its whole
+//! process group stops in time without replacing the workers that died with the group.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn fake_worker() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fake_grf_worker.py")
+}
+
+fn fresh_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cos-grf-grf-faults-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("state")).unwrap();
+    dir
+}
+
+/// 3vs1 on two environments in one (fake) worker: 40 steps an update, `updates` updates.
+fn args(dir: &Path, updates: u64) -> Vec<String> {
+    let sets = [
+        "num_envs=2",
+        "workers=1",
+        "rollout_length=20",
+        "epochs=1",
+        "minibatches=1",
+        "worker_timeout_s=1",
+        "eval_episodes=2",
+        "checkpoint_interval=1",
+        "update_threads=1",
+    ];
+    let mut args: Vec<String> =
+        ["train", "3vs1", "--variant", "mappo", "--quiet"].iter().map(|s| s.to_string()).collect();
+    for set in sets {
+        args.extend(["--set".to_string(), set.to_string()]);
+    }
+    args.extend([
+        "--steps".into(),
+        (40 * updates).to_string(),
+        "--run-dir".into(),
+        dir.join("run").display().to_string(),
+    ]);
+    args
+}
+
+fn command(dir: &Path, mode: &str, good_steps: usize) -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_cos-grf"));
+    command
+        .env("COS_GRF_WORKER_EXE", fake_worker())
+        .env("FAKE_WORKER_MODE", mode)
+        .env("FAKE_WORKER_GOOD_STEPS", good_steps.to_string())
+        .env("FAKE_WORKER_STATE", dir.join("state"));
+    command
+}
+
+fn run(dir: &Path, mode: &str, good_steps: usize, updates: u64) -> Output {
+    command(dir, mode, good_steps).args(args(dir, updates)).output().unwrap()
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+/// The last train.csv row's value in `column`.
+fn last(dir: &Path, column: &str) -> String {
+    let text = std::fs::read_to_string(dir.join("run/train.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let row: Vec<&str> = text.lines().last().unwrap().split(',').collect();
+    row[header.iter().position(|h| *h == column).unwrap()].to_string()
+}
+
+#[test]
+fn a_worker_that_misbehaves_once_is_replaced_and_the_run_says_so() {
+    for mode in ["bad-tag", "wrong-sizes", "partial-hang"] {
+        let dir = fresh_dir(mode);
+        let out = run(&dir, mode, 5, 3);
+        assert!(out.status.success(), "{mode}: {}", text(&out.stderr));
+        assert_eq!(last(&dir, "worker_restarts"), "1", "{mode}");
+        assert_eq!(last(&dir, "dropped_episodes"), "2", "{mode}: the worker's two environments");
+        let log = std::fs::read_to_string(dir.join("run/workers.log")).unwrap();
+        assert!(log.contains(&format!("misbehaving ({mode})")), "{mode}: the worker's stderr is in workers.log");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[test]
+fn a_worker_that_keeps_failing_stops_the_run_with_its_checkpoint_and_last_words() {
+    let dir = fresh_dir("crash");
+    // One whole update (20 steps), then a crash at every step, replacement after replacement.
+    let out = run(&dir, "crash", 25, 3);
+    let said = text(&out.stderr);
+    assert!(!out.status.success());
+    assert!(said.contains("worker 0 was lost 5 times in a row"), "{said}");
+    assert!(said.contains("its last stderr lines") && said.contains("misbehaving (crash)"), "{said}");
+    assert!(said.contains("its checkpoint written") && said.contains("cos-grf train --resume"), "{said}");
+    let meta = cos_grf::train::checkpoint::load_meta(&dir.join("run")).unwrap();
+    assert_eq!((meta.update, meta.step, meta.finished), (1, 40, false));
+    assert_eq!(common::csv_rows(&dir.join("run/train.csv")).len(), 1);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_worker_that_exits_at_start_is_an_error_that_says_so() {
+    let dir = fresh_dir("exit");
+    let out = run(&dir, "exit-at-start", 0, 1);
+    let said = text(&out.stderr);
+    assert!(!out.status.success());
+    assert!(said.contains("failed to start") && said.contains("exiting at start"), "{said}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Slurm and systemd send SIGTERM to the whole process group: the workers die with it, the
+/// trainer replaces none of them and writes the checkpoint of its last finished update.
+#[test]
+fn sigterm_to_the_process_group_stops_in_time_without_replacing_workers() {
+    let dir = fresh_dir("sigterm");
+    let mut command = command(&dir, "good", 0);
+    command.env("FAKE_WORKER_DELAY", "0.02");
+    let args = args(&dir, 1000);
+    let run = dir.join("run");
+    let started = Instant::now();
+    let (out, children) = common::command_then_signal(command, &args, &run, 2, libc::SIGTERM, Duration::from_secs(60));
+    let said = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(143), "{said}");
+    assert!(said.contains("stopped by SIGTERM"), "{said}");
+    assert!(started.elapsed() < Duration::from_secs(60));
+    let rows = common::csv_rows(&run.join("train.csv"));
+    let meta = cos_grf::train::checkpoint::load_meta(&run).unwrap();
+    assert_eq!(meta.step.to_string(), rows.last().unwrap()[0], "the checkpoint is of the last row");
+    assert_eq!(last(&dir, "worker_restarts"), "0");
+    assert!(children.iter().all(|&pid| !common::alive(pid)), "no worker outlives the run");
+    // Every worker that ever started says so in workers.log: the one of the batch, no other.
+    let log = std::fs::read_to_string(run.join("workers.log")).unwrap();
+    assert_eq!(log.matches(": started").count(), 1, "a worker was replaced after the stop:\n{log}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
