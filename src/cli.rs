@@ -60,6 +60,10 @@ pub enum Command {
         /// With --ray: how many times a failed job is started again (resuming its checkpoint).
         #[arg(long, default_value_t = 1)]
         retries: usize,
+        /// With --ray: a file holding the cluster's token (Ray's token authentication); by default
+        /// RAY_AUTH_TOKEN or the file RAY_AUTH_TOKEN_PATH names, where set.
+        #[arg(long, value_name = "FILE", requires = "ray")]
+        ray_token_file: Option<PathBuf>,
     },
     /// Aggregate finished runs: end-step tables (CSV, Markdown), learning curves and group pictures (PNG).
     Report {
@@ -315,9 +319,27 @@ pub fn run(cli: Cli) -> Result<()> {
             Some(checkpoint) if !args.random => run_eval(&args, checkpoint),
             _ => run_random_eval(&args),
         },
-        Command::Sweep { scenario, variants, seeds, parallel, steps, set, out, device, ray, retries } => {
+        Command::Sweep {
+            scenario,
+            variants,
+            seeds,
+            parallel,
+            steps,
+            set,
+            out,
+            device,
+            ray,
+            retries,
+            ray_token_file,
+        } => {
             let seeds = crate::sweep::parse_seeds(&seeds)?;
-            let ray = ray.map(|address| crate::sweep::ray::RayOptions { address, retries });
+            let ray = match ray {
+                Some(address) => {
+                    let token = crate::sweep::ray::RayOptions::token_from(ray_token_file.as_deref())?;
+                    Some(crate::sweep::ray::RayOptions { address, retries, token })
+                }
+                None => None,
+            };
             crate::sweep::SweepSpec { scenario, variants, seeds, parallel, steps, sets: set, out, device, ray }.run()
         }
         Command::Report { dirs, out, vs, include_unfinished, greedy } => {

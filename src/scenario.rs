@@ -78,6 +78,23 @@ impl EnvConfig {
     }
 }
 
+/// A scenario's name (its file's stem) names run folders and report files: it must be one plain
+/// path component, so that nothing made from it lands outside the folder it is meant for.
+pub fn check_name(name: &str) -> Result<()> {
+    let plain = !name.is_empty()
+        && name != "."
+        && name != ".."
+        && !name.contains(['/', '\\'])
+        && !name.chars().any(char::is_control);
+    if !plain {
+        bail!(
+            "scenario name {name:?} cannot name a folder or file: rename the scenario file (letters, digits, '-', '_' \
+             and '.' make a safe name; not '..', '/' or control characters)"
+        );
+    }
+    Ok(())
+}
+
 /// A scenario file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -122,6 +139,7 @@ impl Scenario {
 
     /// Parses and validates the text of a scenario file.
     pub fn parse(name: &str, text: &str) -> Result<Scenario> {
+        check_name(name)?;
         let plain = |e: toml::de::Error| anyhow::anyhow!("{}", e.to_string().trim_end());
         let mut table: toml::Table = toml::from_str(text).map_err(plain)?;
         let mut scenario: Scenario = match table.get_mut("train") {
@@ -233,5 +251,24 @@ mod tests {
         let missing = format!("{:#}", Scenario::load("/nonexistent/x.toml").unwrap_err());
         assert!(missing.contains("cannot read scenario file /nonexistent/x.toml"), "{missing}");
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn names_that_would_leave_their_folder_are_refused() {
+        for name in ["..", ".", "", "a/b", "x\ny"] {
+            let err = Scenario::parse(
+                name,
+                "description = \"d\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"discrete\"\n",
+            );
+            assert!(err.unwrap_err().to_string().contains("cannot name a folder or file"), "{name:?}");
+        }
+        let dir = std::env::temp_dir().join(format!("cos-grf-names-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("...toml");
+        std::fs::write(&file, "description = \"d\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"discrete\"\n")
+            .unwrap();
+        let err = format!("{:#}", Scenario::load(file.to_str().unwrap()).unwrap_err());
+        assert!(err.contains("\"..\" cannot name a folder"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

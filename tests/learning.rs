@@ -387,6 +387,23 @@ fn checkpoint_round_trips(
     for (name, value) in &state {
         assert!(value.equal(&saved[name]), "{name} differs after loading");
     }
+    // The learner in hand saves, and a fresh one loads that: it is the saving learner again,
+    // parameters and training state alike.
+    let again = dir.join("round-trip");
+    let meta = checkpoint::load_meta(dir).unwrap();
+    checkpoint::save(&again, &learner.vs, learner.extra_state(), &meta).unwrap();
+    let mut reloaded = train::Learner::new(info, config, tch::Device::Cpu);
+    reloaded.load(&again, true).unwrap();
+    let ours: std::collections::HashMap<_, _> = learner.vs.variables().into_iter().collect();
+    for (name, value) in reloaded.vs.variables() {
+        assert!(value.equal(&ours[&name]), "{name}: the reloaded learner is not the one that saved");
+    }
+    let reloaded_state: std::collections::HashMap<_, _> = reloaded.extra_state().into_iter().collect();
+    assert_eq!(reloaded_state.len(), state.len());
+    for (name, value) in &reloaded_state {
+        assert!(value.equal(&state[name]), "{name}: the reloaded training state is not the saving learner's");
+    }
+    std::fs::remove_dir_all(&again).unwrap();
     state
 }
 
@@ -721,11 +738,17 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
     for (k, (name, run)) in cases.into_iter().enumerate() {
         let dir = temp_dir(&format!("variant-{k}"));
         let run_variant = run.train.variant;
+        let (scenario, config) = (run.scenario.clone(), run.train.clone());
         let summary = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true)
             .unwrap_or_else(|e| panic!("{name}: {e:#}"));
         let eval = summary.last_evals[0].clone();
         assert_eq!(eval.episodes, 8, "{name}");
-        assert!(eval.return_mean.is_finite() && (1.0..=25.0).contains(&eval.end_step_mean), "{name}: {eval:?}");
+        // The run's own last evaluation is its final checkpoint's: evaluated again from the
+        // file, the same row to the digit (return, end step, success, everything).
+        let mut learner = train::Learner::new(&summary.meta.env_info, &config, tch::Device::Cpu);
+        learner.load(&dir, false).unwrap();
+        let again = train::evaluate(&scenario, &learner.policy, &config, summary.meta.step, eval.greedy).unwrap();
+        assert_eq!(again, eval, "{name}: the checkpoint does not repeat the run's final evaluation");
         check_log(&name, run_variant, &dir);
         std::fs::remove_dir_all(dir).unwrap();
     }
@@ -779,7 +802,13 @@ fn a_run_moves_between_devices_through_its_checkpoint() {
     };
     let on_cpu = eval("cpu");
     assert!(on_cpu.contains("8 episodes"), "{on_cpu}");
-    assert_eq!(eval("auto"), on_cpu, "the same episodes whatever device evaluates");
+    let on_auto = eval("auto");
+    match cos_grf::device::cuda() {
+        // Here `auto` is the CPU: the same episodes to the digit.
+        cos_grf::device::Cuda::Unavailable(_) => assert_eq!(on_auto, on_cpu, "auto is the CPU here"),
+        // On a GPU the same episodes, but another device rounds otherwise: the count is the check.
+        cos_grf::device::Cuda::Ready { .. } => assert!(on_auto.contains("8 episodes"), "{on_auto}"),
+    }
 
     // A folder from a GPU host: evaluated here by default, resumed here with --device cpu.
     let config = run_dir.join("config.toml");

@@ -181,3 +181,34 @@ fn a_checkpoint_that_cannot_be_written_names_the_file_and_keeps_the_old_one() {
     no_temporaries(&dir);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A run folder's names come from its files: one crafted to climb out of `--out` is refused,
+/// and the report writes nothing outside `--out`.
+#[test]
+fn names_from_a_run_folder_never_lead_outside_the_report_folder() {
+    let root = fresh_dir("names");
+    let dir = root.join("runs/dcn-2/mappo/seed0");
+    assert!(run_train(&dir, 1, None).status.success());
+    let config = dir.join("config.toml");
+    let written = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, written.replace("scenario_name = \"dcn-2\"", "scenario_name = \"../../escaped\"")).unwrap();
+    let out = root.join("report");
+    let report = cos_grf(&["report", root.join("runs").to_str().unwrap(), "--out", out.to_str().unwrap()], None);
+    let said = format!("{}{}", text(&report.stdout), text(&report.stderr));
+    assert!(said.contains("cannot name a folder or file"), "{said}");
+    let escaped: Vec<_> = walk(&root).into_iter().filter(|p| p.to_string_lossy().contains("escaped")).collect();
+    assert!(escaped.is_empty(), "written outside --out: {escaped:?}");
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            found.extend(walk(&path));
+        }
+        found.push(path);
+    }
+    found
+}

@@ -163,7 +163,7 @@ fn walk(dir: &Path, found: &mut Vec<PathBuf>) -> Result<()> {
 
 fn read_run(dir: &Path, vs: Option<&str>, greedy: bool) -> Result<Run> {
     let config = RunConfig::read(dir)?;
-    let meta = checkpoint::exists(dir).then(|| checkpoint::load_meta(dir)).transpose()?;
+    let meta = checkpoint::exists(dir).then(|| checkpoint::described(dir)).transpose()?;
     let evals = read_csv::<EvalRow>(&dir.join(eval_file(dir, &config.train, greedy)?))?;
     let n_agents = config.scenario.env.info().n_agents;
     let vs = vs.map(|key| key_value(&config, key, n_agents)).transpose()?;

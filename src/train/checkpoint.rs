@@ -205,6 +205,18 @@ pub fn load_meta(dir: &Path) -> Result<CheckpointMeta> {
     Ok(meta)
 }
 
+/// Where training stood by the latest description (else the previous one), without reading the
+/// tensors: for reports over run folders that keep only their descriptions and CSVs.
+pub fn described(dir: &Path) -> Result<CheckpointMeta> {
+    let path = [Pair::Latest, Pair::Previous].map(|p| p.description(dir)).into_iter().find(|p| p.exists());
+    let path =
+        path.with_context(|| format!("no checkpoint in {} (missing {})", dir.display(), meta_path(dir).display()))?;
+    let text = std::fs::read_to_string(&path)?;
+    let description: Description =
+        toml::from_str(&text).with_context(|| format!("unreadable checkpoint description {}", path.display()))?;
+    Ok(description.meta)
+}
+
 /// Marks the checkpoint a load would take as finished (its description rewritten, its tensors
 /// and digest kept); returns its meta.
 pub fn mark_finished(dir: &Path) -> Result<CheckpointMeta> {

@@ -85,6 +85,7 @@ impl RunConfig {
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("{} is not a run folder (no config.toml)", dir.display()))?;
         let mut run: RunConfig = toml::from_str(&text).with_context(|| format!("unreadable {}", path.display()))?;
+        crate::scenario::check_name(&run.scenario_name).with_context(|| format!("in {}", path.display()))?;
         run.scenario.name = run.scenario_name.clone();
         Ok(run)
     }
