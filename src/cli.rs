@@ -636,6 +636,7 @@ fn doctor() -> Result<()> {
         bail!("libtorch computed a wrong matmul ({sum})");
     }
     println!("libtorch: ok (intra-op threads: {})", tch::get_num_threads());
+    println!("openmp: {}", crate::threads::describe_wait_policy());
     println!("devices: {}", crate::device::describe());
     let facts = crate::python::describe()?;
     for (key, value) in &facts {

@@ -172,8 +172,10 @@ pub enum VqToken {
 pub enum VqPreset {
     /// The paper's settings as this project reads them (the defaults).
     Paper,
-    /// Normalised space, EMA k-means codebook with restarts, commitment 0.25 and the
-    /// assignment terms (`docs/method.md`, "Grouping").
+    /// The sphere inside the ball and the assignment terms, the paper's codebook loss and
+    /// commitment otherwise: what kept K groups in use without costing end steps where it was
+    /// measured (`docs/method.md`, "Grouping"; the EMA codebook, k-means start and commitment
+    /// 0.25 are options beside it).
     Grouped,
 }
 
@@ -195,10 +197,10 @@ impl VqPreset {
             ],
             VqPreset::Grouped => vec![
                 ("vq_space", "\"sphere\""),
-                ("codebook_update", "\"ema\""),
-                ("vq_init", "\"kmeans\""),
-                ("vq_dead_share", "0.01"),
-                ("vq_beta", "0.25"),
+                ("codebook_update", "\"gradient\""),
+                ("vq_init", "\"sample\""),
+                ("vq_dead_share", "0.0"),
+                ("vq_beta", "1.0"),
                 ("vq_usage_coef", "0.1"),
                 ("vq_split_coef", "0.1"),
                 ("vq_consistency_coef", "0.1"),

@@ -19,4 +19,5 @@ pub mod scenario;
 pub mod seeding;
 pub mod stop;
 pub mod sweep;
+pub mod threads;
 pub mod train;

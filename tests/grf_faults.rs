@@ -139,3 +139,32 @@ fn sigterm_to_the_process_group_stops_in_time_without_replacing_workers() {
     assert_eq!(log.matches(": started").count(), 1, "a worker was replaced after the stop:\n{log}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// libtorch's idle threads must not spin: the trainer runs with OpenMP's passive wait policy
+/// though nothing in its environment set it, and the workers it starts inherit it.
+#[test]
+fn the_trainer_and_its_workers_run_with_the_passive_openmp_wait_policy() {
+    let dir = fresh_dir("openmp");
+    let mut command = command(&dir, "good", 0);
+    command.env("FAKE_WORKER_DELAY", "0.02").env_remove("OMP_WAIT_POLICY");
+    let mut child = command
+        .args(args(&dir, 1000))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    while common::csv_rows(&dir.join("run/train.csv")).is_empty() {
+        assert!(started.elapsed() < Duration::from_secs(60), "no update written");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let environ = |pid: u32| std::fs::read(format!("/proc/{pid}/environ")).unwrap_or_default();
+    let passive = |pid: u32| environ(pid).split(|&b| b == 0).any(|v| v == b"OMP_WAIT_POLICY=PASSIVE");
+    assert!(passive(child.id()), "the trainer");
+    let workers = common::children_of(child.id());
+    assert!(!workers.is_empty() && workers.iter().all(|&w| passive(w)), "its workers {workers:?}");
+    // SAFETY: ending the child this test started.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    assert_eq!(child.wait().unwrap().code(), Some(143));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

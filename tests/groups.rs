@@ -118,12 +118,12 @@ fn a_vq_preset_expands_into_its_settings_and_named_keys_win() {
     let grouped = cos_grf(&["config", "dcn-4", "--set", "vq_preset=grouped"]);
     let said = text(&grouped.stdout);
     assert!(grouped.status.success(), "{}", text(&grouped.stderr));
-    for line in ["vq_space = \"sphere\"", "codebook_update = \"ema\"", "vq_init = \"kmeans\"", "vq_beta = 0.25"] {
+    for line in ["vq_space = \"sphere\"", "codebook_update = \"gradient\"", "vq_split_coef = 0.1", "vq_beta = 1.0"] {
         assert!(said.contains(line), "{line} missing from:\n{said}");
     }
     // The default is the paper's reading.
     let default = text(&cos_grf(&["config", "dcn-4"]).stdout);
-    assert!(default.contains("vq_space = \"raw\"") && default.contains("codebook_update = \"gradient\""));
+    assert!(default.contains("vq_space = \"raw\"") && default.contains("vq_split_coef = 0.0"), "{default}");
     // In a scenario file, the table's own keys win over its preset.
     let dir = std::env::temp_dir().join(format!("cos-grf-preset-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -132,7 +132,7 @@ fn a_vq_preset_expands_into_its_settings_and_named_keys_win() {
                     [train]\nvq_preset = \"grouped\"\nvq_beta = 0.5\n";
     std::fs::write(&file, scenario).unwrap();
     let from_file = text(&cos_grf(&["config", file.to_str().unwrap()]).stdout);
-    assert!(from_file.contains("codebook_update = \"ema\"") && from_file.contains("vq_beta = 0.5"), "{from_file}");
+    assert!(from_file.contains("vq_space = \"sphere\"") && from_file.contains("vq_beta = 0.5"), "{from_file}");
     std::fs::write(&file, scenario.replace("grouped", "groupy")).unwrap();
     let bad = cos_grf(&["config", file.to_str().unwrap()]);
     assert!(

@@ -670,8 +670,12 @@ mod tests {
             let at = u as f64 / updates as f64;
             let (tokens, _) = drifting_clusters(k, dim, 256, at);
             vq.initialise_from(&tokens, 256);
+            // Rows of one agent each and no step following another: of the assignment terms,
+            // only the usage term has anything to act on.
+            let masks = Tensor::zeros([256, 1], (Kind::Float, tch::Device::Cpu));
+            let layout = Layout { steps: 256, agents: 1, masks: &masks };
             for _ in 0..4 {
-                let losses = vq.losses(&tokens, None);
+                let losses = vq.losses(&tokens, Some(&layout));
                 opt.zero_grad();
                 losses.total.backward();
                 opt.clip_and_step(10.0);
@@ -686,7 +690,8 @@ mod tests {
         (used, perplexity, nmi, halfway)
     }
 
-    fn grouped() -> VqSettings {
+    /// VQ-VAE's practice: the sphere, the EMA k-means codebook with restarts, commitment 0.25.
+    fn ema_kmeans() -> VqSettings {
         VqSettings {
             space: VqSpace::Sphere,
             update: CodebookUpdate::Ema,
@@ -698,12 +703,24 @@ mod tests {
     }
 
     #[test]
-    fn the_grouped_module_keeps_every_entry_on_drifting_clusters_and_follows_them() {
-        let (used, perplexity, nmi, halfway) = fit(grouped(), 200);
-        eprintln!("grouped: used {used}, perplexity {perplexity}, NMI {nmi} (halfway {halfway})");
+    fn the_ema_kmeans_module_keeps_every_entry_on_drifting_clusters_and_follows_them() {
+        let (used, perplexity, nmi, halfway) = fit(ema_kmeans(), 200);
         assert_eq!(used, 1.0, "every entry in use");
         assert!(perplexity >= 0.9 * 4.0, "perplexity {perplexity}");
         assert!(nmi >= 0.9 && halfway >= 0.9, "NMI(code, cluster) {nmi} at the end, {halfway} halfway");
+    }
+
+    /// The `grouped` preset's module (the sphere, the paper's codebook loss and commitment, and
+    /// the usage term; the split and consistency terms have no env-steps here to act on): every
+    /// entry stays in use, unlike the paper's, but it merges clusters the EMA k-means module
+    /// keeps apart.
+    #[test]
+    fn the_sphere_module_keeps_every_entry_but_merges_clusters() {
+        let settings = VqSettings { space: VqSpace::Sphere, usage_coef: 0.1, ..Default::default() };
+        let (used, perplexity, nmi, halfway) = fit(settings, 200);
+        let seen = format!("used {used}, perplexity {perplexity}, NMI {nmi} (halfway {halfway})");
+        assert!(used == 1.0 && perplexity > 2.5, "every entry in use: {seen}");
+        assert!(perplexity < 0.9 * 4.0 && nmi < 0.9, "short of the EMA k-means module: {seen}");
     }
 
     /// What the paper's settings (raw space, gradient codebook, beta = 1, `L_P`) do on the same

@@ -283,15 +283,23 @@ pub fn aggregate(
 
 /// `(step, mean, low, high)` of `metric` across `runs` at every evaluation step they all have.
 pub fn curve(runs: &[Run], metric: &dyn Fn(&EvalRow) -> f64) -> Vec<(f64, f64, f64, f64)> {
+    let series: Vec<Vec<(u64, f64)>> =
+        runs.iter().map(|r| r.evals.iter().map(|e| (e.step, metric(e))).collect()).collect();
+    band(&series)
+}
+
+/// `(step, mean, low, high)` across series of `(step, value)` at every step all of them have:
+/// the mean and its 95% Student-t interval.
+fn band(series: &[Vec<(u64, f64)>]) -> Vec<(f64, f64, f64, f64)> {
     let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-    for run in runs {
-        for e in &run.evals {
-            by_step.entry(e.step).or_default().push(metric(e));
+    for points in series {
+        for &(step, value) in points {
+            by_step.entry(step).or_default().push(value);
         }
     }
     by_step
         .into_iter()
-        .filter(|(_, v)| v.len() == runs.len())
+        .filter(|(_, v)| v.len() == series.len())
         .map(|(step, v)| {
             let n = v.len();
             let mean = v.iter().sum::<f64>() / n as f64;
@@ -449,6 +457,7 @@ pub fn write(
     written.push(md);
     print!("{comparison_text}");
     written.extend(draw_curves(&aggregate, out, vs, if greedy { "greedy evaluation" } else { "evaluation" })?);
+    written.extend(draw_group_curves(&aggregate, out, vs)?);
     written.extend(draw_groups(&aggregate, &out.join("groups"), vs)?);
     for p in &aggregate.problems {
         eprintln!("left out {}: {}", p.dir.display(), p.why);
@@ -520,6 +529,76 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>, evaluation: 
         }
     }
     Ok(written)
+}
+
+/// Updates averaged in each point of the group curves (train.csv has one row per update).
+const GROUP_SMOOTHING: usize = 10;
+
+/// For the cells with groups, how they stood over training (from the runs' `train.csv`): the
+/// codebook's perplexity and the share of env-steps whose agents all share one group, each
+/// averaged over [`GROUP_SMOOTHING`] updates, mean and 95% CI across seeds.
+fn draw_group_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Vec<PathBuf>> {
+    let mut written = Vec::new();
+    let mut scenarios: Vec<&str> = aggregate.cells.iter().map(|c| c.scenario.as_str()).collect();
+    scenarios.dedup();
+    let columns =
+        [("codebook_perplexity", "codebook perplexity"), ("one_group_share", "share of steps all in one group")];
+    for scenario in scenarios {
+        for (column, label) in columns {
+            let mut series = Vec::new();
+            for (k, c) in aggregate.cells.iter().enumerate().filter(|(_, c)| c.scenario == scenario) {
+                let runs = &aggregate.members[k];
+                if !runs.iter().all(|r| r.config.train.variant.uses_vq()) {
+                    continue;
+                }
+                let smoothed: Vec<Vec<(u64, f64)>> =
+                    runs.iter().map(|r| smoothed_column(&r.dir, column)).collect::<Result<_>>()?;
+                if smoothed.iter().any(Vec::is_empty) {
+                    continue;
+                }
+                let label = match (vs, c.vs) {
+                    (Some(key), Some(v)) => format!("{} {key}={v} (n={})", c.variant, c.runs),
+                    _ => format!("{} (n={})", c.variant, c.runs),
+                };
+                series.push(plot::Series { label, points: band(&smoothed) });
+            }
+            if series.is_empty() {
+                continue;
+            }
+            let path = out.join(format!("groups_{scenario}_{column}.png"));
+            let title = format!("{scenario}: {label} over training, mean and 95% CI across seeds");
+            let range = (column == "one_group_share").then_some((0.0, 1.0));
+            plot::curves(&path, &title, (plot::STEPS, label), &series, range)?;
+            written.push(path);
+        }
+    }
+    Ok(written)
+}
+
+/// A train.csv column of a run as `(step, value)`, each point the mean of
+/// [`GROUP_SMOOTHING`] updates (empty when the column is absent or empty).
+fn smoothed_column(dir: &Path, column: &str) -> Result<Vec<(u64, f64)>> {
+    let path = dir.join("train.csv");
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let mut reader = csv::Reader::from_path(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let header = reader.headers()?.clone();
+    let (Some(step), Some(at)) = (header.iter().position(|h| h == "step"), header.iter().position(|h| h == column))
+    else {
+        return Ok(Vec::new());
+    };
+    let mut rows = Vec::new();
+    for record in reader.records() {
+        let record = record?;
+        if let (Ok(s), Ok(v)) = (record[step].parse::<u64>(), record[at].parse::<f64>()) {
+            rows.push((s, v));
+        }
+    }
+    Ok(rows
+        .chunks(GROUP_SMOOTHING)
+        .map(|chunk| (chunk[chunk.len() - 1].0, chunk.iter().map(|p| p.1).sum::<f64>() / chunk.len() as f64))
+        .collect())
 }
 
 fn draw_groups(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> Result<Vec<PathBuf>> {
