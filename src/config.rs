@@ -165,6 +165,19 @@ pub enum VqToken {
     Intention,
 }
 
+/// What the policies are given of a group entry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyInput {
+    /// The entry in the ball, as `L_P` sees it: in the raw space mapped in by `tanh`, on the
+    /// sphere the point at `vq_radius`.
+    Ball,
+    /// The entry's direction at unit size per component (norm sqrt(D)): beside an observation
+    /// normalised by `input_norm`, each of its numbers then weighs about as much as one of the
+    /// observation's.
+    Unit,
+}
+
 /// Named bundles of the VQGC settings (`--set vq_preset=NAME`, or `vq_preset = "NAME"` in a
 /// scenario's `[train]` table, where the table's own keys win over the bundle's).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
@@ -348,6 +361,8 @@ pub struct TrainConfig {
     pub vq_temperature: f64,
     /// What the encoder reads (see [`VqToken`]).
     pub vq_token: VqToken,
+    /// What the policies see of the entry (see [`PolicyInput`]).
+    pub vq_policy_input: PolicyInput,
 
     // Policies (`docs/method.md`, "Which network is which").
     /// `product` by default: measured on dcn-4, the mixture's group-only half made CoS worse
@@ -552,6 +567,7 @@ impl Default for TrainConfig {
             vq_consistency_coef: 0.0,
             vq_temperature: 0.1,
             vq_token: VqToken::Observation,
+            vq_policy_input: PolicyInput::Ball,
             combine: Combine::Product,
             jump: 0.3,
             jump_ramp: 0.1,
@@ -715,7 +731,7 @@ impl TrainConfig {
             "checkpoint_interval",
             "eval_both",
         ];
-        const VQ_ONLY: [&str; 24] = [
+        const VQ_ONLY: [&str; 25] = [
             "vq_lr",
             "vq_weight_decay",
             "codebook_size",
@@ -739,6 +755,7 @@ impl TrainConfig {
             "vq_consistency_coef",
             "vq_temperature",
             "vq_token",
+            "vq_policy_input",
             "group_window",
         ];
         // The mixing of the two policies and the jump exist only where both act.

@@ -7,7 +7,7 @@ use std::collections::VecDeque;
 use tch::{nn, Kind, Tensor};
 
 use super::{kmeans, poincare};
-use crate::config::{CodebookUpdate, TrainConfig, VqInit, VqSpace};
+use crate::config::{CodebookUpdate, PolicyInput, TrainConfig, VqInit, VqSpace};
 
 #[derive(Clone, Copy, Debug)]
 pub struct VqShape {
@@ -39,6 +39,7 @@ pub struct VqSettings {
     pub consistency_coef: f64,
     pub temperature: f64,
     pub token: crate::config::VqToken,
+    pub policy_input: PolicyInput,
 }
 
 impl VqSettings {
@@ -58,6 +59,7 @@ impl VqSettings {
             consistency_coef: config.vq_consistency_coef,
             temperature: config.vq_temperature,
             token: config.vq_token,
+            policy_input: config.vq_policy_input,
         }
     }
 
@@ -255,9 +257,18 @@ impl Vqgc {
     /// (then through the straight-through estimator).
     pub fn policy_embedding(&self, q: &Quantised, rl_grad: bool) -> Tensor {
         let e = if rl_grad { q.straight_through.shallow_clone() } else { q.entry.detach() };
-        match self.settings.space {
-            VqSpace::Raw => poincare::to_ball(&e),
-            VqSpace::Sphere => e,
+        self.for_policies(&e)
+    }
+
+    /// An entry (or the straight-through value) as the policies see it: in the ball, or at unit
+    /// size per component (`vq_policy_input`).
+    fn for_policies(&self, e: &Tensor) -> Tensor {
+        match (self.settings.policy_input, self.settings.space) {
+            (PolicyInput::Ball, VqSpace::Raw) => poincare::to_ball(e),
+            (PolicyInput::Ball, VqSpace::Sphere) => e.shallow_clone(),
+            (PolicyInput::Unit, _) => {
+                e * ((self.shape.dim as f64).sqrt() / e.norm_scalaropt_dim(2.0, [-1], true).clamp_min(1e-8))
+            }
         }
     }
 
@@ -265,11 +276,7 @@ impl Vqgc {
     /// [`Vqgc::policy_embedding`] gives them, for groups chosen otherwise than by nearness
     /// (`eval --groups`).
     pub fn embedding_of(&self, index: &Tensor) -> Tensor {
-        let e = self.entries().detach().index_select(0, index);
-        match self.settings.space {
-            VqSpace::Raw => poincare::to_ball(&e),
-            VqSpace::Sphere => e,
-        }
+        self.for_policies(&self.entries().detach().index_select(0, index))
     }
 
     /// The first time it sees data, sets the codebook from the encoder outputs of `tokens`, so

@@ -253,14 +253,13 @@ impl GrfVecEnv {
                 self.health.restarts += 1;
                 self.health.dropped_episodes += range.len() as u64;
                 self.losses_in_a_row[w] += 1;
-                let Backend::Workers { pool, .. } = &mut self.backend else { unreachable!("only workers are lost") };
-                let limit = pool.max_consecutive_losses();
-                if self.losses_in_a_row[w] >= limit {
-                    bail!("worker {w} was lost {limit} times in a row, the last time: {why}");
-                }
-                self.last_loss = Some(why);
                 let seeds = self.reset_seeds(range.clone());
                 let Backend::Workers { pool, .. } = &mut self.backend else { unreachable!("only workers are lost") };
+                let losses = self.losses_in_a_row[w];
+                if losses >= pool.max_consecutive_losses() {
+                    bail!("worker {w} was lost {losses} times in a row, the last time: {why}");
+                }
+                self.last_loss = Some(why);
                 (pool.restart(w, seeds)?, true)
             }
         };
