@@ -294,6 +294,11 @@ pub enum Bench {
         /// Devices to measure, e.g. `cpu,cuda` (each row also gives its ratio to the CPU).
         #[arg(long, value_delimiter = ',', default_value = "cpu")]
         devices: Vec<DeviceChoice>,
+        /// Then measure each CPU configuration again with this many other `cos-grf train` runs of
+        /// it (at the scenario's defaults) beside it, started and stopped by the bench: the
+        /// ratios to the solo figure say what sharing the machine costs.
+        #[arg(long, default_value_t = 0)]
+        beside: usize,
     },
 }
 
@@ -380,10 +385,26 @@ pub fn run(cli: Cli) -> Result<()> {
                 updates,
             })
         }
-        Command::Bench(Bench::Train { scenarios, variants, updates, threads, update_threads, envs, devices }) => {
-            crate::bench::train::TrainBench { scenarios, variants, envs, devices, updates, threads, update_threads }
-                .run()
+        Command::Bench(Bench::Train {
+            scenarios,
+            variants,
+            updates,
+            threads,
+            update_threads,
+            envs,
+            devices,
+            beside,
+        }) => crate::bench::train::TrainBench {
+            scenarios,
+            variants,
+            envs,
+            devices,
+            updates,
+            threads,
+            update_threads,
+            beside,
         }
+        .run(),
         Command::Scenarios => {
             println!(
                 "{:<20} {:>6} {:>8} {:>9} {:>12} {:>6}  description",

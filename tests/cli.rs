@@ -250,3 +250,24 @@ fn a_quiet_resumed_value_based_run_says_its_replay_buffer_starts_empty() {
     assert!(err.contains("replay buffer: up to 5000 episodes") && err.contains("this resumed run refills it"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn the_training_benchmark_measures_beside_other_runs_and_stops_them() {
+    let out =
+        cos_grf(&["bench", "train", "--scenarios", "dcn-2", "--variants", "mappo", "--updates", "1", "--beside", "1"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let table = text(&out.stdout);
+    let line = table.lines().find(|l| l.contains("beside 1 other run(s)")).unwrap_or_else(|| panic!("{table}"));
+    let ratio = |after: &str| -> f64 {
+        line.split(after).nth(1).and_then(|t| t.split([';', ',']).next()).and_then(|v| v.trim().parse().ok()).unwrap()
+    };
+    assert!(ratio("x solo ") > 0.0, "{line}");
+    assert!(line.contains("they made"), "{line}");
+    // The runs it started beside itself are gone, their folders with them.
+    let left: Vec<_> = std::fs::read_dir(std::env::temp_dir())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("cos-grf-bench-beside-"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}

@@ -1,7 +1,14 @@
 //! Throughput of the whole training loop (collect, then each family's update), per variant, with
-//! MAPPO as the peer measured in the same run, and the CPU as the peer of a GPU.
+//! MAPPO as the peer measured in the same run, and the CPU as the peer of a GPU. With `beside`,
+//! each configuration is measured alone and then with that many other training processes of this
+//! binary running beside it (a user's second `cos-grf train` in another terminal), each figure
+//! against the one alone: what sharing a machine costs.
 
-use anyhow::Result;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
 
 use crate::config::Variant;
 use crate::device::DeviceChoice;
@@ -68,6 +75,91 @@ pub struct TrainBench {
     pub updates: u64,
     pub threads: usize,
     pub update_threads: Option<usize>,
+    /// Other training processes run beside each measurement after its solo one (0: solo only).
+    pub beside: usize,
+}
+
+/// Training processes of this binary that run beside a measurement: the scenario's own `cos-grf
+/// train` at its defaults (as a user would start one), in folders of their own, stopped at the end.
+struct Beside {
+    runs: Vec<(Child, PathBuf)>,
+    /// Rows each had written when the measurement began.
+    rows_at_start: Vec<usize>,
+}
+
+impl Beside {
+    /// Starts `n` runs of `variant` on `scenario` and waits until each has finished an update
+    /// (engines started, libtorch warm).
+    fn start(n: usize, scenario: &str, variant: Variant) -> Result<Beside> {
+        let exe = std::env::current_exe().context("cannot find the cos-grf executable")?;
+        let mut runs = Vec::new();
+        for k in 0..n {
+            let dir = std::env::temp_dir().join(format!("cos-grf-bench-beside-{}-{k}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            let child = Command::new(&exe)
+                .args(["train", scenario, "--variant", variant.name(), "--steps", "1000000000", "--quiet"])
+                .args(["--set", "eval_interval=1000000000", "--run-dir"])
+                .arg(&dir)
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .context("cannot start a training run to measure beside")?;
+            runs.push((child, dir));
+        }
+        let mut beside = Beside { runs, rows_at_start: Vec::new() };
+        let started = Instant::now();
+        while beside.rows().contains(&0) {
+            if started.elapsed() > Duration::from_secs(600) {
+                beside.stop();
+                bail!("the runs to measure beside wrote no update within 600 s");
+            }
+            for (child, dir) in &mut beside.runs {
+                if let Some(status) = child.try_wait()? {
+                    bail!("a run to measure beside ended ({status}) before its first update: {}", dir.display());
+                }
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        beside.rows_at_start = beside.rows();
+        Ok(beside)
+    }
+
+    fn rows(&self) -> Vec<usize> {
+        self.runs.iter().map(|(_, dir)| read_rows(dir).map_or(0, |r| r.len())).collect()
+    }
+
+    /// Their median steps/s over the updates they finished since the measurement began (none
+    /// if they finished none), then stops them.
+    fn finish(mut self) -> Option<f64> {
+        let mut rates: Vec<f64> = Vec::new();
+        for ((_, dir), &from) in self.runs.iter().zip(&self.rows_at_start) {
+            rates.extend(read_rows(dir).unwrap_or_default().iter().skip(from).map(|r| r.steps_per_s));
+        }
+        self.stop();
+        rates.sort_by(f64::total_cmp);
+        (!rates.is_empty()).then(|| rates[rates.len() / 2])
+    }
+
+    fn stop(&mut self) {
+        for (child, dir) in &mut self.runs {
+            // SAFETY: signalling a child this bench started (it checkpoints and exits).
+            unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+            let _ = child.wait();
+            let _ = std::fs::remove_dir_all(dir);
+        }
+        self.runs.clear();
+    }
+}
+
+impl Drop for Beside {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+fn read_rows(dir: &Path) -> Result<Vec<TrainRow>> {
+    let mut reader = csv::Reader::from_path(dir.join("train.csv"))?;
+    Ok(reader.deserialize().collect::<std::result::Result<_, _>>()?)
 }
 
 impl TrainBench {
@@ -94,6 +186,7 @@ impl TrainBench {
             let own_envs = Scenario::load(scenario)?.train.unwrap_or_default().num_envs;
             for &num_envs in &envs {
                 let mut measured: Vec<(DeviceChoice, Variant, f64)> = Vec::new();
+                let mut shared: Vec<(Variant, f64, Option<f64>)> = Vec::new();
                 for &device in &self.devices {
                     for &variant in &self.variants {
                         let setting = LoopSetting {
@@ -104,6 +197,11 @@ impl TrainBench {
                             num_envs,
                         };
                         measured.push((device, variant, measure(scenario, variant, self.updates, setting)?));
+                        if self.beside > 0 && device == DeviceChoice::Cpu {
+                            let others = Beside::start(self.beside, scenario, variant)?;
+                            let rate = measure(scenario, variant, self.updates, setting)?;
+                            shared.push((variant, rate, others.finish()));
+                        }
                     }
                 }
                 let peer = |d: DeviceChoice, v: Variant| {
@@ -118,6 +216,21 @@ impl TrainBench {
                         variant.name(),
                         ratio(peer(device, Variant::Mappo)),
                         ratio(peer(DeviceChoice::Cpu, variant)),
+                    );
+                }
+                for (variant, rate, others) in shared {
+                    let solo = peer(DeviceChoice::Cpu, variant).unwrap_or(f64::NAN);
+                    let others = others.map_or("- (no update finished)".to_string(), |o| {
+                        format!("{o:.0} steps/s, x solo {:.2}", o / solo)
+                    });
+                    println!(
+                        "{scenario:<12} {:>6} {:<8} {:<12} {rate:>14.0}  beside {} other run(s) of `train {scenario} --variant {}`: x solo {:.2}; they made {others}",
+                        num_envs.unwrap_or(own_envs),
+                        "cpu",
+                        variant.name(),
+                        self.beside,
+                        variant.name(),
+                        rate / solo,
                     );
                 }
             }
