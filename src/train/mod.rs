@@ -785,6 +785,10 @@ fn progress_message(row: &TrainRow) -> String {
     if let Some(noise) = row.noise_std {
         message += &format!(" noise {noise:.2} critic loss {}", show(row.critic_loss, 3));
     }
+    if let (Some(shares), Some(one)) = (&row.group_shares, row.one_group_share) {
+        let entries = shares.split(' ').count();
+        message += &format!(" | groups {:.1}/{entries}, all in one {:.0}%", row.codebook_perplexity, 100.0 * one);
+    }
     if row.worker_restarts > 0 {
         message += &format!(" | {} worker restarts", row.worker_restarts);
     }
