@@ -5,11 +5,11 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 
+use crate::algo::GroupChoice;
 use crate::bench::cn::{self as cn_bench, BenchSpec};
 use crate::config::Variant;
 use crate::device::DeviceChoice;
 use crate::env::cn::CnActions;
-use crate::model::policy::GroupChoice;
 use crate::scenario::Scenario;
 use crate::train::{self, checkpoint, RunConfig, Start};
 
@@ -590,7 +590,7 @@ fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
         run.train.eval_seed = seed;
     }
     let greedy = args.greedy;
-    let entries = learner.policy.vq.as_ref().map(|vq| vq.shape.entries);
+    let entries = learner.actor().group_count();
     match (args.groups, entries) {
         (GroupChoice::Learned, _) => {}
         (_, None) => bail!(
@@ -607,7 +607,7 @@ fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
     // Every play of the episodes draws the same action noise, whatever the groups.
     let play = |groups, spec: &train::evaluation::EpisodeSpec| {
         crate::seeding::seed_torch(run.train.eval_seed, crate::seeding::Stream::EvalActions, 0);
-        let played = train::evaluation::run_episodes_with_groups(&scenario, &learner.policy, &run.train, spec, groups)?;
+        let played = train::evaluation::run_episodes_with_groups(&scenario, learner.actor(), &run.train, spec, groups)?;
         train::evaluation::warn_of_losses(played.lost_episodes);
         anyhow::Ok(played.episodes)
     };

@@ -107,7 +107,7 @@ pub enum RodeTargets {
     Role,
 }
 
-/// Which form of the Poincaré regulariser (see `model::poincare::regulariser`).
+/// Which form of the Poincaré regulariser (see `nn::poincare::regulariser`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum PoincareForm {
@@ -260,7 +260,7 @@ pub struct TrainConfig {
     /// libtorch threads for the PPO and VQ epochs, while the environments wait (0: one per
     /// core). The run's numbers depend on how many: another number gives another run. With
     /// more than one, the VQ module's epochs run beside the first half of the PPO epochs (see
-    /// `train::ppo`).
+    /// `algo::ppo::update`).
     pub update_threads: usize,
     /// Where the networks, the optimisers and the rollout live: `auto` (the first CUDA device
     /// when libtorch sees one, else the CPU), `cpu`, `cuda` or `cuda:N`. Where a run goes
@@ -323,7 +323,7 @@ pub struct TrainConfig {
     /// Weight of the Poincaré-ball regulariser.
     pub poincare_coef: f64,
     /// `softplus` by default: the paper's literal form fails to pull positives together (see the
-    /// tests of `model::poincare`).
+    /// tests of `nn::poincare`).
     pub poincare_form: PoincareForm,
     /// Codebook snapshots kept for the regulariser (L).
     pub snapshot_buffer: usize,

@@ -5,6 +5,7 @@
 //! (scenario files), `python` (the one crossing into the embedded gfootball engine), `bench`
 //! (benchmarks against peers), `device` (CPU or CUDA for the learner), `seeding` (every random stream), `io` (atomic files), `cli`.
 
+pub mod algo;
 pub mod bench;
 pub mod cli;
 pub mod config;
@@ -12,7 +13,7 @@ pub mod device;
 pub mod env;
 pub mod fault;
 pub mod io;
-pub mod model;
+pub mod nn;
 pub mod python;
 pub mod report;
 pub mod scenario;

@@ -7,10 +7,10 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use common::alive;
+use cos_grf::algo::Acting;
 use cos_grf::config::TrainConfig;
 use cos_grf::env::grf::{pool::PoolOptions, GrfVecEnv, Placement, STATE_DIM};
 use cos_grf::env::{Actions, EpisodeStats, StepBuffers, VecEnv};
-use cos_grf::model::policy::Acting;
 use cos_grf::python::engine::{Engine, OBS_DIM};
 use cos_grf::scenario::{EnvConfig, GrfConfig, Scenario};
 use cos_grf::seeding::Stream;
@@ -219,15 +219,15 @@ fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
     let _generator = LIBTORCH_GENERATOR.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     let train = TrainConfig { rollout_length: 20, ..TrainConfig::default() };
     let learner = cos_grf::train::Learner::new(env.info(), &train, tch::Device::Cpu);
-    let mut runner = cos_grf::train::rollout::Runner::new(env, &learner.policy, 1).unwrap();
-    let (rollout, _) = runner.collect(&learner.policy, 20, Acting::default(), None, true).unwrap();
+    let mut runner = cos_grf::train::rollout::Runner::new(env, learner.actor(), 1).unwrap();
+    let (rollout, _) = runner.collect(learner.actor(), 20, Acting::default(), None, true).unwrap();
     assert_eq!(rollout.rewards.len(), 20 * 4, "the rollout completed");
     assert_eq!(runner.env.health().restarts, 1, "healthy workers are not restarted");
 
     // A worker that stops answering (SIGSTOP) is killed after the timeout and replaced.
     // SAFETY: as above.
     unsafe { libc::kill(second[1] as i32, libc::SIGSTOP) };
-    let (rollout, _) = runner.collect(&learner.policy, 20, Acting::default(), None, true).unwrap();
+    let (rollout, _) = runner.collect(learner.actor(), 20, Acting::default(), None, true).unwrap();
     assert_eq!(rollout.rewards.len(), 20 * 4);
     assert_eq!(runner.env.health().restarts, 2);
     assert!(runner.env.last_loss().unwrap().contains("did not answer"), "{:?}", runner.env.last_loss());
@@ -353,8 +353,8 @@ fn asynchronous_workers_collect_the_rollout_of_lockstep_engines() {
     // Three workers of one engine each answer in whatever order the machine makes; the runner
     // acts on each as it answers. The rollout must be the one in-process engines stepped
     // together give: every step stored at its place, every action drawn from its own noise.
+    use cos_grf::algo::ppo::policy::Policy;
     use cos_grf::config::Variant;
-    use cos_grf::model::policy::Policy;
     use cos_grf::train::rollout::Runner;
     let config = grf("3vs1");
     let info = cos_grf::env::grf::info(&config);
@@ -391,8 +391,8 @@ fn an_evaluation_on_workers_is_the_evaluation_on_in_process_engines() {
     // Every evaluation step takes every worker's answer before the next: a step taken before
     // all had answered sent the slow ones a second request, and their episodes came out of
     // order with the actions (an evaluation on several workers then differed run to run).
+    use cos_grf::algo::ppo::policy::Policy;
     use cos_grf::config::Variant;
-    use cos_grf::model::policy::Policy;
     use cos_grf::train::rollout::Runner;
     let config = grf("3vs1");
     let info = cos_grf::env::grf::info(&config);

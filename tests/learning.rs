@@ -747,7 +747,7 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
         // file, the same row to the digit (return, end step, success, everything).
         let mut learner = train::Learner::new(&summary.meta.env_info, &config, tch::Device::Cpu);
         learner.load(&dir, false).unwrap();
-        let again = train::evaluate(&scenario, &learner.policy, &config, summary.meta.step, eval.greedy).unwrap();
+        let again = train::evaluate(&scenario, learner.actor(), &config, summary.meta.step, eval.greedy).unwrap();
         assert_eq!(again, eval, "{name}: the checkpoint does not repeat the run's final evaluation");
         check_log(&name, run_variant, &dir);
         std::fs::remove_dir_all(dir).unwrap();

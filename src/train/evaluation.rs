@@ -18,19 +18,19 @@ use serde::Serialize;
 
 use super::rollout::{EpisodeQuota, Evaluated, Runner};
 use super::{make_env, summarise, EvalRow, Hosting};
+use crate::algo::{Acting, Actor, GroupChoice};
 use crate::config::TrainConfig;
 use crate::env::{
     scene::{nearest_split, occupancy, scene_of},
     VecEnv,
 };
-use crate::model::policy::{Acting, GroupChoice, Policy};
 use crate::scenario::Scenario;
 use crate::seeding::{self, Stream};
 
 /// Evaluates `policy` at `step` with the run's evaluation settings, greedily or not.
 pub fn evaluate(
     scenario: &Scenario,
-    policy: &Policy,
+    policy: &dyn Actor,
     config: &TrainConfig,
     step: u64,
     greedy: bool,
@@ -79,7 +79,7 @@ fn eval_env(scenario: &Scenario, episodes: usize, seed: u64, hosting: &Hosting) 
 /// trace (groups and scenes of every step) when `trace` is set.
 pub fn run_episodes(
     scenario: &Scenario,
-    policy: &Policy,
+    policy: &dyn Actor,
     config: &TrainConfig,
     episodes: usize,
     greedy: bool,
@@ -116,7 +116,7 @@ pub struct EpisodeSpec {
 /// the replacements are drawn from the evaluation seed's own stream.
 pub fn run_episodes_with_groups(
     scenario: &Scenario,
-    policy: &Policy,
+    policy: &dyn Actor,
     config: &TrainConfig,
     spec: &EpisodeSpec,
     groups: GroupChoice,

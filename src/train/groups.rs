@@ -18,9 +18,8 @@ use tch::Kind;
 
 use super::evaluation::{run_episodes, splits_of, write_evaluation, EvaluationFiles};
 use super::group_measures::group_labels;
-use super::rollout::Rollout;
 use super::RunConfig;
-use crate::model::policy::Policy;
+use crate::algo::{ppo::policy::Policy, q::QActor, Actor, Rollout};
 
 /// The points of a run's group picture: one `z` per agent-step of the window, its group, and the
 /// marked centres (`entries` of them) with how often each group was chosen.
@@ -34,8 +33,9 @@ struct Points {
 
 /// CoS: the encoder output `z_e` of the last `group_window` steps and the codebook entry each
 /// chose, the codebook as the centres.
-fn vq_points(run: &RunConfig, policy: &Policy, rollout: &Rollout) -> Result<Option<Points>> {
-    let (Some(vq), Some(tokens)) = (&policy.vq, &rollout.tokens) else { return Ok(None) };
+fn vq_points(run: &RunConfig, policy: &dyn Actor, rollout: &Rollout) -> Result<Option<Points>> {
+    let vq = policy.as_any().downcast_ref::<Policy>().and_then(|p| p.vq.as_ref());
+    let (Some(vq), Some(tokens)) = (vq, &rollout.tokens) else { return Ok(None) };
     let window = run.train.group_window.clamp(1, rollout.steps) as i64;
     let first = rollout.steps as i64 - window;
     let q = tch::no_grad(|| vq.forward(&tokens.narrow(0, first, window).flatten(0, 1)));
@@ -53,8 +53,8 @@ fn vq_points(run: &RunConfig, policy: &Policy, rollout: &Rollout) -> Result<Opti
 /// steps, grouped by agent (roles are continuous: the picture shows whether the agents' roles
 /// part), each agent's mean role as its centre. The first step of the rollout is left out: its
 /// previous action, an input of the role encoder, belongs to the rollout before.
-fn role_points(run: &RunConfig, policy: &Policy, rollout: &Rollout) -> Result<Option<Points>> {
-    let Some(agent) = policy.q.as_ref() else { return Ok(None) };
+fn role_points(run: &RunConfig, policy: &dyn Actor, rollout: &Rollout) -> Result<Option<Points>> {
+    let Some(agent) = policy.as_any().downcast_ref::<QActor>().map(|q| &q.agent) else { return Ok(None) };
     let Some(roma) = agent.roma() else { return Ok(None) };
     if rollout.steps < 2 {
         return Ok(None);
@@ -78,7 +78,7 @@ fn role_points(run: &RunConfig, policy: &Policy, rollout: &Rollout) -> Result<Op
 }
 
 /// Writes the group files of a finished run into `dir`.
-pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, step: u64) -> Result<()> {
+pub fn save(dir: &Path, run: &RunConfig, policy: &dyn Actor, rollout: &Rollout, step: u64) -> Result<()> {
     let points = match vq_points(run, policy, rollout)? {
         Some(points) => Some(points),
         None => role_points(run, policy, rollout)?,
@@ -90,7 +90,7 @@ pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, ste
     }
     let config = &run.train;
     // With a codebook, a whole evaluation is traced, for its groups against what the agents did.
-    let entries = policy.vq.as_ref().map(|vq| vq.shape.entries as usize);
+    let entries = policy.group_count().map(|k| k as usize);
     let traced = if entries.is_some() { config.eval_episodes } else { 1 };
     let episodes = run_episodes(&run.scenario, policy, config, traced, config.eval_greedy, step, true)?;
     let episode = &episodes[..1];
@@ -111,8 +111,8 @@ pub fn save(dir: &Path, run: &RunConfig, policy: &Policy, rollout: &Rollout, ste
 
 /// RODE: `role_actions.csv`, each role's actions as the clustering left them (`role, in_use,
 /// actions`, the actions by index separated by spaces; every action in every role before it).
-fn write_role_spaces(dir: &Path, policy: &Policy) -> Result<()> {
-    let Some(rode) = policy.q.as_ref().and_then(|q| q.rode()) else { return Ok(()) };
+fn write_role_spaces(dir: &Path, policy: &dyn Actor) -> Result<()> {
+    let Some(rode) = policy.as_any().downcast_ref::<QActor>().and_then(|q| q.agent.rode()) else { return Ok(()) };
     let spaces = tch::no_grad(|| rode.role_spaces.to_device(tch::Device::Cpu));
     let in_use = Vec::<f32>::try_from(&rode.roles_in_use.to_device(tch::Device::Cpu))?;
     let mut text = String::from("role,in_use,actions\n");

@@ -5,17 +5,11 @@
 //! `train.csv`, `eval.csv` and `checkpoints/`. `--resume` continues from the last checkpoint.
 
 pub mod checkpoint;
-pub mod ddpg;
 pub mod evaluation;
-pub mod gae;
 pub mod group_measures;
 pub mod groups;
-pub mod ppo;
-pub mod qlearn;
-pub mod replay;
 pub mod rollout;
 pub mod run_lock;
-pub mod transitions;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -24,18 +18,14 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 
+use crate::algo::{Acting, Actor, Family, UpdateStats};
 use crate::config::{TrainConfig, Variant};
 use crate::env::grf::{pool::PoolOptions, GrfVecEnv, Placement};
 use crate::env::{cn::CnVecEnv, EpisodeStats, Health, VecEnv};
-use crate::model::{
-    optim::Adam,
-    policy::{Acting, Policy},
-};
 use crate::scenario::{EnvConfig, Scenario};
 use crate::seeding::{self, Stream};
 use checkpoint::CheckpointMeta;
 pub use evaluation::{evaluate, random_episodes, run_episodes};
-use ppo::{Optimisers, UpdateStats};
 use rollout::Runner;
 
 /// What a run folder's `config.toml` holds: everything needed to repeat or resume the run.
@@ -314,116 +304,40 @@ pub fn make_env(
     }
 }
 
-/// A policy with its parameters and what updates it.
+/// A learner family's networks with their parameters.
 pub struct Learner {
     pub vs: VarStore,
-    pub policy: Policy,
-    pub trainer: Trainer,
-}
-
-/// How a learner family updates its policy from a rollout. (One per run: the variants' sizes
-/// do not matter.)
-#[allow(clippy::large_enum_variant)]
-pub enum Trainer {
-    /// CoS, its ablations and MAPPO: epochs of PPO (and VQGC) on the rollout, then it is dropped.
-    Ppo { opt: Optimisers, value_norm: Option<gae::ValueNorm> },
-    /// VDN and QMIX: the rollout's episodes into a replay buffer, Q-learning on sampled batches.
-    Q(qlearn::QLearner),
-    /// MADDPG and MATD3: the rollout's transitions into a replay buffer, deterministic policy
-    /// gradients through centralised critics.
-    Ddpg(ddpg::DdpgLearner),
+    pub family: Box<dyn Family>,
 }
 
 impl Learner {
-    /// The networks on `device` (see `DeviceChoice::resolve`). The one place that picks a
-    /// learner family.
+    /// The networks on `device` (see `DeviceChoice::resolve`), of the family of the run's
+    /// variant (`algo::new_family`).
     pub fn new(info: &crate::env::EnvInfo, config: &TrainConfig, device: tch::Device) -> Learner {
         let vs = VarStore::new(device);
-        let policy = Policy::new(&vs.root(), info, config);
-        let trainer = if config.variant.is_value_based() {
-            Trainer::Q(qlearn::QLearner::new(&vs, info, config))
-        } else if config.variant.is_deterministic_actor_critic() {
-            Trainer::Ddpg(ddpg::DdpgLearner::new(&vs, info, config))
-        } else {
-            let opt = Optimisers {
-                actor: Adam::new(&vs, "actor", config.actor_lr, config.adam_eps, 0.0),
-                critic: Adam::new(&vs, "critic", config.critic_lr, config.adam_eps, 0.0),
-                vq: policy.vq.is_some().then(|| Adam::new(&vs, "vq", config.vq_lr, 1e-8, config.vq_weight_decay)),
-            };
-            Trainer::Ppo { opt, value_norm: config.value_norm.then(gae::ValueNorm::default) }
-        };
-        Learner { vs, policy, trainer }
+        let family = crate::algo::new_family(&vs, info, config);
+        Learner { vs, family }
     }
 
-    /// The PPO family's value normaliser, if it has one (the runner reports values in reward units).
-    pub fn value_norm(&self) -> Option<&gae::ValueNorm> {
-        match &self.trainer {
-            Trainer::Ppo { value_norm, .. } => value_norm.as_ref(),
-            Trainer::Q(_) | Trainer::Ddpg(_) => None,
-        }
+    /// The acting networks.
+    pub fn actor(&self) -> &dyn Actor {
+        self.family.actor()
     }
 
-    /// One update from a rollout; `step`: the environment steps before it (for `lr_anneal`).
-    pub fn update(&mut self, rollout: &rollout::Rollout, config: &TrainConfig, step: u64) -> Result<UpdateStats> {
-        match &mut self.trainer {
-            Trainer::Ppo { opt, value_norm } => {
-                opt.scale_learning_rates(config, config.lr_fraction(step));
-                Ok(ppo::update(&mut self.policy, opt, rollout, value_norm.as_mut(), config))
-            }
-            Trainer::Q(q) => q.update(&self.vs, &self.policy, rollout, config),
-            Trainer::Ddpg(d) => d.update(&self.vs, &self.policy, rollout, config),
-        }
+    /// One update from a rollout; `step`: the environment steps before it (for the schedules).
+    pub fn update(&mut self, rollout: &crate::algo::Rollout, config: &TrainConfig, step: u64) -> Result<UpdateStats> {
+        self.family.update(&self.vs, rollout, config, step)
     }
 
-    /// Everything but the parameters that a resumed run needs: the optimisers' moments and
-    /// per-parameter step counts, the value normaliser and the codebook snapshots (PPO family);
-    /// the target networks, the optimiser and the episode count (value-based family).
+    /// Everything but the parameters that a resumed run needs (see `Family::extra_state`).
     pub fn extra_state(&self) -> Vec<(String, tch::Tensor)> {
-        match &self.trainer {
-            Trainer::Ppo { opt, value_norm } => {
-                let mut extra = opt.actor.state();
-                extra.extend(opt.critic.state());
-                if let Some(vq) = &opt.vq {
-                    extra.extend(vq.state());
-                }
-                if let Some(norm) = value_norm {
-                    extra.extend(norm.state());
-                }
-                if let Some(snapshots) = self.policy.vq.as_ref().and_then(|vq| vq.snapshot_tensor()) {
-                    extra.push(("vq_snapshots".into(), snapshots));
-                }
-                extra
-            }
-            Trainer::Q(q) => q.state(),
-            Trainer::Ddpg(d) => d.state(),
-        }
+        self.family.extra_state()
     }
 
-    /// Loads parameters and, with `with_training_state`, what [`Learner::extra_state`] saved
-    /// (the value normaliser always: it belongs to the critic's outputs).
+    /// Loads parameters and, with `with_training_state`, what [`Learner::extra_state`] saved.
     pub fn load(&mut self, dir: &Path, with_training_state: bool) -> Result<()> {
         let saved = checkpoint::load(dir, &mut self.vs)?;
-        match &mut self.trainer {
-            Trainer::Ppo { opt, value_norm } => {
-                if let Some(norm) = value_norm.as_mut() {
-                    norm.load_state(&saved)?;
-                }
-                if with_training_state {
-                    opt.actor.load_state(&saved)?;
-                    opt.critic.load_state(&saved)?;
-                    if let Some(vq) = opt.vq.as_mut() {
-                        vq.load_state(&saved)?;
-                    }
-                    if let (Some(vq), Some(snapshots)) = (self.policy.vq.as_mut(), saved.get("vq_snapshots")) {
-                        vq.set_snapshots(snapshots);
-                    }
-                }
-            }
-            Trainer::Q(q) if with_training_state => q.load_state(&saved)?,
-            Trainer::Ddpg(d) if with_training_state => d.load_state(&saved)?,
-            Trainer::Q(_) | Trainer::Ddpg(_) => {}
-        }
-        Ok(())
+        self.family.load_state(&saved, with_training_state)
     }
 }
 
@@ -585,13 +499,11 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     // A resumed run says that its buffer starts empty even when quiet: a sweep's runs are, and
     // their logs are where the loss of the buffer is looked for.
     if !quiet || segment > 0 {
-        match &learner.trainer {
-            Trainer::Q(_) => eprintln!("{}", replay::describe_buffer(&info, config, segment > 0)),
-            Trainer::Ddpg(_) => eprintln!("{}", transitions::describe_buffer(&info, config, segment > 0)),
-            _ => {}
+        if let Some(line) = learner.family.describe_buffer(&info, config, segment > 0) {
+            eprintln!("{line}");
         }
     }
-    let mut runner = Runner::new(env, &learner.policy, config.context_length as i64)?;
+    let mut runner = Runner::new(env, learner.actor(), config.context_length as i64)?;
     let total_updates = config.total_updates();
     let progress = progress_bar(config.total_steps, meta.step, quiet);
     let started = Instant::now();
@@ -602,12 +514,12 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             return Err(stop_run(&dir, &learner, &meta, &progress, signal));
         }
         let update_started = Instant::now();
-        let acting = learner.policy.acting(meta.step, config);
+        let acting = learner.actor().acting(meta.step, config);
         let collected = runner.collect(
-            &learner.policy,
+            learner.actor(),
             config.rollout_length,
             acting,
-            learner.value_norm(),
+            learner.family.value_norm(),
             config.bootstrap_truncated,
         );
         let (rollout, episodes) = match collected {
@@ -656,7 +568,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         let last = meta.update == total_updates;
         if meta.step >= next_eval || last {
             for log in &mut evals {
-                let eval = match evaluate(&run.scenario, &learner.policy, config, meta.step, log.greedy) {
+                let eval = match evaluate(&run.scenario, learner.actor(), config, meta.step, log.greedy) {
                     Ok(eval) => eval,
                     // Stopped or failed while evaluating: the update itself is finished and in
                     // train.csv, so the checkpoint is of it (this evaluation is not redone).
@@ -691,7 +603,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
         }
         if last {
-            groups::save(&dir, &run, &learner.policy, &rollout, meta.step)?;
+            groups::save(&dir, &run, learner.actor(), &rollout, meta.step)?;
         }
         if last || meta.update.is_multiple_of(config.checkpoint_interval as u64) {
             meta.finished = last;

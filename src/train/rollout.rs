@@ -7,57 +7,14 @@ use std::ops::Range;
 use anyhow::Result;
 use tch::{Device, Kind, Tensor};
 
+use crate::algo::ppo::policy::{observed_width, token_dim};
+use crate::algo::{Acting, Actor, GroupChoice, Groups, Rollout, StepInput};
 use crate::config::VqToken;
 use crate::env::{
     scene::{Scene, SceneOf},
     Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv,
 };
-use crate::model::dist::action_noise;
-use crate::model::policy::{observed_width, token_dim, Acting, GroupChoice, Policy, QStep};
-use crate::train::gae::ValueNorm;
-
-/// One rollout of T steps of E environments of N agents (B = E * N agent rows).
-pub struct Rollout {
-    pub steps: usize,
-    pub envs: usize,
-    pub agents: usize,
-    /// `[T, B, obs]`
-    pub obs: Tensor,
-    /// `[T, E, state]`
-    pub state: Tensor,
-    /// `[T, B, c, token]` (VQ variants only)
-    pub tokens: Option<Tensor>,
-    /// `[T, B, D]` the `e^j` the policy saw, detached (VQ variants only)
-    pub group: Option<Tensor>,
-    /// `[T, B]` the index j
-    pub group_index: Option<Tensor>,
-    /// `[T, B, H]` the recurrent state entering each step, before `masks` is applied
-    pub hidden: Tensor,
-    /// `[T, B]` 0 where an episode starts at this step, else 1
-    pub masks: Tensor,
-    /// `[T, B]` (Int64) or `[T, B, A]`
-    pub actions: Tensor,
-    /// `[T, B]`
-    pub log_probs: Tensor,
-    /// `[T, E]` critic outputs (normalised scale when value normalisation is on)
-    pub values_raw: Vec<f32>,
-    /// `[T, E]` in reward units
-    pub values: Vec<f32>,
-    /// `[T, E]` team reward
-    pub rewards: Vec<f32>,
-    /// `[T, E]` the value to bootstrap from after each step (see `gae::gae`)
-    pub next_values: Vec<f32>,
-    /// `[T, E]`
-    pub dones: Vec<bool>,
-    /// `[T, E]` the episode ended in a terminal state at this step, or at a limit that is part of
-    /// the task (CN): nothing to bootstrap from. An episode that is `done` but not `terminated`
-    /// was cut (GRF's step limit, a lost worker).
-    pub terminated: Vec<bool>,
-    /// The GCP's share in the acting policy during this rollout (0: it did not act).
-    pub gcp_weight: f64,
-    /// Seconds spent inside the environments' `step` (the rest of collecting is the learner's).
-    pub env_s: f64,
-}
+use crate::nn::{dist::action_noise, value_norm::ValueNorm};
 
 /// Environments plus the per-agent state that persists between steps.
 pub struct Runner<E: VecEnv> {
@@ -96,15 +53,15 @@ pub struct Runner<E: VecEnv> {
 }
 
 impl<E: VecEnv> Runner<E> {
-    pub fn new(mut env: E, policy: &Policy, context: i64) -> Result<Self> {
+    pub fn new(mut env: E, policy: &dyn Actor, context: i64) -> Result<Self> {
         let info = env.info().clone();
         let mut out = StepBuffers::new(&info, env.num_envs());
         env.reset(&mut out)?;
         let b = (env.num_envs() * info.n_agents) as i64;
-        let source = policy.vq.as_ref().map_or(VqToken::Observation, |vq| vq.settings.token);
+        let source = policy.history_token().unwrap_or(VqToken::Observation);
         let token = token_dim(&info, source);
         let observed = observed_width(&info, source);
-        let device = policy.device;
+        let device = policy.device();
         let last_actions = match info.action_space {
             crate::env::ActionSpace::Discrete { .. } => Tensor::zeros([b], (Kind::Int64, device)),
             crate::env::ActionSpace::Continuous { dim, .. } => Tensor::zeros([b, dim as i64], (Kind::Float, device)),
@@ -128,7 +85,7 @@ impl<E: VecEnv> Runner<E> {
             info,
             env,
             env_seconds: 0.0,
-            keeps_history: policy.vq.is_some(),
+            keeps_history: policy.history_token().is_some(),
         })
     }
 
@@ -165,7 +122,7 @@ impl<E: VecEnv> Runner<E> {
         let previous = &self.previous * self.masks.unsqueeze(-1);
         let observed = match self.source {
             VqToken::Observation => obs.shallow_clone(),
-            VqToken::Intention => crate::model::intention::features(obs, self.info.n_agents),
+            VqToken::Intention => crate::algo::ppo::intention::features(obs, self.info.n_agents),
         };
         let token = Tensor::cat(&[&observed, &previous], -1).unsqueeze(1);
         let old = &self.window * self.masks.view([-1, 1, 1]);
@@ -206,7 +163,7 @@ impl<E: VecEnv> Runner<E> {
     /// batch's size), so a rollout is the same to the bit whatever order its workers answer in.
     fn policy_step(
         &mut self,
-        policy: &Policy,
+        policy: &dyn Actor,
         obs: &Tensor,
         rows: &Rows,
         acting: Acting,
@@ -215,31 +172,32 @@ impl<E: VecEnv> Runner<E> {
     ) -> StepOut {
         let window = if self.keeps_history { self.advanced_window(obs) } else { self.window.shallow_clone() };
         // The groups the policy acts with, and (when they are replaced) the learned ones.
-        let (group, group_index, learned) = match &policy.vq {
-            Some(vq) => {
-                let q = vq.forward(&window);
-                let embedding = vq.policy_embedding(&q, false);
-                match self.replaced_groups(acting.groups, &q.index, vq.shape.entries) {
-                    Some(index) => (Some(vq.embedding_of(&index)), Some(index), Some((embedding, q.index))),
-                    None => (Some(embedding), Some(q.index), None),
+        let (groups, learned) = match (policy.groups(&window), policy.group_count()) {
+            (Some(groups), Some(entries)) => match self.replaced_groups(acting.groups, &groups.index, entries) {
+                Some(index) => {
+                    let embedding = policy.group_embedding(&index).expect("an actor with groups embeds them");
+                    (Some(Groups { embedding, index }), Some(groups))
                 }
-            }
-            None => (None, None, None),
+                None => (Some(groups), None),
+            },
+            (groups, _) => (groups, None),
         };
         let (hidden_in, masks) = (self.hidden.shallow_clone(), self.masks.shallow_clone());
         let masked = &hidden_in * masks.unsqueeze(-1);
-        let previous = policy.reads_previous_action().then(|| self.last_actions.shallow_clone());
-        let q_step = previous.as_ref().map(|previous| QStep { previous, started: &masks, draws });
-        let (dist, hidden, roles) =
-            policy.act_agents(obs, group.as_ref(), group_index.as_ref(), &masked, q_step, acting);
+        let input = StepInput { obs, hidden: &masked, started: &masks, previous_actions: &self.last_actions, draws };
+        let acted = policy.act(input, groups.as_ref(), acting);
+        let (dist, hidden) = (acted.dist, acted.hidden);
         // How far the replaced groups moved each agent's action distribution from the one its
         // learned groups give, from the same state.
-        let group_kl = learned.and_then(|(embedding, index)| {
-            let (own, _, _) = policy.act_agents(obs, Some(&embedding), Some(&index), &masked, q_step, acting);
-            own.kl(&dist).map(|kl| rows.take(&kl))
-        });
+        let group_kl = learned
+            .as_ref()
+            .and_then(|learned| policy.act(input, Some(learned), acting).dist.kl(&dist).map(|kl| rows.take(&kl)));
+        let (group, group_index) = match groups {
+            Some(Groups { embedding, index }) => (Some(embedding), Some(index)),
+            None => (None, None),
+        };
         // RODE's roles stand where CoS's groups do: kept in the rollout, drawn in traces.
-        let group_index = group_index.or(roles);
+        let group_index = group_index.or(acted.roles);
         let actions = match noise {
             Some(noise) => dist.sample_from(noise),
             None => dist.mode(),
@@ -345,7 +303,7 @@ impl<E: VecEnv> Runner<E> {
     /// Collects `steps` steps with sampled actions.
     pub fn collect(
         &mut self,
-        policy: &Policy,
+        policy: &dyn Actor,
         steps: usize,
         acting: Acting,
         value_norm: Option<&ValueNorm>,
@@ -361,7 +319,7 @@ impl<E: VecEnv> Runner<E> {
     /// from noise drawn for the whole rollout at the start, so are the actions.
     fn collect_inner(
         &mut self,
-        policy: &Policy,
+        policy: &dyn Actor,
         steps: usize,
         acting: Acting,
         value_norm: Option<&ValueNorm>,
@@ -487,7 +445,7 @@ impl<E: VecEnv> Runner<E> {
                 None => last_values[k % envs],
             })
             .collect();
-        let vq = policy.vq.is_some();
+        let vq = policy.history_token().is_some();
         Ok((
             Rollout {
                 steps,
@@ -521,7 +479,7 @@ impl<E: VecEnv> Runner<E> {
     /// episode also comes with its trace: every step's groups and scene.
     pub fn evaluate(
         &mut self,
-        policy: &Policy,
+        policy: &dyn Actor,
         episodes: usize,
         acting: Acting,
         greedy: bool,
@@ -778,6 +736,7 @@ impl EpisodeQuota {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::algo::ppo::policy::Policy;
     use crate::config::{TrainConfig, Variant};
     use crate::env::ActionSpace;
     use tch::nn::VarStore;
@@ -1025,22 +984,23 @@ mod tests {
             let config = TrainConfig { variant, context_length: 2, rode_role_interval: 2, ..Default::default() };
             let vs = VarStore::new(tch::Device::Cpu);
             tch::manual_seed(5);
-            let policy = Policy::new(&vs.root(), lockstep.info(), &config);
-            if let Some(rode) = policy.q.as_ref().and_then(|q| q.rode()) {
+            let family = crate::algo::new_family(&vs, lockstep.info(), &config);
+            let policy = family.actor();
+            if let Some(rode) = policy.as_any().downcast_ref::<crate::algo::q::QActor>().and_then(|q| q.agent.rode()) {
                 // Until the clustering every action (and every role) has the same value: exact
                 // ties that rounding breaks, and differently for batches of different sizes. The
                 // order of the parts may only change what the draws do, so the draws must decide.
                 rode.cluster(&Tensor::randn(rode.action_repr.size(), (Kind::Float, tch::Device::Cpu)));
             }
             let mut rollouts = Vec::new();
-            let mut a = Runner::new(lockstep, &policy, 2).unwrap();
-            let mut b = Runner::new(Starving::new(&[2, 1, 2]), &policy, 2).unwrap();
+            let mut a = Runner::new(lockstep, policy, 2).unwrap();
+            let mut b = Runner::new(Starving::new(&[2, 1, 2]), policy, 2).unwrap();
             for _ in 0..2 {
                 tch::manual_seed(11);
                 let acting = Acting { gcp_weight: 1.0, epsilon: 0.5, ..Acting::default() };
-                let (r, ep_a) = a.collect(&policy, 30, acting, None, true).unwrap();
+                let (r, ep_a) = a.collect(policy, 30, acting, None, true).unwrap();
                 tch::manual_seed(11);
-                let (s, ep_b) = b.collect(&policy, 30, acting, None, true).unwrap();
+                let (s, ep_b) = b.collect(policy, 30, acting, None, true).unwrap();
                 let (mut ep_a, mut ep_b) = (ep_a, ep_b);
                 ep_a.sort_by_key(|e| (e.env_index, e.length));
                 ep_b.sort_by_key(|e| (e.env_index, e.length));

@@ -3,19 +3,18 @@
 //! and the centralised critic on the global state. `act` is what the runner calls at each step,
 //! `evaluate_chunk` what the trainer calls on stored sequences.
 
-use tch::{nn, nn::Module, Device, Kind, Tensor};
+use tch::{nn, nn::Module, Device, Tensor};
 
-use super::{
-    ddpg::DeterministicActor,
+use super::vq::{VqSettings, VqShape, Vqgc};
+use crate::algo::family::{Acted, Acting, Actor, Groups, StepInput};
+use crate::config::{Combine, TrainConfig, Variant, VqToken};
+use crate::env::{ActionSpace, EnvInfo};
+use crate::nn::{
     dist::ActionDist,
     gru::GruCell,
     hyper::HyperPolicy,
     layers::{HiddenLayer, Layers},
-    qnet::QAgent,
-    vq::{VqSettings, VqShape, Vqgc},
 };
-use crate::config::{Combine, TrainConfig, Variant, VqToken};
-use crate::env::{ActionSpace, EnvInfo};
 
 #[derive(Debug)]
 struct Ggp {
@@ -35,93 +34,21 @@ pub struct Policy {
     combine: Combine,
     pub vq: Option<Vqgc>,
     /// The codebook's K, kept apart from `vq` so that the GCP can evaluate while the VQ module
-    /// trains on another thread (see `train::ppo::update`).
+    /// trains on another thread (see `update::update`).
     codebook_entries: Option<i64>,
     gcp: Option<HyperPolicy>,
     ggp: Option<Ggp>,
+    /// The continuous actions' learned log standard deviations (none for discrete actions).
     log_std: Option<Tensor>,
-    /// The value-based family's agent network (VDN, QMIX), instead of the GCP and GGP.
-    pub q: Option<QAgent>,
-    /// The deterministic actor-critic family's actors (MADDPG, MATD3; their critics are the
-    /// learner's), instead of the GCP and GGP.
-    pub deterministic: Option<DeterministicActor>,
-    /// The PPO family's centralised critic (none in the off-policy families).
-    critic: Option<nn::Sequential>,
-    /// Width of the acting network's recurrent state (0 without a GGP or agent Q-network).
+    /// The centralised critic on the global state.
+    critic: nn::Sequential,
+    /// Width of the GGP's recurrent state (0 without a GGP).
     pub hidden_dim: i64,
     /// Numbers per agent in an action: 1 (an index) or the continuous dimension.
     pub action_width: i64,
     pub discrete: bool,
     /// Where the parameters live; whatever the networks are given must be there too.
     pub device: Device,
-}
-
-/// How the policy acts at a stage of training: the GCP's share in the PPO family (see
-/// [`Policy::gcp_weight`]), the exploration rate of the value-based family's epsilon-greedy,
-/// the deterministic actors' exploration noise.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Acting {
-    pub gcp_weight: f64,
-    pub epsilon: f64,
-    pub noise_std: f64,
-    /// Which groups the policies are given (VQ variants): the learned ones, or replacements
-    /// that ask whether the groups matter to the policy (`eval --groups`).
-    pub groups: GroupChoice,
-}
-
-/// The groups a VQ variant acts with.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum GroupChoice {
-    /// The entry each agent's history is nearest to.
-    #[default]
-    Learned,
-    /// At every step, a random other entry for every agent.
-    Shuffle,
-    /// Entry K for every agent at every step.
-    Fixed(i64),
-}
-
-impl std::str::FromStr for GroupChoice {
-    type Err = anyhow::Error;
-
-    fn from_str(s: &str) -> anyhow::Result<GroupChoice> {
-        match s {
-            "learned" => Ok(GroupChoice::Learned),
-            "shuffle" => Ok(GroupChoice::Shuffle),
-            _ => match s.strip_prefix("fixed:").map(str::parse::<i64>) {
-                Some(Ok(k)) if k >= 0 => Ok(GroupChoice::Fixed(k)),
-                _ => anyhow::bail!("--groups {s:?}: expected learned, shuffle or fixed:K (K an entry, from 0)"),
-            },
-        }
-    }
-}
-
-impl std::fmt::Display for GroupChoice {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            GroupChoice::Learned => write!(f, "learned"),
-            GroupChoice::Shuffle => write!(f, "shuffle"),
-            GroupChoice::Fixed(k) => write!(f, "fixed:{k}"),
-        }
-    }
-}
-
-impl Acting {
-    /// Evaluation explores not at all: the greedy Q-action, the actor's own action (the PPO
-    /// family's policies are stochastic themselves and unchanged).
-    pub fn for_evaluation(self) -> Acting {
-        Acting { epsilon: 0.0, noise_std: 0.0, ..self }
-    }
-}
-
-/// What the agent Q-network reads at a step besides the observation, for `B` agent rows: the
-/// previous actions and 1 inside an episode (0 at its start), both `[B]`, and the uniform
-/// numbers `[B, draw_width]` its roles draw from (none: drawn from libtorch's generator).
-#[derive(Clone, Copy)]
-pub struct QStep<'a> {
-    pub previous: &'a Tensor,
-    pub started: &'a Tensor,
-    pub draws: Option<&'a Tensor>,
 }
 
 /// One history token: what the encoder reads of the observation (the observation itself, or
@@ -185,14 +112,8 @@ impl Policy {
                 head: layers.output(&p / "head", head, head_dim, 0.01),
             }
         });
-        let value_based = variant.is_value_based();
-        let off_policy = value_based || variant.is_deterministic_actor_critic();
-        let log_std = (!discrete && !off_policy).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
-        let q = value_based.then(|| QAgent::for_run(root / "q" / "agent", info, config));
-        let deterministic = variant
-            .is_deterministic_actor_critic()
-            .then(|| DeterministicActor::for_run(root / "ddpg" / "actor", info, config));
-        let critic = (!off_policy).then(|| {
+        let log_std = (!discrete).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
+        let critic = {
             let c = root / "critic";
             let ch = config.critic_hidden as i64;
             let mut critic = nn::seq();
@@ -203,12 +124,8 @@ impl Policy {
                 .add(layers.hidden(&c / "l1", info.state_dim as i64, ch))
                 .add(layers.hidden(&c / "l2", ch, ch))
                 .add(layers.output(&c / "out", ch, 1, 1.0))
-        });
-        let hidden_dim = match (&ggp, &q) {
-            (Some(_), _) => hidden,
-            (None, Some(q)) => q.state_width(),
-            (None, None) => 0,
         };
+        let hidden_dim = if ggp.is_some() { hidden } else { 0 };
         Policy {
             variant,
             combine: config.combine,
@@ -218,8 +135,6 @@ impl Policy {
             hidden_dim,
             ggp,
             log_std,
-            q,
-            deterministic,
             critic,
             action_width: if discrete { 1 } else { head_dim },
             discrete,
@@ -250,63 +165,11 @@ impl Policy {
         }
     }
 
-    /// How the policy acts at `step` of training.
-    pub fn acting(&self, step: u64, config: &TrainConfig) -> Acting {
-        let epsilon = if self.q.is_some() { config.epsilon(step) } else { 0.0 };
-        let noise_std = if self.deterministic.is_some() { config.noise_std(step) } else { 0.0 };
-        Acting { gcp_weight: self.gcp_weight(step, config), epsilon, noise_std, groups: GroupChoice::Learned }
-    }
-
-    /// Whether acting reads each agent's previous action (the agent Q-network's input).
-    pub fn reads_previous_action(&self) -> bool {
-        self.q.is_some()
-    }
-
-    /// The acting distribution of either family for a batch of agent rows: [`Policy::act`], or
-    /// epsilon-greedy over the agent Q-network's values (`q_step`: what it reads besides `obs`).
-    /// The third part is each row's role where the roles are chosen (RODE).
-    pub fn act_agents(
-        &self,
-        obs: &Tensor,
-        group: Option<&Tensor>,
-        group_index: Option<&Tensor>,
-        hidden: &Tensor,
-        q_step: Option<QStep<'_>>,
-        acting: Acting,
-    ) -> (ActionDist, Tensor, Option<Tensor>) {
-        if let Some(actor) = &self.deterministic {
-            let (low, high) = (actor.low, actor.high);
-            let dist = ActionDist::Deterministic { action: actor.act(obs), noise_std: acting.noise_std, low, high };
-            return (dist, hidden.shallow_clone(), None);
-        }
-        match (&self.q, q_step) {
-            (Some(q), Some(QStep { previous, started, draws })) => {
-                q.act(&q.inputs(obs, previous, started), hidden, acting.epsilon, draws)
-            }
-            (Some(_), None) => panic!("the agent Q-network reads the previous actions"),
-            (None, _) => {
-                let (dist, hidden) = self.act(obs, group, group_index, hidden, acting.gcp_weight);
-                (dist, hidden, None)
-            }
-        }
-    }
-
-    /// Uniform numbers per agent row that acting draws besides the action's noise (ROMA's role
-    /// samples, RODE's role choices; 0 for every other variant).
-    pub fn draw_width(&self) -> i64 {
-        self.q.as_ref().map_or(0, |q| q.draw_width())
-    }
-
-    /// Whether acting chooses a role per agent that the rollout keeps (RODE).
-    pub fn chooses_roles(&self) -> bool {
-        self.q.as_ref().is_some_and(|q| q.rode().is_some())
-    }
-
-    /// The acting distribution for a batch of agents. `obs [B, obs]`, `group [B, D]` (`e^j`;
+    /// The acting distribution for a batch of agents (what [`Actor::act`] gives). `obs [B, obs]`, `group [B, D]` (`e^j`;
     /// `None` for MAPPO), `hidden [B, H]` (already reset where an episode starts), `gcp_weight`
     /// the GCP's share (see [`Policy::gcp_weight`]). `group_index [B]` (j), when given, lets the
     /// GCP generate its networks once per codebook entry.
-    pub fn act(
+    pub fn act_with(
         &self,
         obs: &Tensor,
         group: Option<&Tensor>,
@@ -368,15 +231,6 @@ impl Policy {
         (dist.log_prob(&actions).view([l, b]), dist.entropy().view([l, b]))
     }
 
-    /// `[B]` value of `state [B, state]` (on the normalised scale when value normalisation is on);
-    /// zeros in the off-policy families, which have no critic of the state alone.
-    pub fn value(&self, state: &Tensor) -> Tensor {
-        match &self.critic {
-            Some(critic) => critic.forward(state).squeeze_dim(-1),
-            None => Tensor::zeros([state.size()[0]], (Kind::Float, state.device())),
-        }
-    }
-
     fn ggp_input(&self, ggp: &Ggp, obs: &Tensor, group: Option<&Tensor>) -> Tensor {
         let obs = match &ggp.norm {
             Some(norm) => obs.apply(norm),
@@ -411,21 +265,62 @@ impl Policy {
             }
         }
     }
+}
 
-    /// Zeros `[B, H]` on the policy's device: the recurrent state at an episode's start.
-    pub fn initial_hidden(&self, batch: i64) -> Tensor {
-        Tensor::zeros([batch, self.hidden_dim], (Kind::Float, self.device))
+impl Actor for Policy {
+    fn device(&self) -> Device {
+        self.device
     }
 
-    /// The current codebook `[K, D]`, when there is one.
-    pub fn codebook(&self) -> Option<Tensor> {
+    fn hidden_dim(&self) -> i64 {
+        self.hidden_dim
+    }
+
+    fn acting(&self, step: u64, config: &TrainConfig) -> Acting {
+        Acting { gcp_weight: self.gcp_weight(step, config), ..Acting::default() }
+    }
+
+    fn history_token(&self) -> Option<VqToken> {
+        self.vq.as_ref().map(|vq| vq.settings.token)
+    }
+
+    fn groups(&self, window: &Tensor) -> Option<Groups> {
+        let vq = self.vq.as_ref()?;
+        let q = vq.forward(window);
+        Some(Groups { embedding: vq.policy_embedding(&q, false), index: q.index })
+    }
+
+    fn group_count(&self) -> Option<i64> {
+        self.codebook_entries
+    }
+
+    fn group_embedding(&self, index: &Tensor) -> Option<Tensor> {
+        self.vq.as_ref().map(|vq| vq.embedding_of(index))
+    }
+
+    fn act(&self, input: StepInput<'_>, groups: Option<&Groups>, acting: Acting) -> Acted {
+        let (embedding, index) = (groups.map(|g| &g.embedding), groups.map(|g| &g.index));
+        let (dist, hidden) = self.act_with(input.obs, embedding, index, input.hidden, acting.gcp_weight);
+        Acted { dist, hidden, roles: None }
+    }
+
+    fn value(&self, state: &Tensor) -> Tensor {
+        self.critic.forward(state).squeeze_dim(-1)
+    }
+
+    fn codebook(&self) -> Option<Tensor> {
         self.vq.as_ref().map(|vq| vq.codebook.detach().copy())
+    }
+
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tch::Kind;
 
     fn info(discrete: bool) -> EnvInfo {
         EnvInfo {
@@ -466,7 +361,7 @@ mod tests {
                 for t in 0..l {
                     h = &h * masks.get(t).unsqueeze(-1);
                     let g = group.as_ref().map(|g| g.get(t));
-                    let (dist, h2) = policy.act(&obs.get(t), g.as_ref(), None, &h, 0.4);
+                    let (dist, h2) = policy.act_with(&obs.get(t), g.as_ref(), None, &h, 0.4);
                     h = h2;
                     let a = dist.sample();
                     logps.push(dist.log_prob(&a));
@@ -522,7 +417,7 @@ mod tests {
             let vq = policy.vq.as_ref().unwrap();
             let group = vq.policy_embedding(&vq.forward(&tokens), false);
             let h = policy.initial_hidden(8);
-            let probs = |w: f64| match policy.act(&obs, Some(&group), None, &h, w).0 {
+            let probs = |w: f64| match policy.act_with(&obs, Some(&group), None, &h, w).0 {
                 ActionDist::Categorical { log_probs } => log_probs.exp(),
                 _ => unreachable!(),
             };

@@ -6,9 +6,12 @@
 
 use tch::{Kind, Tensor};
 
+use super::{gae, policy::Policy, vq::codebook_usage};
+use crate::algo::family::Actor;
+use crate::algo::rollout::Rollout;
+use crate::algo::stats::UpdateStats;
 use crate::config::TrainConfig;
-use crate::model::{optim::Adam, policy::Policy, vq::codebook_usage};
-use crate::train::{gae, rollout::Rollout};
+use crate::nn::{optim::Adam, value_norm::ValueNorm};
 
 pub struct Optimisers {
     pub actor: Adam,
@@ -24,68 +27,6 @@ impl Optimisers {
         if let Some(vq) = self.vq.as_mut() {
             vq.lr = config.vq_lr * fraction;
         }
-    }
-}
-
-/// Averages over an update, under the training CSV's column names.
-#[derive(Clone, Debug, Default)]
-pub struct UpdateStats {
-    pub policy_loss: f64,
-    pub value_loss: f64,
-    pub entropy: f64,
-    pub approx_kl: f64,
-    pub clip_fraction: f64,
-    pub explained_variance: f64,
-    pub grad_norm_actor: f64,
-    pub grad_norm_critic: f64,
-    pub vq_loss: f64,
-    pub recon_loss: f64,
-    pub commit_loss: f64,
-    pub poincare_loss: f64,
-    pub codebook_usage: f64,
-    pub codebook_perplexity: f64,
-    /// The VQ module's assignment terms (unweighted) and the entries it restarted.
-    pub usage_loss: f64,
-    pub split_loss: f64,
-    pub consistency_loss: f64,
-    pub vq_restarts: u64,
-    /// What the groups of the rollout and the codebook were (see `group_measures`).
-    pub groups: Option<super::group_measures::UpdateGroups>,
-    /// Seconds of the update spent in the VQ module's own epochs (0 without them).
-    pub vq_update_s: f64,
-    /// The value-based family's, under `TrainRow`'s names and meanings (none in the PPO family).
-    pub td_error: Option<f64>,
-    pub q_taken_mean: Option<f64>,
-    pub target_mean: Option<f64>,
-    pub q_loss: Option<f64>,
-    pub grad_norm_q: Option<f64>,
-    pub gradient_steps: u64,
-    pub buffer_episodes: u64,
-    /// ROMA's role losses, likewise.
-    pub role_ce_loss: Option<f64>,
-    pub role_dis_loss: Option<f64>,
-    pub role_td_loss: Option<f64>,
-    pub action_model_loss: Option<f64>,
-    /// The deterministic actor-critic family's, likewise (see `TrainRow`).
-    pub critic_loss: Option<f64>,
-    pub actor_loss: Option<f64>,
-    pub q_mean: Option<f64>,
-    pub buffer_steps: u64,
-}
-
-impl UpdateStats {
-    pub fn all_finite(&self) -> bool {
-        [self.policy_loss, self.value_loss, self.entropy, self.vq_loss, self.grad_norm_actor, self.grad_norm_critic]
-            .iter()
-            .chain(self.q_loss.iter())
-            .chain(self.grad_norm_q.iter())
-            .chain(self.role_ce_loss.iter())
-            .chain(self.role_dis_loss.iter())
-            .chain(self.role_td_loss.iter())
-            .chain(self.action_model_loss.iter())
-            .chain(self.critic_loss.iter())
-            .chain(self.actor_loss.iter())
-            .all(|v| v.is_finite())
     }
 }
 
@@ -164,7 +105,7 @@ pub fn update(
     policy: &mut Policy,
     opt: &mut Optimisers,
     rollout: &Rollout,
-    value_norm: Option<&mut gae::ValueNorm>,
+    value_norm: Option<&mut ValueNorm>,
     config: &TrainConfig,
 ) -> UpdateStats {
     let (t, e, n) = (rollout.steps as i64, rollout.envs as i64, rollout.agents as i64);
@@ -397,7 +338,7 @@ pub fn update(
         vq.push_snapshot();
         (stats.codebook_usage, stats.codebook_perplexity) = codebook_usage(index, vq.shape.entries);
         let before = entries_before.as_ref().expect("taken with the VQ module");
-        stats.groups = Some(super::group_measures::of_update(vq, tokens, index, &rollout.masks, n, before));
+        stats.groups = Some(super::group_stats::of_update(vq, tokens, index, &rollout.masks, n, before));
     }
     stats
 }
@@ -415,7 +356,7 @@ fn vq_means(stats: &mut UpdateStats) -> [&mut f64; 7] {
     ]
 }
 
-fn record_vq(stats: &mut UpdateStats, losses: &crate::model::vq::VqLosses) {
+fn record_vq(stats: &mut UpdateStats, losses: &super::vq::VqLosses) {
     stats.vq_loss += losses.total.double_value(&[]);
     stats.recon_loss += losses.recon;
     stats.commit_loss += losses.commit;
@@ -458,7 +399,7 @@ impl VqData {
     }
 
     /// The losses of the minibatch of `ids` (of [`VqData::units`]; none: all of them).
-    fn losses(&self, vq: &crate::model::vq::Vqgc, ids: Option<&Tensor>) -> crate::model::vq::VqLosses {
+    fn losses(&self, vq: &super::vq::Vqgc, ids: Option<&Tensor>) -> super::vq::VqLosses {
         match self {
             VqData::Rows(tokens) => vq.losses(&pick(tokens, 0, ids), None),
             VqData::Chunks { tokens, masks, agents } => {
@@ -472,7 +413,7 @@ impl VqData {
                 };
                 let (tokens, masks) = (time_first(tokens), time_first(masks));
                 let steps = tokens.size()[0];
-                let layout = crate::model::vq::Layout { steps, agents: *agents, masks: &masks };
+                let layout = super::vq::Layout { steps, agents: *agents, masks: &masks };
                 vq.losses(&tokens.flatten(0, 1), Some(&layout))
             }
         }
@@ -483,7 +424,7 @@ impl VqData {
 /// `orders` (drawn by the caller; none: all of it as it lies), each step followed by the EMA
 /// codebook's. Returns its averaged losses, its restarts and its time (`vq_update_s`).
 fn train_vq(
-    vq: &crate::model::vq::Vqgc,
+    vq: &super::vq::Vqgc,
     opt: &mut Adam,
     data: &VqData,
     orders: Vec<Option<Tensor>>,
@@ -552,26 +493,27 @@ mod tests {
 
     /// One update of a fresh learner on a `dcn-2` rollout, as the run loop makes it at `step`.
     fn one_update(config: &TrainConfig, step: u64) -> (Named, Named, UpdateStats, bool) {
+        use crate::algo::family::{Actor, Family};
         use crate::{seeding::Stream, train::rollout::Runner};
         let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
         // One thread while collecting, so that both runs collect the same rollout to the bit.
         tch::set_num_threads(1);
         tch::manual_seed(11);
         let env = crate::train::make_env(&scenario, 4, 0, Stream::Env, &Default::default()).unwrap();
-        let mut learner = crate::train::Learner::new(env.info(), config, tch::Device::Cpu);
-        let mut runner = Runner::new(env, &learner.policy, config.context_length as i64).unwrap();
-        let acting = learner.policy.acting(step, config);
-        let (rollout, _) = runner.collect(&learner.policy, 40, acting, None, true).unwrap();
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let mut family = super::super::PpoFamily::new(&vs, env.info(), config);
+        let mut runner = Runner::new(env, &family.policy, config.context_length as i64).unwrap();
+        let acting = family.policy.acting(step, config);
+        let (rollout, _) = runner.collect(&family.policy, 40, acting, None, true).unwrap();
         let variables = |vs: &tch::nn::VarStore| {
             let mut all: Named = vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
             all.sort_by(|a, b| a.0.cmp(&b.0));
             all
         };
-        let before = variables(&learner.vs);
-        let stats = learner.update(&rollout, config, step).unwrap();
-        let vq_back = learner.policy.vq.is_some()
-            && matches!(&learner.trainer, crate::train::Trainer::Ppo { opt, .. } if opt.vq.is_some());
-        (before, variables(&learner.vs), stats, vq_back)
+        let before = variables(&vs);
+        let stats = family.update(&vs, &rollout, config, step).unwrap();
+        let vq_back = family.policy.vq.is_some() && family.opt.vq.is_some();
+        (before, variables(&vs), stats, vq_back)
     }
 
     #[test]

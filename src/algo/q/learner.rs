@@ -9,15 +9,14 @@ use std::collections::HashMap;
 use anyhow::{Context, Result};
 use tch::{nn::VarStore, Kind, Tensor};
 
-use super::ppo::UpdateStats;
+use super::qnet::{mixer, Mixer, QAgent, QMixer};
 use super::replay::{Batch, EpisodeAssembler, ReplayBuffer};
-use super::rollout::Rollout;
+use super::rode::{ActionEncoder, Rode};
+use crate::algo::rollout::Rollout;
+use crate::algo::stats::UpdateStats;
 use crate::config::{RodeTargets, TrainConfig};
 use crate::env::{ActionSpace, EnvInfo};
-use crate::model::optim::Adam;
-use crate::model::policy::Policy;
-use crate::model::qnet::{mixer, Mixer, QAgent, QMixer};
-use crate::model::rode::{ActionEncoder, Rode};
+use crate::nn::optim::Adam;
 
 pub struct QLearner {
     /// The online mixer (its parameters `q.mixer.*` sit beside the agent's in the learner's store).
@@ -93,7 +92,7 @@ impl QLearner {
             let ActionSpace::Discrete { n: actions } = info.action_space else {
                 unreachable!("RODE acts on discrete actions")
             };
-            let shape = crate::model::rode::RodeShape::of(config);
+            let shape = super::rode::RodeShape::of(config);
             let encoder =
                 ActionEncoder::new(vs.root() / "rode" / "encoder", info.obs_dim as i64, n, actions as i64, shape);
             RoleLearning {
@@ -124,11 +123,10 @@ impl QLearner {
     pub fn update(
         &mut self,
         vs: &VarStore,
-        policy: &Policy,
+        agent: &QAgent,
         rollout: &Rollout,
         config: &TrainConfig,
     ) -> Result<UpdateStats> {
-        let agent = policy.q.as_ref().context("a value-based learner needs the agent Q-network")?;
         let mut sums = StepStats::default();
         let mut steps = 0usize;
         self.steps_seen += (rollout.steps * rollout.envs) as u64;
@@ -268,7 +266,7 @@ impl QLearner {
     /// The target networks' parameters, the optimiser and the schedules' episode count, for a
     /// checkpoint (the buffer is not saved: see `docs/internals.md`).
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        let mut out = super::checkpoint::target_state(&self.target_vs);
+        let mut out = crate::nn::target::target_state(&self.target_vs);
         out.extend(self.opt.state());
         out.push(("q.episodes_seen".into(), Tensor::from_slice(&[self.episodes_seen as i64])));
         out.push(("q.steps_seen".into(), Tensor::from_slice(&[self.steps_seen as i64])));
@@ -279,7 +277,7 @@ impl QLearner {
     }
 
     pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        super::checkpoint::load_target_state(&mut self.target_vs, saved)?;
+        crate::nn::target::load_target_state(&mut self.target_vs, saved)?;
         self.opt.load_state(saved)?;
         let seen = saved.get("q.episodes_seen").context("checkpoint lacks q.episodes_seen")?;
         self.episodes_seen = seen.int64_value(&[0]) as u64;
@@ -412,8 +410,8 @@ pub fn td_targets(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::algo::q::replay::Episode;
     use crate::env::ActionSpace;
-    use crate::train::replay::Episode;
     use tch::Device;
 
     fn info() -> EnvInfo {
@@ -455,9 +453,8 @@ mod tests {
     fn the_target_networks_start_as_copies_and_follow_only_when_updated() {
         let config = TrainConfig { variant: crate::config::Variant::Qmix, ..TrainConfig::default() };
         let vs = VarStore::new(Device::Cpu);
-        let policy = Policy::new(&vs.root(), &info(), &config);
+        let agent = &QAgent::for_run(vs.root() / "q" / "agent", &info(), &config);
         let mut learner = QLearner::new(&vs, &info(), &config);
-        let agent = policy.q.as_ref().unwrap();
         let inputs = Tensor::randn([6, 4, 5 + 4 + 2], (Kind::Float, Device::Cpu));
         let state = Tensor::randn([6 * 2, 11], (Kind::Float, Device::Cpu));
         let tot = |a: &QAgent, m: &dyn Mixer| {
@@ -506,9 +503,8 @@ mod tests {
                 ..TrainConfig::default()
             };
             let vs = VarStore::new(Device::Cpu);
-            let policy = Policy::new(&vs.root(), &info(), &config);
+            let agent = &QAgent::for_run(vs.root() / "q" / "agent", &info(), &config);
             let mut learner = QLearner::new(&vs, &info(), &config);
-            let agent = policy.q.as_ref().unwrap();
             let repr = Tensor::cat(
                 &[
                     Tensor::zeros([2, 20], (Kind::Float, Device::Cpu)),
@@ -534,7 +530,7 @@ mod tests {
             episode_limit: 5,
             limit_ends_task: true,
         };
-        let rollout = crate::train::replay::tests::rollout();
+        let rollout = crate::algo::q::replay::tests::rollout();
         let params = |vs: &VarStore| -> Vec<Tensor> {
             let mut named = vs.variables().into_iter().collect::<Vec<_>>();
             named.sort_by(|a, b| a.0.cmp(&b.0));
@@ -550,14 +546,14 @@ mod tests {
                 ..TrainConfig::default()
             };
             let vs = VarStore::new(Device::Cpu);
-            let policy = Policy::new(&vs.root(), &info, &config);
+            let agent = QAgent::for_run(vs.root() / "q" / "agent", &info, &config);
             let mut learner = QLearner::new(&vs, &info, &config);
             let initial = params(&vs);
-            let stats = learner.update(&vs, &policy, &rollout, &config).unwrap();
+            let stats = learner.update(&vs, &agent, &rollout, &config).unwrap();
             assert_eq!((stats.gradient_steps, stats.buffer_episodes, learner.episodes_seen), (2, 3, 3));
             assert!(!same(&params(&vs), &initial), "the online networks learned");
             assert!(same(&params(&learner.target_vs), &initial), "no target update before episode {every}");
-            learner.update(&vs, &policy, &rollout, &config).unwrap();
+            learner.update(&vs, &agent, &rollout, &config).unwrap();
             let (online, target) = (params(&vs), params(&learner.target_vs));
             assert_eq!(same(&online, &target), copied_after_second, "every {every}");
             assert!(!same(&target, &initial), "every {every}: copied at episode {every}");

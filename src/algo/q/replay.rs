@@ -7,7 +7,7 @@ use std::collections::VecDeque;
 use anyhow::Result;
 use tch::{Device, Kind, Tensor};
 
-use super::rollout::Rollout;
+use crate::algo::rollout::Rollout;
 use crate::config::TrainConfig;
 use crate::env::EnvInfo;
 

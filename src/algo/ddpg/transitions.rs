@@ -5,7 +5,7 @@
 use anyhow::Result;
 use tch::{Kind, Tensor};
 
-use super::rollout::Rollout;
+use crate::algo::rollout::Rollout;
 use crate::config::TrainConfig;
 use crate::env::EnvInfo;
 

@@ -6,8 +6,8 @@ use std::collections::VecDeque;
 
 use tch::{nn, Kind, Tensor};
 
-use super::{kmeans, poincare};
 use crate::config::{CodebookUpdate, PolicyInput, TrainConfig, VqInit, VqSpace};
+use crate::nn::{kmeans, poincare};
 
 #[derive(Clone, Copy, Debug)]
 pub struct VqShape {
@@ -616,7 +616,7 @@ mod tests {
         let mut vq = module(&vs, 1);
         let tokens = Tensor::randn([64, 1, 5], (Kind::Float, Device::Cpu));
         vq.initialise_from(&tokens, 64);
-        let mut opt = crate::model::optim::Adam::new(&vs, "vq", 5e-3, 1e-8, 0.0);
+        let mut opt = crate::nn::optim::Adam::new(&vs, "vq", 5e-3, 1e-8, 0.0);
         let first = vq.losses(&tokens, None);
         for _ in 0..300 {
             vq.push_snapshot();
@@ -663,14 +663,14 @@ mod tests {
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let shape = VqShape { token_dim: dim, context: 1, dim: 16, heads: 4, entries: k };
         let mut vq = Vqgc::new(vs.root() / "vq", shape, 10, settings);
-        let mut opt = crate::model::optim::Adam::new(&vs, "vq", 5e-4, 1e-8, 0.01);
+        let mut opt = crate::nn::optim::Adam::new(&vs, "vq", 5e-4, 1e-8, 0.01);
         let measure = |vq: &Vqgc, at: f64| {
             let (tokens, labels) = drifting_clusters(k, dim, 512, at);
             let index = tch::no_grad(|| vq.forward(&tokens).index);
             let codes = Vec::<i64>::try_from(&index).unwrap();
             let pairs: Vec<(i64, i64)> = codes.iter().copied().zip(labels).collect();
             let (used, perplexity) = codebook_usage(&index, k);
-            (used, perplexity, crate::train::group_measures::nmi(&pairs))
+            (used, perplexity, crate::algo::ppo::group_stats::nmi(&pairs))
         };
         let mut halfway = 0.0;
         for u in 0..updates {

@@ -15,11 +15,11 @@
 
 use tch::{nn, nn::Module, Kind, Tensor};
 
-use super::dist::only_allowed;
-use super::gru::GruCell;
-use super::layers::Layers;
-use super::qnet::linear;
 use crate::config::{Activation, Init, TrainConfig};
+use crate::nn::dist::only_allowed;
+use crate::nn::gru::GruCell;
+use crate::nn::layers::linear;
+use crate::nn::layers::Layers;
 
 /// RODE's sizes (`TrainConfig`'s `rode_*`).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -385,7 +385,7 @@ mod tests {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
         let encoder = ActionEncoder::new(vs.root() / "enc", 1, 1, 3, shape(2));
-        let mut opt = crate::model::optim::Adam::new(&vs, "enc", 1e-2, 1e-8, 0.0);
+        let mut opt = crate::nn::optim::Adam::new(&vs, "enc", 1e-2, 1e-8, 0.0);
         let actions = Tensor::randint(3, [20, 8], (Kind::Int64, Device::Cpu));
         let steps = actions.to_kind(Kind::Float) * 0.5;
         let obs = (steps.cumsum(0, Kind::Float) - &steps).unsqueeze(-1);

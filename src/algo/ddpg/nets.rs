@@ -7,9 +7,9 @@
 
 use tch::{nn, Kind, Tensor};
 
-use super::qnet::pytorch_uniform;
 use crate::config::TrainConfig;
 use crate::env::{ActionSpace, EnvInfo};
+use crate::nn::layers::{agent_ids, pytorch_uniform};
 
 /// The action dimension and box of a continuous action space.
 fn continuous(info: &EnvInfo, config: &TrainConfig) -> (i64, f64, f64) {
@@ -17,12 +17,6 @@ fn continuous(info: &EnvInfo, config: &TrainConfig) -> (i64, f64, f64) {
         panic!("{} acts on continuous actions only (checked by RunConfig::validate)", config.variant.name())
     };
     (dim as i64, low as f64, high as f64)
-}
-
-/// The agent id one-hot of `rows` agent rows ordered environment-major, agent-minor, as
-/// everywhere: `[rows, n_agents]`.
-pub fn agent_ids(rows: i64, n_agents: i64, device: tch::Device) -> Tensor {
-    Tensor::arange(rows, (Kind::Int64, device)).remainder(n_agents).one_hot(n_agents).to_kind(Kind::Float)
 }
 
 /// `G` linear layers applied at once: `x [G, R, in] -> [G, R, out]`, PyTorch's initialisation.

@@ -17,8 +17,8 @@
 
 use tch::{nn, Kind, Tensor};
 
-use super::qnet::linear;
 use crate::config::TrainConfig;
+use crate::nn::layers::linear;
 
 /// ROMA's sizes and loss weights (`TrainConfig`'s `roma_*`).
 #[derive(Clone, Copy, Debug, PartialEq)]

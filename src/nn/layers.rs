@@ -3,7 +3,7 @@
 //! once in the configuration (`TrainConfig::{init, activation, input_norm, layer_norm}`) so
 //! that every network follows the same rule.
 
-use tch::{nn, nn::Module, Tensor};
+use tch::{nn, nn::Module, Kind, Tensor};
 
 use crate::config::{Activation, Init};
 
@@ -128,6 +128,26 @@ impl Layers {
 
 fn norm_if(on: bool, p: nn::Path, dim: i64) -> Option<nn::LayerNorm> {
     on.then(|| nn::layer_norm(p, vec![dim], Default::default()))
+}
+
+/// A linear layer as PyTorch initialises one (weights and biases uniform in +-1/sqrt(fan-in)),
+/// which PyMARL's networks keep: tch's default draws the weights sqrt(6) times wider, and through
+/// the mixer's two hypernetwork layers that starts `Q_tot` some fifty times too large.
+pub fn linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
+    let init = pytorch_uniform(in_dim);
+    nn::linear(p, in_dim, out_dim, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true })
+}
+
+/// PyTorch's initialisation of a layer with `in_dim` inputs: uniform in +-1/sqrt(in_dim).
+pub fn pytorch_uniform(in_dim: i64) -> nn::Init {
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    nn::Init::Uniform { lo: -bound, up: bound }
+}
+
+/// The agent id one-hot of `rows` agent rows ordered environment-major, agent-minor, as
+/// everywhere: `[rows, n_agents]`.
+pub fn agent_ids(rows: i64, n_agents: i64, device: tch::Device) -> Tensor {
+    Tensor::arange(rows, (Kind::Int64, device)).remainder(n_agents).one_hot(n_agents).to_kind(Kind::Float)
 }
 
 #[cfg(test)]

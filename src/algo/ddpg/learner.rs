@@ -12,14 +12,13 @@ use std::collections::HashMap;
 use anyhow::{Context, Result};
 use tch::{nn::VarStore, Kind, Tensor};
 
-use super::ppo::UpdateStats;
-use super::rollout::Rollout;
+use super::nets::{joint_with_own, CentralCritic, DeterministicActor};
 use super::transitions::{TransitionAssembler, TransitionBuffer, Transitions};
+use crate::algo::rollout::Rollout;
+use crate::algo::stats::UpdateStats;
 use crate::config::{TrainConfig, Variant};
 use crate::env::EnvInfo;
-use crate::model::ddpg::{joint_with_own, CentralCritic, DeterministicActor};
-use crate::model::optim::Adam;
-use crate::model::policy::Policy;
+use crate::nn::optim::Adam;
 
 /// MADDPG's actor loss adds this much of the mean squared pre-activation (its code's `p_reg`).
 const PREACTIVATION_PENALTY: f64 = 1e-3;
@@ -97,11 +96,10 @@ impl DdpgLearner {
     pub fn update(
         &mut self,
         vs: &VarStore,
-        policy: &Policy,
+        actor: &DeterministicActor,
         rollout: &Rollout,
         config: &TrainConfig,
     ) -> Result<UpdateStats> {
-        let actor = policy.deterministic.as_ref().context("MADDPG and MATD3 need the deterministic actors")?;
         let transitions = self.assembler.absorb(rollout)?;
         self.buffer.push(&transitions);
         let every = config.ddpg_train_every_steps as u64;
@@ -205,7 +203,7 @@ impl DdpgLearner {
     /// The target networks, both optimisers and the schedules' counts, for a checkpoint (the
     /// buffer is not saved: see `docs/internals.md`).
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        let mut out = super::checkpoint::target_state(&self.target_vs);
+        let mut out = crate::nn::target::target_state(&self.target_vs);
         out.extend(self.actor_opt.state());
         out.extend(self.critic_opt.state());
         let counts = [self.steps_seen as i64, self.critic_updates as i64];
@@ -214,7 +212,7 @@ impl DdpgLearner {
     }
 
     pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        super::checkpoint::load_target_state(&mut self.target_vs, saved)?;
+        crate::nn::target::load_target_state(&mut self.target_vs, saved)?;
         self.actor_opt.load_state(saved)?;
         self.critic_opt.load_state(saved)?;
         let counts = saved.get("ddpg.counts").context("checkpoint lacks ddpg.counts")?;
@@ -228,7 +226,6 @@ impl DdpgLearner {
 mod tests {
     use super::*;
     use crate::env::ActionSpace;
-    use crate::model::policy::Policy;
     use tch::Device;
 
     fn info(n: usize) -> EnvInfo {
@@ -242,12 +239,12 @@ mod tests {
         }
     }
 
-    fn build(variant: Variant, config: TrainConfig) -> (VarStore, Policy, DdpgLearner, TrainConfig) {
+    fn build(variant: Variant, config: TrainConfig) -> (VarStore, DeterministicActor, DdpgLearner, TrainConfig) {
         let config = TrainConfig { variant, ..config };
         let vs = VarStore::new(Device::Cpu);
-        let policy = Policy::new(&vs.root(), &info(2), &config);
+        let actor = DeterministicActor::for_run(vs.root() / "ddpg" / "actor", &info(2), &config);
         let learner = DdpgLearner::new(&vs, &info(2), &config);
-        (vs, policy, learner, config)
+        (vs, actor, learner, config)
     }
 
     fn batch(m: i64) -> Transitions {
@@ -266,7 +263,7 @@ mod tests {
     #[test]
     fn the_critic_target_is_the_reward_plus_the_discounted_target_value_and_nothing_at_the_end() {
         tch::manual_seed(0);
-        let (_vs, _policy, learner, config) = build(Variant::Maddpg, TrainConfig::default());
+        let (_vs, _actor, learner, config) = build(Variant::Maddpg, TrainConfig::default());
         let b = batch(4);
         let got = learner.targets(&b, &config);
         // By hand: the target actor's next actions, the target critic's value of them.
@@ -289,7 +286,7 @@ mod tests {
         tch::manual_seed(0);
         // No smoothing noise: the target is exactly the twin minimum at the target actions.
         let quiet = TrainConfig { td3_target_noise: 0.0, ..TrainConfig::default() };
-        let (_vs, _policy, learner, config) = build(Variant::Matd3, quiet);
+        let (_vs, _actor, learner, config) = build(Variant::Matd3, quiet);
         let b = batch(6);
         let (next, _) = learner.target_actor.forward(&b.next_obs);
         let q0 = learner.target_critics[0].values(&b.next_state, &next);
@@ -299,7 +296,7 @@ mod tests {
         let want = b.rewards.unsqueeze(-1) + keep * q0.minimum(&q1);
         assert!(learner.targets(&b, &config).allclose(&want, 1e-5, 1e-5, false));
         // With smoothing noise the target actions move by at most the clip, and stay in the box.
-        let (_vs, _policy, learner, config) =
+        let (_vs, _actor, learner, config) =
             build(Variant::Matd3, TrainConfig { td3_target_noise: 10.0, ..TrainConfig::default() });
         let b = batch(200);
         let (next, _) = learner.target_actor.forward(&b.next_obs);
@@ -311,7 +308,7 @@ mod tests {
 
     #[test]
     fn a_soft_update_moves_every_target_by_tau() {
-        let (vs, _policy, mut learner, _) = build(Variant::Matd3, TrainConfig::default());
+        let (vs, _actor, mut learner, _) = build(Variant::Matd3, TrainConfig::default());
         tch::no_grad(|| {
             for (_, mut t) in vs.variables() {
                 let _ = t.f_add_(&Tensor::from(1.0f32));
@@ -335,8 +332,8 @@ mod tests {
     fn matd3_updates_its_actors_once_per_delay_and_maddpg_every_step() {
         for (variant, want_actor_steps) in [(Variant::Maddpg, 6), (Variant::Matd3, 3)] {
             tch::manual_seed(0);
-            let (vs, policy, mut learner, config) = build(variant, TrainConfig::default());
-            let actor = policy.deterministic.as_ref().unwrap();
+            let (vs, actor, mut learner, config) = build(variant, TrainConfig::default());
+            let actor = &actor;
             let before: Vec<Tensor> = vs
                 .variables()
                 .into_iter()

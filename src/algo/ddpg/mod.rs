@@ -1,0 +1,91 @@
+//! The deterministic actor-critic family: MADDPG and MATD3. Deterministic actors act with
+//! exploration noise; transitions go into a replay buffer, and each agent's centralised critic
+//! on the state and all actions teaches its actor.
+
+pub mod learner;
+pub mod nets;
+pub mod transitions;
+
+use std::collections::HashMap;
+
+use anyhow::Result;
+use tch::{nn::VarStore, Device, Tensor};
+
+use crate::algo::family::{Acted, Acting, Actor, Family, StepInput};
+use crate::algo::rollout::Rollout;
+use crate::algo::stats::UpdateStats;
+use crate::config::TrainConfig;
+use crate::env::EnvInfo;
+use crate::nn::dist::ActionDist;
+use learner::DdpgLearner;
+use nets::DeterministicActor;
+
+/// The actors (`ddpg.actor.*`; their critics are the learner's).
+pub struct DdpgActor {
+    pub actor: DeterministicActor,
+    device: Device,
+}
+
+impl Actor for DdpgActor {
+    fn device(&self) -> Device {
+        self.device
+    }
+
+    fn hidden_dim(&self) -> i64 {
+        0
+    }
+
+    fn acting(&self, step: u64, config: &TrainConfig) -> Acting {
+        Acting { noise_std: config.noise_std(step), ..Acting::default() }
+    }
+
+    fn act(&self, input: StepInput<'_>, _groups: Option<&crate::algo::family::Groups>, acting: Acting) -> Acted {
+        let (low, high) = (self.actor.low, self.actor.high);
+        let dist =
+            ActionDist::Deterministic { action: self.actor.act(input.obs), noise_std: acting.noise_std, low, high };
+        Acted { dist, hidden: input.hidden.shallow_clone(), roles: None }
+    }
+
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
+    }
+}
+
+pub struct DdpgFamily {
+    pub actor: DdpgActor,
+    learner: DdpgLearner,
+}
+
+impl DdpgFamily {
+    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> DdpgFamily {
+        let actor = DeterministicActor::for_run(vs.root() / "ddpg" / "actor", info, config);
+        let actor = DdpgActor { actor, device: vs.device() };
+        DdpgFamily { actor, learner: DdpgLearner::new(vs, info, config) }
+    }
+}
+
+impl Family for DdpgFamily {
+    fn actor(&self) -> &dyn Actor {
+        &self.actor
+    }
+
+    fn update(&mut self, vs: &VarStore, rollout: &Rollout, config: &TrainConfig, _step: u64) -> Result<UpdateStats> {
+        self.learner.update(vs, &self.actor.actor, rollout, config)
+    }
+
+    /// The target networks, the optimisers and the transition count.
+    fn extra_state(&self) -> Vec<(String, Tensor)> {
+        self.learner.state()
+    }
+
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>, with_training_state: bool) -> Result<()> {
+        match with_training_state {
+            true => self.learner.load_state(saved),
+            false => Ok(()),
+        }
+    }
+
+    fn describe_buffer(&self, info: &EnvInfo, config: &TrainConfig, resumed: bool) -> Option<String> {
+        Some(transitions::describe_buffer(info, config, resumed))
+    }
+}

@@ -1,0 +1,179 @@
+//! What the groups are, measured per update from the rollout and the codebook (the columns of
+//! `train.csv`), and the information measures that compare groups with other labels.
+
+use tch::{Kind, Tensor};
+
+use super::vq::Vqgc;
+use crate::algo::stats::UpdateGroups;
+
+/// The measures of an update from the rollout's tokens `[T, B, c, token]`, groups `[T, B]` and
+/// masks `[T, B]` (0 where an episode starts), `agents` rows per env-step, and the entries
+/// before the update `[K, D]`.
+pub fn of_update(
+    vq: &Vqgc,
+    tokens: &Tensor,
+    index: &Tensor,
+    masks: &Tensor,
+    agents: i64,
+    before: &Tensor,
+) -> UpdateGroups {
+    tch::no_grad(|| {
+        let entries = vq.entries().detach();
+        let z = vq.project(&vq.encode(&tokens.flatten(0, 1)));
+        let spread = (&z - z.mean_dim(0i64, true, Kind::Float)).square().sum_dim_intlist(1i64, false, Kind::Float);
+        let shift = (&entries - before).square().sum_dim_intlist(1i64, false, Kind::Float).sqrt();
+        let (t, b) = (index.size()[0], index.size()[1]);
+        let groups = Vec::<i64>::try_from(index.flatten(0, -1)).unwrap_or_default();
+        let masks = Vec::<f32>::try_from(masks.to_kind(Kind::Float).flatten(0, -1)).unwrap_or_default();
+        UpdateGroups {
+            shares: shares(&groups, vq.shape.entries as usize),
+            entry_shift: Vec::<f64>::try_from(shift.to_kind(Kind::Double)).unwrap_or_default(),
+            z_spread: spread.mean(Kind::Float).sqrt().double_value(&[]),
+            entry_gap_min: smallest_gap(&entries),
+            one_group_share: one_group_share(&groups, agents as usize),
+            group_keep_rate: keep_rate(&groups, &masks, t as usize, b as usize),
+        }
+    })
+}
+
+/// Each of `entries` groups' share of `groups`.
+pub fn shares(groups: &[i64], entries: usize) -> Vec<f64> {
+    let mut counts = vec![0usize; entries];
+    for &g in groups {
+        counts[g as usize] += 1;
+    }
+    let total = groups.len().max(1) as f64;
+    counts.iter().map(|&c| c as f64 / total).collect()
+}
+
+/// The share of consecutive runs of `agents` groups (one env-step each) that are all one group.
+pub fn one_group_share(groups: &[i64], agents: usize) -> f64 {
+    let steps: Vec<&[i64]> = groups.chunks_exact(agents).collect();
+    let one = steps.iter().filter(|s| s.iter().all(|&g| g == s[0])).count();
+    one as f64 / steps.len().max(1) as f64
+}
+
+/// Of `groups [T, B]` (row-major) with `masks [T, B]`, the share of pairs (t, t + 1) of one row
+/// within an episode (`masks[t + 1] = 1`) whose groups are equal.
+pub fn keep_rate(groups: &[i64], masks: &[f32], steps: usize, rows: usize) -> f64 {
+    let (mut pairs, mut kept) = (0usize, 0usize);
+    for t in 1..steps {
+        for r in 0..rows {
+            if masks[t * rows + r] > 0.5 {
+                pairs += 1;
+                kept += usize::from(groups[t * rows + r] == groups[(t - 1) * rows + r]);
+            }
+        }
+    }
+    kept as f64 / pairs.max(1) as f64
+}
+
+/// The smallest Euclidean distance between two rows of `entries [K, D]` (0 with one row).
+fn smallest_gap(entries: &Tensor) -> f64 {
+    let k = entries.size()[0];
+    if k < 2 {
+        return 0.0;
+    }
+    let d = crate::nn::kmeans::squared_distances(entries, entries).sqrt();
+    let off_diagonal = Tensor::eye(k, (Kind::Bool, entries.device())).logical_not();
+    d.masked_select(&off_diagonal).min().double_value(&[])
+}
+
+/// Entropy (nats) of a distribution given by counts.
+fn entropy(counts: impl Iterator<Item = usize> + Clone) -> f64 {
+    let total: usize = counts.clone().sum();
+    if total == 0 {
+        return 0.0;
+    }
+    counts.filter(|&c| c > 0).map(|c| c as f64 / total as f64).map(|p| -p * p.ln()).sum()
+}
+
+/// The normalised mutual information `I(X; Y) / sqrt(H(X) H(Y))` of paired labels (0 when either
+/// is constant): 1 when each determines the other, 0 when they are independent.
+pub fn nmi(pairs: &[(i64, i64)]) -> f64 {
+    let (mi, hx, hy) = information(pairs);
+    if hx <= 0.0 || hy <= 0.0 {
+        return 0.0;
+    }
+    (mi / (hx * hy).sqrt()).clamp(0.0, 1.0)
+}
+
+/// `(I(X; Y), H(X), H(Y))` of paired labels, in nats.
+fn information(pairs: &[(i64, i64)]) -> (f64, f64, f64) {
+    use std::collections::BTreeMap;
+    let mut joint: BTreeMap<(i64, i64), usize> = BTreeMap::new();
+    let (mut xs, mut ys): (BTreeMap<i64, usize>, BTreeMap<i64, usize>) = Default::default();
+    for &(x, y) in pairs {
+        *joint.entry((x, y)).or_default() += 1;
+        *xs.entry(x).or_default() += 1;
+        *ys.entry(y).or_default() += 1;
+    }
+    let (hx, hy) = (entropy(xs.values().copied()), entropy(ys.values().copied()));
+    let hxy = entropy(joint.values().copied());
+    (hx + hy - hxy, hx, hy)
+}
+
+/// The NMI of paired labels within each of several sets (episodes), pooled: `sum_e w_e I_e /
+/// sqrt(sum_e w_e H_e(X) * sum_e w_e H_e(Y))` with `w_e` each set's share of the pairs. How much
+/// an agent's group says about its label within an episode, whatever the labels mean across
+/// episodes (a group may stand for "the landmark on the left" in one and another in the next).
+pub fn nmi_within(sets: &[Vec<(i64, i64)>]) -> f64 {
+    let total: usize = sets.iter().map(Vec::len).sum();
+    if total == 0 {
+        return 0.0;
+    }
+    let (mut mi, mut hx, mut hy) = (0.0, 0.0, 0.0);
+    for set in sets {
+        let w = set.len() as f64 / total as f64;
+        let (m, x, y) = information(set);
+        mi += w * m;
+        hx += w * x;
+        hy += w * y;
+    }
+    if hx <= 0.0 || hy <= 0.0 {
+        return 0.0;
+    }
+    (mi / (hx * hy).sqrt()).clamp(0.0, 1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nmi_is_one_for_a_relabelling_and_zero_for_independence() {
+        let relabelled: Vec<(i64, i64)> = (0..40).map(|i| (i % 4, (i % 4 + 1) % 4)).collect();
+        assert!((nmi(&relabelled) - 1.0).abs() < 1e-12);
+        // X cycles through 0..4, Y through 0..2 independently of it (every pair equally often).
+        let independent: Vec<(i64, i64)> = (0..80).map(|i| (i % 4, (i / 4) % 2)).collect();
+        assert!(nmi(&independent).abs() < 1e-12, "{}", nmi(&independent));
+        assert_eq!(nmi(&[(0, 1), (0, 2)]), 0.0, "a constant group says nothing");
+        // Half determined: X = (Y, noise) has I = H(Y) = ln 2, H(X) = ln 4.
+        let half: Vec<(i64, i64)> = (0..80).map(|i| (2 * (i % 2) + (i / 2) % 2, i % 2)).collect();
+        let want = 2f64.ln() / (4f64.ln() * 2f64.ln()).sqrt();
+        assert!((nmi(&half) - want).abs() < 1e-12, "{} {want}", nmi(&half));
+    }
+
+    #[test]
+    fn within_episodes_a_relabelling_per_episode_still_counts() {
+        // Each episode maps groups to labels its own way: pooled, they look independent; within
+        // each episode, the group determines the label.
+        let episode = |shift: i64| (0..20).map(|i| ((i % 2 + shift) % 2, i % 2)).collect::<Vec<_>>();
+        let sets = vec![episode(0), episode(1)];
+        let pooled: Vec<(i64, i64)> = sets.concat();
+        assert!(nmi(&pooled).abs() < 1e-12);
+        assert!((nmi_within(&sets) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn step_measures_count_what_they_say() {
+        // Two env-steps of two agents, two rows each step: [[0, 0], [0, 1]].
+        let groups = [0i64, 0, 0, 1];
+        assert_eq!(one_group_share(&groups, 2), 0.5);
+        assert_eq!(shares(&groups, 3), vec![0.75, 0.25, 0.0]);
+        // Row 0 keeps its group, row 1 changes; with row 1's episode restarting at t = 1, only
+        // row 0's pair counts.
+        assert_eq!(keep_rate(&groups, &[1.0, 1.0, 1.0, 1.0], 2, 2), 0.5);
+        assert_eq!(keep_rate(&groups, &[1.0, 1.0, 1.0, 0.0], 2, 2), 1.0);
+    }
+}
