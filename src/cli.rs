@@ -584,7 +584,7 @@ fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
     // Before libtorch first looks for CUDA (see `device`).
     let device = args.device.resolve()?;
     tch::set_num_threads(run.train.threads as i32);
-    let mut learner = train::Learner::new(&meta.env_info, &run.train, device);
+    let mut learner = train::Learner::new(&meta.env_info, &run.train, device)?;
     learner.load(&dir, false)?;
     if let Some(seed) = args.eval_seed {
         run.train.eval_seed = seed;

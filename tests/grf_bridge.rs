@@ -218,7 +218,7 @@ fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
     // The learner's rollout over the replaced worker completes.
     let _generator = LIBTORCH_GENERATOR.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     let train = TrainConfig { rollout_length: 20, ..TrainConfig::default() };
-    let learner = cos_grf::train::Learner::new(env.info(), &train, tch::Device::Cpu);
+    let learner = cos_grf::train::Learner::new(env.info(), &train, tch::Device::Cpu).unwrap();
     let mut runner = cos_grf::train::rollout::Runner::new(env, learner.actor(), 1).unwrap();
     let (rollout, _) = runner.collect(learner.actor(), 20, Acting::default(), None, true).unwrap();
     assert_eq!(rollout.rewards.len(), 20 * 4, "the rollout completed");

@@ -373,7 +373,7 @@ fn checkpoint_round_trips(
 ) -> std::collections::HashMap<String, tch::Tensor> {
     let saved: std::collections::HashMap<_, _> =
         tch::Tensor::read_safetensors(checkpoint::tensors_path(dir)).unwrap().into_iter().collect();
-    let mut learner = train::Learner::new(info, config, tch::Device::Cpu);
+    let mut learner = train::Learner::new(info, config, tch::Device::Cpu).unwrap();
     learner.load(dir, true).unwrap();
     for (name, value) in learner.vs.variables() {
         assert!(value.equal(&saved[&format!("param.{name}")]), "{name} differs after loading");
@@ -392,7 +392,7 @@ fn checkpoint_round_trips(
     let again = dir.join("round-trip");
     let meta = checkpoint::load_meta(dir).unwrap();
     checkpoint::save(&again, &learner.vs, learner.extra_state(), &meta).unwrap();
-    let mut reloaded = train::Learner::new(info, config, tch::Device::Cpu);
+    let mut reloaded = train::Learner::new(info, config, tch::Device::Cpu).unwrap();
     reloaded.load(&again, true).unwrap();
     let ours: std::collections::HashMap<_, _> = learner.vs.variables().into_iter().collect();
     for (name, value) in reloaded.vs.variables() {
@@ -566,7 +566,7 @@ fn a_diverging_run_stops_and_keeps_its_last_good_checkpoint() {
     for (name, t) in &saved {
         assert!(t.isfinite().all().int64_value(&[]) == 1, "{name} is not finite in the kept checkpoint");
     }
-    let mut learner = train::Learner::new(&meta.env_info, &tiny(Variant::Mappo, 6).train, tch::Device::Cpu);
+    let mut learner = train::Learner::new(&meta.env_info, &tiny(Variant::Mappo, 6).train, tch::Device::Cpu).unwrap();
     learner.load(&dir, true).unwrap();
     // A checkpoint of non-finite values is refused, and the good one stays in place.
     let bad = learner.vs.variables().into_iter().next().unwrap().1;
@@ -745,7 +745,7 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
         assert_eq!(eval.episodes, 8, "{name}");
         // The run's own last evaluation is its final checkpoint's: evaluated again from the
         // file, the same row to the digit (return, end step, success, everything).
-        let mut learner = train::Learner::new(&summary.meta.env_info, &config, tch::Device::Cpu);
+        let mut learner = train::Learner::new(&summary.meta.env_info, &config, tch::Device::Cpu).unwrap();
         learner.load(&dir, false).unwrap();
         let again = train::evaluate(&scenario, learner.actor(), &config, summary.meta.step, eval.greedy).unwrap();
         assert_eq!(again, eval, "{name}: the checkpoint does not repeat the run's final evaluation");

@@ -140,7 +140,7 @@ pub trait Actor {
         false
     }
     /// The acting distribution for a batch of agent rows, with their groups where there are.
-    fn act(&self, input: StepInput<'_>, groups: Option<&Groups>, acting: Acting) -> Acted;
+    fn act(&self, input: StepInput<'_>, groups: Option<&Groups>, acting: Acting) -> Result<Acted>;
     /// `[B]` value of `state [B, state]` (on the normalised scale with value normalisation);
     /// zeros where the family has no critic of the state alone.
     fn value(&self, state: &Tensor) -> Tensor {

@@ -27,12 +27,13 @@ pub use stats::{UpdateGroups, UpdateStats};
 
 /// The family of the run's variant, its networks built under `vs`. The one place that picks a
 /// learner family.
-pub fn new_family(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Box<dyn Family> {
-    if config.variant.is_value_based() {
-        Box::new(q::QFamily::new(vs, info, config))
+/// A variant whose family cannot act in the environment (its action kind) is an error.
+pub fn new_family(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> anyhow::Result<Box<dyn Family>> {
+    Ok(if config.variant.is_value_based() {
+        Box::new(q::QFamily::new(vs, info, config)?)
     } else if config.variant.is_deterministic_actor_critic() {
-        Box::new(ddpg::DdpgFamily::new(vs, info, config))
+        Box::new(ddpg::DdpgFamily::new(vs, info, config)?)
     } else {
         Box::new(ppo::PpoFamily::new(vs, info, config))
-    }
+    })
 }

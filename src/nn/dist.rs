@@ -22,6 +22,9 @@ pub enum ActionDist {
 /// A policy head's raw output: logits (discrete) or means (continuous).
 pub type HeadOut = Tensor;
 
+/// Why a PPO policy without an acting head cannot act.
+const NO_HEAD: &str = "no policy head acts: a PPO policy needs its GCP (acting at a weight above 0) or its GGP";
+
 impl ActionDist {
     /// Combines the heads that act. `gc` and `gg` are the GCP's and the GGP's outputs; at least one
     /// is present. Discrete: the mixture `(p_gc + p_gg) / 2` or the product (summed logits).
@@ -29,23 +32,23 @@ impl ActionDist {
     ///
     /// `gcp_weight` in (0, 1] scales the GCP's part while it is ramped in: the mixture becomes
     /// `(w/2) p_gc + (1 - w/2) p_gg`, the product sums `w` times the GCP's logits, and the means
-    /// add `w mu_gc`. At 1 these are the rules above.
+    /// add `w mu_gc`. At 1 these are the rules above. Neither head: an error.
     pub fn combine(
         gc: Option<&HeadOut>,
         gg: Option<&HeadOut>,
         log_std: Option<&Tensor>,
         combine: Combine,
         gcp_weight: f64,
-    ) -> ActionDist {
+    ) -> anyhow::Result<ActionDist> {
         let w = gcp_weight;
         match log_std {
             Some(log_std) => {
                 let mean = match (gc, gg) {
                     (Some(a), Some(b)) => a * w + b,
                     (Some(a), None) | (None, Some(a)) => a.shallow_clone(),
-                    (None, None) => panic!("no policy head acts"),
+                    (None, None) => anyhow::bail!("{NO_HEAD}"),
                 };
-                ActionDist::Gaussian { mean, log_std: log_std.shallow_clone() }
+                Ok(ActionDist::Gaussian { mean, log_std: log_std.shallow_clone() })
             }
             None => {
                 let log_probs = match (gc, gg, combine) {
@@ -62,9 +65,9 @@ impl ActionDist {
                     }
                     (Some(a), Some(b), Combine::Product) => (a * w + b).log_softmax(-1, Kind::Float),
                     (Some(a), None, _) | (None, Some(a), _) => a.log_softmax(-1, Kind::Float),
-                    (None, None, _) => panic!("no policy head acts"),
+                    (None, None, _) => anyhow::bail!("{NO_HEAD}"),
                 };
-                ActionDist::Categorical { log_probs }
+                Ok(ActionDist::Categorical { log_probs })
             }
         }
     }
@@ -251,7 +254,7 @@ mod tests {
     #[test]
     fn the_mixture_is_a_distribution_with_the_right_log_probability() {
         let (a, b) = (logits(&[1.0, 0.0, -1.0, 2.0]), logits(&[0.0, 3.0, 0.5, -2.0]));
-        let dist = ActionDist::combine(Some(&a), Some(&b), None, Combine::Mixture, 1.0);
+        let dist = ActionDist::combine(Some(&a), Some(&b), None, Combine::Mixture, 1.0).unwrap();
         let ActionDist::Categorical { log_probs } = &dist else { panic!() };
         let p = log_probs.exp();
         assert!((p.sum(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
@@ -270,12 +273,13 @@ mod tests {
     fn the_product_sums_logits_and_one_head_is_itself() {
         let (a, b) = (logits(&[1.0, 0.0, -1.0]), logits(&[0.0, 3.0, 0.5]));
         let ActionDist::Categorical { log_probs } =
-            ActionDist::combine(Some(&a), Some(&b), None, Combine::Product, 1.0)
+            ActionDist::combine(Some(&a), Some(&b), None, Combine::Product, 1.0).unwrap()
         else {
             panic!()
         };
         assert!(log_probs.allclose(&(&a + &b).log_softmax(-1, Kind::Float), 1e-6, 1e-6, false));
-        let ActionDist::Categorical { log_probs } = ActionDist::combine(None, Some(&b), None, Combine::Mixture, 1.0)
+        let ActionDist::Categorical { log_probs } =
+            ActionDist::combine(None, Some(&b), None, Combine::Mixture, 1.0).unwrap()
         else {
             panic!()
         };
@@ -286,7 +290,7 @@ mod tests {
     fn gaussian_means_add_and_log_probability_is_right() {
         let (a, b) = (logits(&[0.5, -1.0]), logits(&[0.25, 0.5]));
         let log_std = Tensor::from_slice(&[0.0f32, (2.0f32).ln()]);
-        let dist = ActionDist::combine(Some(&a), Some(&b), Some(&log_std), Combine::Mixture, 1.0);
+        let dist = ActionDist::combine(Some(&a), Some(&b), Some(&log_std), Combine::Mixture, 1.0).unwrap();
         assert!(dist.mode().allclose(&logits(&[0.75, -0.5]), 1e-6, 1e-6, false));
         let x = logits(&[1.75, 1.5]);
         // N(1.75; 0.75, 1) N(1.5; -0.5, 2): z = (1, 1).

@@ -313,10 +313,10 @@ pub struct Learner {
 impl Learner {
     /// The networks on `device` (see `DeviceChoice::resolve`), of the family of the run's
     /// variant (`algo::new_family`).
-    pub fn new(info: &crate::env::EnvInfo, config: &TrainConfig, device: tch::Device) -> Learner {
+    pub fn new(info: &crate::env::EnvInfo, config: &TrainConfig, device: tch::Device) -> Result<Learner> {
         let vs = VarStore::new(device);
-        let family = crate::algo::new_family(&vs, info, config);
-        Learner { vs, family }
+        let family = crate::algo::new_family(&vs, info, config)?;
+        Ok(Learner { vs, family })
     }
 
     /// The acting networks.
@@ -466,7 +466,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     let hosting = Hosting::of(config, Some(dir.join("workers.log")));
     let env = make_env(&run.scenario, config.num_envs, env_seed, Stream::Env, &hosting)?;
     let info = env.info().clone();
-    let mut learner = Learner::new(&info, config, device);
+    let mut learner = Learner::new(&info, config, device)?;
     let mut meta = CheckpointMeta {
         scenario: run.scenario.name.clone(),
         variant: config.variant,

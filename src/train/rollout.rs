@@ -169,13 +169,15 @@ impl<E: VecEnv> Runner<E> {
         acting: Acting,
         noise: Option<&Tensor>,
         draws: Option<&Tensor>,
-    ) -> StepOut {
+    ) -> Result<StepOut> {
         let window = if self.keeps_history { self.advanced_window(obs) } else { self.window.shallow_clone() };
         // The groups the policy acts with, and (when they are replaced) the learned ones.
         let (groups, learned) = match (policy.groups(&window), policy.group_count()) {
             (Some(groups), Some(entries)) => match self.replaced_groups(acting.groups, &groups.index, entries) {
                 Some(index) => {
-                    let embedding = policy.group_embedding(&index).expect("an actor with groups embeds them");
+                    let Some(embedding) = policy.group_embedding(&index) else {
+                        anyhow::bail!("this actor has groups and cannot embed replaced ones (Actor::group_embedding)")
+                    };
                     (Some(Groups { embedding, index }), Some(groups))
                 }
                 None => (Some(groups), None),
@@ -185,13 +187,14 @@ impl<E: VecEnv> Runner<E> {
         let (hidden_in, masks) = (self.hidden.shallow_clone(), self.masks.shallow_clone());
         let masked = &hidden_in * masks.unsqueeze(-1);
         let input = StepInput { obs, hidden: &masked, started: &masks, previous_actions: &self.last_actions, draws };
-        let acted = policy.act(input, groups.as_ref(), acting);
+        let acted = policy.act(input, groups.as_ref(), acting)?;
         let (dist, hidden) = (acted.dist, acted.hidden);
         // How far the replaced groups moved each agent's action distribution from the one its
         // learned groups give, from the same state.
-        let group_kl = learned
-            .as_ref()
-            .and_then(|learned| policy.act(input, Some(learned), acting).dist.kl(&dist).map(|kl| rows.take(&kl)));
+        let group_kl = match &learned {
+            Some(learned) => policy.act(input, Some(learned), acting)?.dist.kl(&dist).map(|kl| rows.take(&kl)),
+            None => None,
+        };
         let (group, group_index) = match groups {
             Some(Groups { embedding, index }) => (Some(embedding), Some(index)),
             None => (None, None),
@@ -209,7 +212,7 @@ impl<E: VecEnv> Runner<E> {
         }
         rows.put(&mut self.hidden, rows.take(&hidden));
         rows.put(&mut self.last_actions, actions.shallow_clone());
-        StepOut {
+        Ok(StepOut {
             actions,
             group_kl,
             log_probs: rows.take(&log_probs),
@@ -218,7 +221,7 @@ impl<E: VecEnv> Runner<E> {
             hidden_in: rows.take(&hidden_in),
             masks: rows.take(&masks),
             window,
-        }
+        })
     }
 
     /// Sends each part in `parts` its agents' rows of `actions` (the rows of `parts`, in order).
@@ -380,7 +383,7 @@ impl<E: VecEnv> Runner<E> {
                 let every_row = Tensor::arange(self.rows(), (Kind::Int64, self.device));
                 let at_row_steps = |noise: &Tensor| noise.index(&[Some(&row_steps), Some(&every_row)]);
                 let (dist_noise, draws) = (at_row_steps(action_noise), draws.as_ref().map(at_row_steps));
-                let step = self.policy_step(policy, &every_obs, &rows, acting, Some(&dist_noise), draws.as_ref());
+                let step = self.policy_step(policy, &every_obs, &rows, acting, Some(&dist_noise), draws.as_ref())?;
                 let values = Vec::<f32>::try_from(env_rows.take(&policy.value(&every_state)))?;
                 let (mut row, mut env_row) = (0i64, 0usize);
                 for (p, r) in &stepping {
@@ -499,7 +502,7 @@ impl<E: VecEnv> Runner<E> {
                 }
                 let (obs, _) = self.observe();
                 let noise = (!greedy).then(|| self.action_noise(&[]));
-                let step = self.policy_step(policy, &obs, &Rows::All, acting, noise.as_ref(), None);
+                let step = self.policy_step(policy, &obs, &Rows::All, acting, noise.as_ref(), None)?;
                 if let Some(step_kl) = &step.group_kl {
                     let n = self.info.n_agents;
                     for (row, value) in Vec::<f32>::try_from(step_kl)?.into_iter().enumerate() {
@@ -984,7 +987,7 @@ mod tests {
             let config = TrainConfig { variant, context_length: 2, rode_role_interval: 2, ..Default::default() };
             let vs = VarStore::new(tch::Device::Cpu);
             tch::manual_seed(5);
-            let family = crate::algo::new_family(&vs, lockstep.info(), &config);
+            let family = crate::algo::new_family(&vs, lockstep.info(), &config).unwrap();
             let policy = family.actor();
             if let Some(rode) = policy.as_any().downcast_ref::<crate::algo::q::QActor>().and_then(|q| q.agent.rode()) {
                 // Until the clustering every action (and every role) has the same value: exact

@@ -51,7 +51,7 @@ struct StepStats {
 }
 
 /// The online critics (one; two for MATD3) under `ddpg.critic.K` in `vs`.
-fn critics(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Vec<CentralCritic> {
+fn critics(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<Vec<CentralCritic>> {
     let count = if config.variant == Variant::Matd3 { 2 } else { 1 };
     (0..count).map(|k| CentralCritic::for_run(vs.root() / "ddpg" / "critic" / k, info, config)).collect()
 }
@@ -71,14 +71,14 @@ fn steps_due(before: u64, after: u64, every: u64) -> u64 {
 
 impl DdpgLearner {
     /// Builds the critics in `vs` (beside the policy's actors) and the target networks.
-    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> DdpgLearner {
-        let online_critics = critics(vs, info, config);
+    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<DdpgLearner> {
+        let online_critics = critics(vs, info, config)?;
         let mut target_vs = VarStore::new(vs.device());
-        let target_actor = DeterministicActor::for_run(target_vs.root() / "ddpg" / "actor", info, config);
-        let target_critics = critics(&target_vs, info, config);
-        target_vs.copy(vs).expect("the target networks have the online networks' names");
+        let target_actor = DeterministicActor::for_run(target_vs.root() / "ddpg" / "actor", info, config)?;
+        let target_critics = critics(&target_vs, info, config)?;
+        target_vs.copy(vs).context("the target networks have the online networks' names")?;
         target_vs.freeze();
-        DdpgLearner {
+        Ok(DdpgLearner {
             critics: online_critics,
             target_vs,
             target_actor,
@@ -89,7 +89,7 @@ impl DdpgLearner {
             buffer: TransitionBuffer::new(config.ddpg_buffer_steps),
             steps_seen: 0,
             critic_updates: 0,
-        }
+        })
     }
 
     /// Stores the rollout's transitions and takes the gradient steps they are due.
@@ -242,8 +242,8 @@ mod tests {
     fn build(variant: Variant, config: TrainConfig) -> (VarStore, DeterministicActor, DdpgLearner, TrainConfig) {
         let config = TrainConfig { variant, ..config };
         let vs = VarStore::new(Device::Cpu);
-        let actor = DeterministicActor::for_run(vs.root() / "ddpg" / "actor", &info(2), &config);
-        let learner = DdpgLearner::new(&vs, &info(2), &config);
+        let actor = DeterministicActor::for_run(vs.root() / "ddpg" / "actor", &info(2), &config).unwrap();
+        let learner = DdpgLearner::new(&vs, &info(2), &config).unwrap();
         (vs, actor, learner, config)
     }
 

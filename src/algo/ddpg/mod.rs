@@ -39,11 +39,16 @@ impl Actor for DdpgActor {
         Acting { noise_std: config.noise_std(step), ..Acting::default() }
     }
 
-    fn act(&self, input: StepInput<'_>, _groups: Option<&crate::algo::family::Groups>, acting: Acting) -> Acted {
+    fn act(
+        &self,
+        input: StepInput<'_>,
+        _groups: Option<&crate::algo::family::Groups>,
+        acting: Acting,
+    ) -> Result<Acted> {
         let (low, high) = (self.actor.low, self.actor.high);
         let dist =
             ActionDist::Deterministic { action: self.actor.act(input.obs), noise_std: acting.noise_std, low, high };
-        Acted { dist, hidden: input.hidden.shallow_clone(), roles: None }
+        Ok(Acted { dist, hidden: input.hidden.shallow_clone(), roles: None })
     }
 
     fn as_any(&self) -> &dyn std::any::Any {
@@ -57,10 +62,10 @@ pub struct DdpgFamily {
 }
 
 impl DdpgFamily {
-    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> DdpgFamily {
-        let actor = DeterministicActor::for_run(vs.root() / "ddpg" / "actor", info, config);
+    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<DdpgFamily> {
+        let actor = DeterministicActor::for_run(vs.root() / "ddpg" / "actor", info, config)?;
         let actor = DdpgActor { actor, device: vs.device() };
-        DdpgFamily { actor, learner: DdpgLearner::new(vs, info, config) }
+        Ok(DdpgFamily { actor, learner: DdpgLearner::new(vs, info, config)? })
     }
 }
 

@@ -12,11 +12,14 @@ use crate::env::{ActionSpace, EnvInfo};
 use crate::nn::layers::{agent_ids, pytorch_uniform};
 
 /// The action dimension and box of a continuous action space.
-fn continuous(info: &EnvInfo, config: &TrainConfig) -> (i64, f64, f64) {
+fn continuous(info: &EnvInfo, config: &TrainConfig) -> anyhow::Result<(i64, f64, f64)> {
     let ActionSpace::Continuous { dim, low, high } = info.action_space else {
-        panic!("{} acts on continuous actions only (checked by RunConfig::validate)", config.variant.name())
+        anyhow::bail!(
+            "--variant {} acts on continuous actions only, and this environment's are discrete: choose a c-CN scenario",
+            config.variant.name()
+        )
     };
-    (dim as i64, low as f64, high as f64)
+    Ok((dim as i64, low as f64, high as f64))
 }
 
 /// `G` linear layers applied at once: `x [G, R, in] -> [G, R, out]`, PyTorch's initialisation.
@@ -130,10 +133,10 @@ impl DeterministicActor {
     }
 
     /// The run's actors under `p`, sized by `info` and `config` (`ddpg_hidden`, `ddpg_shared`).
-    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> DeterministicActor {
-        let (dim, low, high) = continuous(info, config);
+    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> anyhow::Result<DeterministicActor> {
+        let (dim, low, high) = continuous(info, config)?;
         let (n, hidden) = (info.n_agents as i64, config.ddpg_hidden as i64);
-        DeterministicActor::new(p, info.obs_dim as i64, dim, n, hidden, config.ddpg_shared, low, high)
+        Ok(DeterministicActor::new(p, info.obs_dim as i64, dim, n, hidden, config.ddpg_shared, low, high))
     }
 
     /// `obs [M, N, obs]` -> `(actions [M, N, A], pre-activations [M, N, A])`; MADDPG's actor
@@ -174,10 +177,10 @@ impl CentralCritic {
     }
 
     /// The run's critics under `p`, sized by `info` and `config`.
-    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> CentralCritic {
-        let (dim, _, _) = continuous(info, config);
+    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> anyhow::Result<CentralCritic> {
+        let (dim, _, _) = continuous(info, config)?;
         let (n, s, hidden) = (info.n_agents as i64, info.state_dim as i64, config.ddpg_hidden as i64);
-        CentralCritic::new(p, s, dim, n, hidden, config.ddpg_shared)
+        Ok(CentralCritic::new(p, s, dim, n, hidden, config.ddpg_shared))
     }
 
     /// `Q_i` of every agent for one joint action: `state [M, S]`, `actions [M, N, A]` -> `[M, N]`.

@@ -48,7 +48,7 @@ impl Family for PpoFamily {
 
     fn update(&mut self, _vs: &VarStore, rollout: &Rollout, config: &TrainConfig, step: u64) -> Result<UpdateStats> {
         self.opt.scale_learning_rates(config, config.lr_fraction(step));
-        Ok(update::update(&mut self.policy, &mut self.opt, rollout, self.value_norm.as_mut(), config))
+        update::update(&mut self.policy, &mut self.opt, rollout, self.value_norm.as_mut(), config)
     }
 
     /// The optimisers' moments and per-parameter step counts, the value normaliser and the

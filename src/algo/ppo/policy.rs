@@ -3,6 +3,7 @@
 //! and the centralised critic on the global state. `act` is what the runner calls at each step,
 //! `evaluate_chunk` what the trainer calls on stored sequences.
 
+use anyhow::{bail, Result};
 use tch::{nn, nn::Module, Device, Tensor};
 
 use super::vq::{VqSettings, VqShape, Vqgc};
@@ -176,20 +177,20 @@ impl Policy {
         group_index: Option<&Tensor>,
         hidden: &Tensor,
         gcp_weight: f64,
-    ) -> (ActionDist, Tensor) {
+    ) -> Result<(ActionDist, Tensor)> {
         let (gg, hidden) = match &self.ggp {
             Some(ggp) => {
-                let x = self.ggp_input(ggp, obs, group).apply(&ggp.input);
+                let x = self.ggp_input(ggp, obs, group)?.apply(&ggp.input);
                 let h = ggp.gru.step(&x, hidden);
                 (Some(self.ggp_head(ggp, &h)), h)
             }
             None => (None, hidden.shallow_clone()),
         };
-        let gc = self.gcp_head(group, group_index, gcp_weight);
-        (self.combine(gc.as_ref(), gg.as_ref(), gcp_weight), hidden)
+        let gc = self.gcp_head(group, group_index, gcp_weight)?;
+        Ok((self.combine(gc.as_ref(), gg.as_ref(), gcp_weight)?, hidden))
     }
 
-    fn combine(&self, gc: Option<&Tensor>, gg: Option<&Tensor>, gcp_weight: f64) -> ActionDist {
+    fn combine(&self, gc: Option<&Tensor>, gg: Option<&Tensor>, gcp_weight: f64) -> Result<ActionDist> {
         ActionDist::combine(gc, gg, self.log_std.as_ref(), self.combine, gcp_weight)
     }
 
@@ -215,40 +216,56 @@ impl Policy {
         masks: &Tensor,
         actions: &Tensor,
         gcp_weight: f64,
-    ) -> (Tensor, Tensor) {
+    ) -> Result<(Tensor, Tensor)> {
         let (l, b) = (obs.size()[0], obs.size()[1]);
         let flat = |t: &Tensor| t.flatten(0, 1);
-        let gg = self.ggp.as_ref().map(|ggp| {
-            let group = group.map(flat);
-            // The input layer of every step at once; only the recurrence goes step by step.
-            let x = self.ggp_input(ggp, &flat(obs), group.as_ref()).apply(&ggp.input);
-            let (outs, _) = ggp.gru.unroll(&x.view([l, b, -1]), h0, Some(masks));
-            self.ggp_head(ggp, &outs.flatten(0, 1))
-        });
-        let gc = self.gcp_head(group.map(flat).as_ref(), group_index.map(flat).as_ref(), gcp_weight);
-        let dist = self.combine(gc.as_ref(), gg.as_ref(), gcp_weight);
+        let gg = match &self.ggp {
+            Some(ggp) => {
+                let group = group.map(flat);
+                // The input layer of every step at once; only the recurrence goes step by step.
+                let x = self.ggp_input(ggp, &flat(obs), group.as_ref())?.apply(&ggp.input);
+                let (outs, _) = ggp.gru.unroll(&x.view([l, b, -1]), h0, Some(masks));
+                Some(self.ggp_head(ggp, &outs.flatten(0, 1)))
+            }
+            None => None,
+        };
+        let gc = self.gcp_head(group.map(flat).as_ref(), group_index.map(flat).as_ref(), gcp_weight)?;
+        let dist = self.combine(gc.as_ref(), gg.as_ref(), gcp_weight)?;
         let actions = if self.discrete { flat(actions) } else { actions.flatten(0, 1) };
-        (dist.log_prob(&actions).view([l, b]), dist.entropy().view([l, b]))
+        Ok((dist.log_prob(&actions).view([l, b]), dist.entropy().view([l, b])))
     }
 
-    fn ggp_input(&self, ggp: &Ggp, obs: &Tensor, group: Option<&Tensor>) -> Tensor {
+    fn ggp_input(&self, ggp: &Ggp, obs: &Tensor, group: Option<&Tensor>) -> Result<Tensor> {
         let obs = match &ggp.norm {
             Some(norm) => obs.apply(norm),
             None => obs.shallow_clone(),
         };
         let obs = &obs;
         match (self.variant.uses_vq(), group) {
-            (true, Some(e)) => Tensor::cat(&[obs, e], -1),
-            (true, None) => panic!("the GGP of {} needs e^j", self.variant.name()),
-            (false, _) => obs.shallow_clone(),
+            (true, Some(e)) => Ok(Tensor::cat(&[obs, e], -1)),
+            (true, None) => bail!(
+                "the GGP of {} reads e^j, and none was given: give the groups of its history",
+                self.variant.name()
+            ),
+            (false, _) => Ok(obs.shallow_clone()),
         }
     }
 
-    fn gcp_head(&self, group: Option<&Tensor>, group_index: Option<&Tensor>, gcp_weight: f64) -> Option<Tensor> {
-        let (Some(gcp), true) = (&self.gcp, gcp_weight > 0.0) else { return None };
-        let group = group.expect("the GCP needs e^j");
+    fn gcp_head(
+        &self,
+        group: Option<&Tensor>,
+        group_index: Option<&Tensor>,
+        gcp_weight: f64,
+    ) -> Result<Option<Tensor>> {
+        let (Some(gcp), true) = (&self.gcp, gcp_weight > 0.0) else { return Ok(None) };
+        let Some(group) = group else {
+            bail!(
+                "the GCP of {} is generated from e^j, and none was given: give the groups of its history",
+                self.variant.name()
+            )
+        };
         if group.requires_grad() {
-            return Some(gcp.forward(group));
+            return Ok(Some(gcp.forward(group)));
         }
         // A detached e^j takes at most K distinct values: generate the base networks once per
         // entry, not once per agent and step (the hypernetwork dominates the cost).
@@ -257,11 +274,11 @@ impl Policy {
                 // Rows with the same j carry the same e^j, so any of them fills entry j's row.
                 let table = Tensor::zeros([entries, group.size()[1]], (group.kind(), group.device()))
                     .index_copy(0, index, group);
-                Some(gcp.forward(&table).index_select(0, index))
+                Ok(Some(gcp.forward(&table).index_select(0, index)))
             }
             _ => {
                 let (distinct, inverse, _) = group.unique_dim(0, false, true, false);
-                Some(gcp.forward(&distinct).index_select(0, &inverse))
+                Ok(Some(gcp.forward(&distinct).index_select(0, &inverse)))
             }
         }
     }
@@ -298,10 +315,10 @@ impl Actor for Policy {
         self.vq.as_ref().map(|vq| vq.embedding_of(index))
     }
 
-    fn act(&self, input: StepInput<'_>, groups: Option<&Groups>, acting: Acting) -> Acted {
+    fn act(&self, input: StepInput<'_>, groups: Option<&Groups>, acting: Acting) -> Result<Acted> {
         let (embedding, index) = (groups.map(|g| &g.embedding), groups.map(|g| &g.index));
-        let (dist, hidden) = self.act_with(input.obs, embedding, index, input.hidden, acting.gcp_weight);
-        Acted { dist, hidden, roles: None }
+        let (dist, hidden) = self.act_with(input.obs, embedding, index, input.hidden, acting.gcp_weight)?;
+        Ok(Acted { dist, hidden, roles: None })
     }
 
     fn value(&self, state: &Tensor) -> Tensor {
@@ -361,22 +378,24 @@ mod tests {
                 for t in 0..l {
                     h = &h * masks.get(t).unsqueeze(-1);
                     let g = group.as_ref().map(|g| g.get(t));
-                    let (dist, h2) = policy.act_with(&obs.get(t), g.as_ref(), None, &h, 0.4);
+                    let (dist, h2) = policy.act_with(&obs.get(t), g.as_ref(), None, &h, 0.4).unwrap();
                     h = h2;
                     let a = dist.sample();
                     logps.push(dist.log_prob(&a));
                     actions.push(a);
                 }
                 let actions = Tensor::stack(&actions, 0);
-                let (logp, entropy) = policy.evaluate_chunk(
-                    &obs,
-                    group.as_ref(),
-                    index.as_ref(),
-                    &policy.initial_hidden(b),
-                    &masks,
-                    &actions,
-                    0.4,
-                );
+                let (logp, entropy) = policy
+                    .evaluate_chunk(
+                        &obs,
+                        group.as_ref(),
+                        index.as_ref(),
+                        &policy.initial_hidden(b),
+                        &masks,
+                        &actions,
+                        0.4,
+                    )
+                    .unwrap();
                 let want = Tensor::stack(&logps, 0);
                 assert!(logp.allclose(&want, 1e-4, 1e-5, false), "{variant:?} discrete={discrete}");
                 assert_eq!(entropy.size(), vec![l, b]);
@@ -417,7 +436,7 @@ mod tests {
             let vq = policy.vq.as_ref().unwrap();
             let group = vq.policy_embedding(&vq.forward(&tokens), false);
             let h = policy.initial_hidden(8);
-            let probs = |w: f64| match policy.act_with(&obs, Some(&group), None, &h, w).0 {
+            let probs = |w: f64| match policy.act_with(&obs, Some(&group), None, &h, w).unwrap().0 {
                 ActionDist::Categorical { log_probs } => log_probs.exp(),
                 _ => unreachable!(),
             };
@@ -426,5 +445,15 @@ mod tests {
             assert!(change(0.01) < 0.01, "{combine:?}: {}", change(0.01));
             assert!(change(1.0) > 10.0 * change(0.01), "{combine:?}: the GCP takes part at full weight");
         }
+    }
+
+    #[test]
+    fn a_vq_policy_given_no_groups_says_so_instead_of_panicking() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let config = TrainConfig::default();
+        let policy = Policy::new(&vs.root(), &info(true), &config);
+        let obs = Tensor::randn([3, 6], (Kind::Float, Device::Cpu));
+        let error = policy.act_with(&obs, None, None, &policy.initial_hidden(3), 1.0).unwrap_err();
+        assert!(error.to_string().contains("e^j"), "{error}");
     }
 }

@@ -107,7 +107,7 @@ pub fn update(
     rollout: &Rollout,
     value_norm: Option<&mut ValueNorm>,
     config: &TrainConfig,
-) -> UpdateStats {
+) -> anyhow::Result<UpdateStats> {
     let (t, e, n) = (rollout.steps as i64, rollout.envs as i64, rollout.agents as i64);
     let (advantages, returns) = gae::gae(
         &rollout.rewards,
@@ -212,7 +212,7 @@ pub fn update(
                         &take(&c_masks, ids),
                         &take(&c_actions, ids),
                         rollout.gcp_weight,
-                    );
+                    )?;
                     let (policy_loss, approx_kl, clip_fraction) =
                         clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.clip);
                     // The critic sees one state per environment: its minibatch is its own shuffled
@@ -249,7 +249,7 @@ pub fn update(
                     count += 1.0;
                 }
             }
-            count
+            anyhow::Ok(count)
         };
 
     let mut stats = UpdateStats { explained_variance, ..Default::default() };
@@ -290,14 +290,14 @@ pub fn update(
             });
             policy.vq = Some(vq_back);
             opt.vq = Some(vq_opt_back);
-            (count, Some(vq_stats))
+            (count?, Some(vq_stats))
         }
         Some(tokens) => {
-            let count = ppo_epochs(policy, opt, &mut stats, &mut |_| {});
+            let count = ppo_epochs(policy, opt, &mut stats, &mut |_| {})?;
             let vq = policy.vq.as_ref().expect("VQ tokens come with a VQ module");
             (count, Some(train_vq(vq, opt.vq.as_mut().expect("a VQ optimiser"), &tokens, vq_orders, config)))
         }
-        None => (ppo_epochs(policy, opt, &mut stats, &mut |_| {}), None),
+        None => (ppo_epochs(policy, opt, &mut stats, &mut |_| {})?, None),
     };
     match vq_stats {
         Some(vq) => {
@@ -340,7 +340,7 @@ pub fn update(
         let before = entries_before.as_ref().expect("taken with the VQ module");
         stats.groups = Some(super::group_stats::of_update(vq, tokens, index, &rollout.masks, n, before));
     }
-    stats
+    Ok(stats)
 }
 
 /// The VQ losses an update averages over its steps.

@@ -81,12 +81,12 @@ impl std::ops::Add for StepStats {
 
 impl QLearner {
     /// Builds the mixer in `vs` (beside the policy's agent network) and the target networks.
-    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> QLearner {
+    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<QLearner> {
         let (n, s) = (info.n_agents as i64, info.state_dim as i64);
-        let online_mixer = mixer(vs.root() / "q" / "mixer", config.variant, n, s, config);
+        let online_mixer = mixer(vs.root() / "q" / "mixer", config.variant, n, s, config)?;
         let mut target_vs = VarStore::new(vs.device());
-        let target_agent = QAgent::for_run(target_vs.root() / "q" / "agent", info, config);
-        let target_mixer = mixer(target_vs.root() / "q" / "mixer", config.variant, n, s, config);
+        let target_agent = QAgent::for_run(target_vs.root() / "q" / "agent", info, config)?;
+        let target_mixer = mixer(target_vs.root() / "q" / "mixer", config.variant, n, s, config)?;
         let roles = (config.variant == crate::config::Variant::Rode).then(|| {
             let (embed, hypernet) = (config.mixer_embed as i64, config.hypernet_hidden as i64);
             let ActionSpace::Discrete { n: actions } = info.action_space else {
@@ -102,9 +102,9 @@ impl QLearner {
                 encoder_opt: Adam::new(vs, "rode", config.q_lr, 1e-8, 0.0),
             }
         });
-        target_vs.copy(vs).expect("the target networks have the online networks' names");
+        target_vs.copy(vs).context("the target networks have the online networks' names")?;
         target_vs.freeze();
-        QLearner {
+        Ok(QLearner {
             mixer: online_mixer,
             target_vs,
             target_agent,
@@ -115,7 +115,7 @@ impl QLearner {
             episodes_seen: 0,
             steps_seen: 0,
             roles,
-        }
+        })
     }
 
     /// Stores the rollout's finished episodes and takes the gradient steps they are due
@@ -453,8 +453,8 @@ mod tests {
     fn the_target_networks_start_as_copies_and_follow_only_when_updated() {
         let config = TrainConfig { variant: crate::config::Variant::Qmix, ..TrainConfig::default() };
         let vs = VarStore::new(Device::Cpu);
-        let agent = &QAgent::for_run(vs.root() / "q" / "agent", &info(), &config);
-        let mut learner = QLearner::new(&vs, &info(), &config);
+        let agent = &QAgent::for_run(vs.root() / "q" / "agent", &info(), &config).unwrap();
+        let mut learner = QLearner::new(&vs, &info(), &config).unwrap();
         let inputs = Tensor::randn([6, 4, 5 + 4 + 2], (Kind::Float, Device::Cpu));
         let state = Tensor::randn([6 * 2, 11], (Kind::Float, Device::Cpu));
         let tot = |a: &QAgent, m: &dyn Mixer| {
@@ -503,8 +503,8 @@ mod tests {
                 ..TrainConfig::default()
             };
             let vs = VarStore::new(Device::Cpu);
-            let agent = &QAgent::for_run(vs.root() / "q" / "agent", &info(), &config);
-            let mut learner = QLearner::new(&vs, &info(), &config);
+            let agent = &QAgent::for_run(vs.root() / "q" / "agent", &info(), &config).unwrap();
+            let mut learner = QLearner::new(&vs, &info(), &config).unwrap();
             let repr = Tensor::cat(
                 &[
                     Tensor::zeros([2, 20], (Kind::Float, Device::Cpu)),
@@ -546,8 +546,8 @@ mod tests {
                 ..TrainConfig::default()
             };
             let vs = VarStore::new(Device::Cpu);
-            let agent = QAgent::for_run(vs.root() / "q" / "agent", &info, &config);
-            let mut learner = QLearner::new(&vs, &info, &config);
+            let agent = QAgent::for_run(vs.root() / "q" / "agent", &info, &config).unwrap();
+            let mut learner = QLearner::new(&vs, &info, &config).unwrap();
             let initial = params(&vs);
             let stats = learner.update(&vs, &agent, &rollout, &config).unwrap();
             assert_eq!((stats.gradient_steps, stats.buffer_episodes, learner.episodes_seen), (2, 3, 3));

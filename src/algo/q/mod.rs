@@ -49,10 +49,15 @@ impl Actor for QActor {
     }
 
     /// Epsilon-greedy over the values of the agent network, which reads the previous actions.
-    fn act(&self, input: StepInput<'_>, _groups: Option<&crate::algo::family::Groups>, acting: Acting) -> Acted {
+    fn act(
+        &self,
+        input: StepInput<'_>,
+        _groups: Option<&crate::algo::family::Groups>,
+        acting: Acting,
+    ) -> Result<Acted> {
         let inputs = self.agent.inputs(input.obs, input.previous_actions, input.started);
         let (dist, hidden, roles) = self.agent.act(&inputs, input.hidden, acting.epsilon, input.draws);
-        Acted { dist, hidden, roles }
+        Ok(Acted { dist, hidden, roles })
     }
 
     fn as_any(&self) -> &dyn std::any::Any {
@@ -66,10 +71,10 @@ pub struct QFamily {
 }
 
 impl QFamily {
-    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> QFamily {
-        let agent = QAgent::for_run(vs.root() / "q" / "agent", info, config);
+    pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<QFamily> {
+        let agent = QAgent::for_run(vs.root() / "q" / "agent", info, config)?;
         let actor = QActor { agent, device: vs.device() };
-        QFamily { actor, learner: QLearner::new(vs, info, config) }
+        Ok(QFamily { actor, learner: QLearner::new(vs, info, config)? })
     }
 }
 

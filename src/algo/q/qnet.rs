@@ -74,16 +74,20 @@ impl QAgent {
     }
 
     /// The run's agent network under `p`: its sizes from `info`, roles if the variant has them.
-    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> QAgent {
+    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> anyhow::Result<QAgent> {
         let ActionSpace::Discrete { n } = info.action_space else {
-            panic!("{} acts on discrete actions only (checked by RunConfig::validate)", config.variant.name())
+            anyhow::bail!(
+                "--variant {} acts on discrete actions only, and this environment's are continuous: choose a d-CN or \
+                 GRF scenario",
+                config.variant.name()
+            )
         };
         let roles = match config.variant {
             Variant::Roma => Roles::Roma(RomaShape::of(config)),
             Variant::Rode => Roles::Rode(RodeShape::of(config)),
             _ => Roles::None,
         };
-        QAgent::new(p, info.obs_dim as i64, n as i64, info.n_agents as i64, config.q_hidden as i64, roles)
+        Ok(QAgent::new(p, info.obs_dim as i64, n as i64, info.n_agents as i64, config.q_hidden as i64, roles))
     }
 
     /// ROMA's role networks, if the agent has them.
@@ -294,13 +298,22 @@ impl Mixer for QMixer {
 }
 
 /// The variant's mixer, its parameters under `p`.
-pub fn mixer(p: nn::Path, variant: Variant, n_agents: i64, state_dim: i64, config: &TrainConfig) -> Box<dyn Mixer> {
+pub fn mixer(
+    p: nn::Path,
+    variant: Variant,
+    n_agents: i64,
+    state_dim: i64,
+    config: &TrainConfig,
+) -> anyhow::Result<Box<dyn Mixer>> {
     match variant {
         Variant::Qmix | Variant::Roma | Variant::Rode => {
-            Box::new(QMixer::new(p, n_agents, state_dim, config.mixer_embed as i64, config.hypernet_hidden as i64))
+            Ok(Box::new(QMixer::new(p, n_agents, state_dim, config.mixer_embed as i64, config.hypernet_hidden as i64)))
         }
-        Variant::Vdn => Box::new(VdnMixer),
-        other => panic!("{} is not a value-decomposition variant", other.name()),
+        Variant::Vdn => Ok(Box::new(VdnMixer)),
+        other => anyhow::bail!(
+            "--variant {} mixes no agent values: the value-based variants are vdn, qmix, roma and rode",
+            other.name()
+        ),
     }
 }
 
@@ -447,5 +460,23 @@ mod tests {
             }
             h = h2;
         }
+    }
+
+    #[test]
+    fn an_agent_network_for_continuous_actions_is_a_clear_error() {
+        let info = EnvInfo {
+            n_agents: 2,
+            obs_dim: 3,
+            state_dim: 4,
+            action_space: ActionSpace::Continuous { dim: 2, low: -1.0, high: 1.0 },
+            episode_limit: 25,
+            limit_ends_task: true,
+        };
+        let vs = nn::VarStore::new(Device::Cpu);
+        let config = TrainConfig { variant: Variant::Qmix, ..TrainConfig::default() };
+        let error = QAgent::for_run(vs.root() / "q", &info, &config).unwrap_err().to_string();
+        assert!(error.contains("discrete actions only") && error.contains("d-CN"), "{error}");
+        let error = mixer(vs.root() / "m", Variant::Mappo, 2, 4, &config).err().unwrap().to_string();
+        assert!(error.contains("vdn, qmix"), "{error}");
     }
 }
