@@ -445,7 +445,7 @@ fn every_csv_has_the_columns_the_readme_documents() {
     assert!(ok, "{text}");
     assert!(text.contains("dcn-2_cos_seed0_embeddings.png") && text.contains("dcn-2_cos_seed0_episode.png"), "{text}");
     let files = [
-        ("train.csv", run.join("train.csv")),
+        // train.csv: tests/outputs.rs, against docs/outputs.md.
         ("eval.csv", run.join("eval.csv")),
         ("episodes.csv", eval.join("episodes.csv")),
         ("summary.csv", eval.join("summary.csv")),

@@ -7,7 +7,8 @@ use std::collections::HashMap;
 use anyhow::Result;
 use tch::{nn::VarStore, Device, Tensor};
 
-use super::{Rollout, UpdateStats};
+use super::rollout::Rollout;
+use super::stats::Metrics;
 use crate::config::{TrainConfig, VqToken};
 use crate::env::EnvInfo;
 use crate::nn::{dist::ActionDist, value_norm::ValueNorm};
@@ -159,7 +160,12 @@ pub trait Family {
     fn actor(&self) -> &dyn Actor;
     /// One update from a rollout; `step`: the environment steps before it (for the schedules).
     /// `vs` holds every parameter of the learner (the actor's and the family's own).
-    fn update(&mut self, vs: &VarStore, rollout: &Rollout, config: &TrainConfig, step: u64) -> Result<UpdateStats>;
+    /// Returns what it measured, under its own column names (the same names in every update).
+    fn update(&mut self, vs: &VarStore, rollout: &Rollout, config: &TrainConfig, step: u64) -> Result<Metrics>;
+    /// What the progress line shows of an update's measures (after the return and end step).
+    fn progress(&self, _metrics: &Metrics) -> String {
+        String::new()
+    }
     /// Everything but the parameters that a resumed run needs (optimiser moments, normalisers,
     /// target networks, buffers' counts).
     fn extra_state(&self) -> Vec<(String, Tensor)>;

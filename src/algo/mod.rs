@@ -23,7 +23,7 @@ use crate::config::TrainConfig;
 use crate::env::EnvInfo;
 pub use family::{Acted, Acting, Actor, Family, GroupChoice, Groups, StepInput};
 pub use rollout::Rollout;
-pub use stats::{UpdateGroups, UpdateStats};
+pub use stats::{Metrics, Value};
 
 /// The family of the run's variant, its networks built under `vs`. The one place that picks a
 /// learner family.

@@ -10,6 +10,7 @@ pub mod group_measures;
 pub mod groups;
 pub mod rollout;
 pub mod run_lock;
+pub mod train_log;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -18,8 +19,8 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 
-use crate::algo::{Acting, Actor, Family, UpdateStats};
-use crate::config::{TrainConfig, Variant};
+use crate::algo::{Actor, Family, Metrics};
+use crate::config::TrainConfig;
 use crate::env::grf::{pool::PoolOptions, GrfVecEnv, Placement};
 use crate::env::{cn::CnVecEnv, EpisodeStats, Health, VecEnv};
 use crate::scenario::{EnvConfig, Scenario};
@@ -81,8 +82,9 @@ impl RunConfig {
     }
 }
 
-/// One row of `train.csv`; the field names are the column names. A column added since a run
-/// began reads as its default in that run's earlier rows, so the run still resumes.
+/// A row of `train.csv` as tools and tests read it: every column any family writes (the field
+/// names are the column names), each one a row lacks read as its default. What a run writes is
+/// the run loop's columns and its family's own (`train_log`, `docs/outputs.md`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct TrainRow {
@@ -325,7 +327,7 @@ impl Learner {
     }
 
     /// One update from a rollout; `step`: the environment steps before it (for the schedules).
-    pub fn update(&mut self, rollout: &crate::algo::Rollout, config: &TrainConfig, step: u64) -> Result<UpdateStats> {
+    pub fn update(&mut self, rollout: &crate::algo::Rollout, config: &TrainConfig, step: u64) -> Result<Metrics> {
         self.family.update(&self.vs, rollout, config, step)
     }
 
@@ -479,7 +481,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         finished: false,
     };
     let train_csv = dir.join("train.csv");
-    let mut train_rows: Vec<TrainRow> = Vec::new();
+    let mut train_log = train_log::TrainLog::new(&train_csv);
     let mut evals: Vec<EvalLog> = evaluation::eval_files(config)
         .into_iter()
         .map(|(name, greedy)| EvalLog { path: dir.join(name), greedy, rows: Vec::new() })
@@ -490,7 +492,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         }
         learner.load(&dir, true)?;
         // Rows written after the checkpoint are redone.
-        train_rows = read_csv::<TrainRow>(&train_csv)?.into_iter().filter(|r| r.step <= saved.step).collect();
+        train_log = train_log::TrainLog::resume(&train_csv, saved.step)?;
         for log in &mut evals {
             log.rows = read_csv::<EvalRow>(&log.path)?.into_iter().filter(|r| r.step <= saved.step).collect();
         }
@@ -539,14 +541,10 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         let stats = learner.update(&rollout, config, meta.step)?;
         tch::set_num_threads(config.threads as i32);
         let update_s = update_started.elapsed().as_secs_f64() - collect_s;
-        if !stats.all_finite() {
+        if let Some((name, value)) = stats.non_finite() {
             bail!(
-                "non-finite loss at update {} (policy {}, value {}, vq {}, q {:?}): training stopped; the last good checkpoint is in {}",
+                "non-finite loss at update {}: {name} is {value}; training stopped; the last good checkpoint is in {}",
                 meta.update + 1,
-                stats.policy_loss,
-                stats.value_loss,
-                stats.vq_loss,
-                stats.q_loss,
                 checkpoint::meta_path(&dir).parent().unwrap().display()
             );
         }
@@ -560,11 +558,10 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             update_s,
             steps_per_s: config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
         };
-        let row = train_row(&meta, &episodes, &stats, acting, config.variant, timing, runner.env.health());
+        let common = common_columns(&meta, &episodes, timing, runner.env.health());
         progress.set_position(meta.step.min(config.total_steps));
-        progress.set_message(progress_message(&row));
-        train_rows.push(row);
-        write_csv(&train_csv, &train_rows)?;
+        progress.set_message(common.progress(&learner.family.progress(&stats)));
+        train_log.push(&common, &stats)?;
         let last = meta.update == total_updates;
         if meta.step >= next_eval || last {
             for log in &mut evals {
@@ -683,30 +680,6 @@ fn fail_run(
     }
 }
 
-/// The progress bar's message: the last rollout's episodes and the speed.
-fn progress_message(row: &TrainRow) -> String {
-    let show = |v: Option<f64>, digits: usize| v.map_or("-".into(), |v| format!("{v:.digits$}"));
-    let mut message = format!("return {} end step {}", show(row.return_mean, 2), show(row.end_step_mean, 1));
-    if row.goal_diff_mean.is_some() {
-        let win = row.success_rate.map(|r| 100.0 * r);
-        message += &format!(" win {}% goal diff {}", show(win, 0), show(row.goal_diff_mean, 2));
-    }
-    if let Some(epsilon) = row.epsilon {
-        message += &format!(" epsilon {epsilon:.2} td {}", show(row.td_error, 3));
-    }
-    if let Some(noise) = row.noise_std {
-        message += &format!(" noise {noise:.2} critic loss {}", show(row.critic_loss, 3));
-    }
-    if let (Some(shares), Some(one)) = (&row.group_shares, row.one_group_share) {
-        let entries = shares.split(' ').count();
-        message += &format!(" | groups {:.1}/{entries}, all in one {:.0}%", row.codebook_perplexity, 100.0 * one);
-    }
-    if row.worker_restarts > 0 {
-        message += &format!(" | {} worker restarts", row.worker_restarts);
-    }
-    message + &format!(" | {:.0} steps/s", row.steps_per_s)
-}
-
 /// Where an update's time went.
 struct Timing {
     collect_s: f64,
@@ -715,19 +688,17 @@ struct Timing {
     steps_per_s: f64,
 }
 
-fn train_row(
+/// The run loop's columns of an update's `train.csv` row.
+fn common_columns(
     meta: &CheckpointMeta,
     episodes: &[EpisodeStats],
-    stats: &UpdateStats,
-    acting: Acting,
-    variant: Variant,
     timing: Timing,
     health: Health,
-) -> TrainRow {
+) -> train_log::Common {
     let mean = |f: &dyn Fn(&EpisodeStats) -> f64| {
         (!episodes.is_empty()).then(|| episodes.iter().map(f).sum::<f64>() / episodes.len() as f64)
     };
-    TrainRow {
+    train_log::Common {
         step: meta.step,
         update: meta.update,
         episodes: meta.episodes,
@@ -737,63 +708,14 @@ fn train_row(
         goal_diff_mean: mean_score(episodes, |s| s.goals_for)
             .zip(mean_score(episodes, |s| s.goals_against))
             .map(|(f, a)| f - a),
-        policy_loss: stats.policy_loss,
-        value_loss: stats.value_loss,
-        entropy: stats.entropy,
-        approx_kl: stats.approx_kl,
-        clip_fraction: stats.clip_fraction,
-        explained_variance: stats.explained_variance,
-        grad_norm_actor: stats.grad_norm_actor,
-        grad_norm_critic: stats.grad_norm_critic,
-        vq_loss: stats.vq_loss,
-        recon_loss: stats.recon_loss,
-        commit_loss: stats.commit_loss,
-        poincare_loss: stats.poincare_loss,
-        codebook_usage: stats.codebook_usage,
-        codebook_perplexity: stats.codebook_perplexity,
-        usage_loss: stats.usage_loss,
-        split_loss: stats.split_loss,
-        consistency_loss: stats.consistency_loss,
-        vq_restarts: stats.vq_restarts,
-        group_shares: stats.groups.as_ref().map(|g| spaced(&g.shares)),
-        entry_shift: stats.groups.as_ref().map(|g| spaced(&g.entry_shift)),
-        z_spread: stats.groups.as_ref().map(|g| g.z_spread),
-        entry_gap_min: stats.groups.as_ref().map(|g| g.entry_gap_min),
-        one_group_share: stats.groups.as_ref().map(|g| g.one_group_share),
-        group_keep_rate: stats.groups.as_ref().map(|g| g.group_keep_rate),
-        gcp_active: acting.gcp_weight > 0.0,
-        gcp_weight: acting.gcp_weight,
-        epsilon: variant.is_value_based().then_some(acting.epsilon),
-        td_error: stats.td_error,
-        q_taken_mean: stats.q_taken_mean,
-        target_mean: stats.target_mean,
-        q_loss: stats.q_loss,
-        grad_norm_q: stats.grad_norm_q,
-        gradient_steps: stats.gradient_steps,
-        buffer_episodes: stats.buffer_episodes,
-        role_ce_loss: stats.role_ce_loss,
-        role_dis_loss: stats.role_dis_loss,
-        role_td_loss: stats.role_td_loss,
-        action_model_loss: stats.action_model_loss,
-        critic_loss: stats.critic_loss,
-        actor_loss: stats.actor_loss,
-        q_mean: stats.q_mean,
-        noise_std: variant.is_deterministic_actor_critic().then_some(acting.noise_std),
-        buffer_steps: stats.buffer_steps,
         steps_per_s: timing.steps_per_s,
         collect_s: timing.collect_s,
         env_s: timing.env_s,
         update_s: timing.update_s,
-        vq_update_s: stats.vq_update_s,
         wall_s: meta.wall_s,
         worker_restarts: health.restarts,
         dropped_episodes: health.dropped_episodes,
     }
-}
-
-/// Numbers as one CSV cell, space-separated, four decimals each.
-fn spaced(values: &[f64]) -> String {
-    values.iter().map(|v| format!("{v:.4}")).collect::<Vec<_>>().join(" ")
 }
 
 fn progress_bar(total: u64, position: u64, quiet: bool) -> indicatif::ProgressBar {

@@ -15,7 +15,7 @@ use tch::{nn::VarStore, Kind, Tensor};
 use super::nets::{joint_with_own, CentralCritic, DeterministicActor};
 use super::transitions::{TransitionAssembler, TransitionBuffer, Transitions};
 use crate::algo::rollout::Rollout;
-use crate::algo::stats::UpdateStats;
+use crate::algo::stats::Metrics;
 use crate::config::{TrainConfig, Variant};
 use crate::env::EnvInfo;
 use crate::nn::optim::Adam;
@@ -92,14 +92,16 @@ impl DdpgLearner {
         })
     }
 
-    /// Stores the rollout's transitions and takes the gradient steps they are due.
+    /// Stores the rollout's transitions and takes the gradient steps they are due; `step` the
+    /// environment steps before the update (the exploration noise it acted with).
     pub fn update(
         &mut self,
         vs: &VarStore,
         actor: &DeterministicActor,
         rollout: &Rollout,
         config: &TrainConfig,
-    ) -> Result<UpdateStats> {
+        step: u64,
+    ) -> Result<Metrics> {
         let transitions = self.assembler.absorb(rollout)?;
         self.buffer.push(&transitions);
         let every = config.ddpg_train_every_steps as u64;
@@ -116,16 +118,16 @@ impl DdpgLearner {
             let xs: Vec<f64> = all.iter().filter_map(f).collect();
             (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
         };
-        Ok(UpdateStats {
-            critic_loss: mean(&|s| Some(s.critic_loss)),
-            actor_loss: mean(&|s| s.actor_loss),
-            q_mean: mean(&|s| Some(s.q_mean)),
-            grad_norm_critic: mean(&|s| Some(s.grad_norm_critic)).unwrap_or(0.0),
-            grad_norm_actor: mean(&|s| s.grad_norm_actor).unwrap_or(0.0),
-            gradient_steps: all.len() as u64,
-            buffer_steps: self.buffer.len() as u64,
-            ..UpdateStats::default()
-        })
+        let mut m = Metrics::new();
+        m.push_guarded("grad_norm_actor", mean(&|s| s.grad_norm_actor).unwrap_or(0.0));
+        m.push_guarded("grad_norm_critic", mean(&|s| Some(s.grad_norm_critic)).unwrap_or(0.0));
+        m.push("gradient_steps", all.len() as u64);
+        m.push_guarded("critic_loss", mean(&|s| Some(s.critic_loss)));
+        m.push_guarded("actor_loss", mean(&|s| s.actor_loss));
+        m.push("q_mean", mean(&|s| Some(s.q_mean)));
+        m.push("noise_std", config.noise_std(step));
+        m.push("buffer_steps", self.buffer.len() as u64);
+        Ok(m)
     }
 
     /// `r + gamma (1 - end) Q'(s', a')` per agent, `[M, N]`: `a'` from the target actors

@@ -13,7 +13,7 @@ use tch::{nn::VarStore, Device, Tensor};
 
 use crate::algo::family::{Acted, Acting, Actor, Family, StepInput};
 use crate::algo::rollout::Rollout;
-use crate::algo::stats::UpdateStats;
+use crate::algo::stats::Metrics;
 use crate::config::TrainConfig;
 use crate::env::EnvInfo;
 use crate::nn::dist::ActionDist;
@@ -74,8 +74,13 @@ impl Family for DdpgFamily {
         &self.actor
     }
 
-    fn update(&mut self, vs: &VarStore, rollout: &Rollout, config: &TrainConfig, _step: u64) -> Result<UpdateStats> {
-        self.learner.update(vs, &self.actor.actor, rollout, config)
+    fn update(&mut self, vs: &VarStore, rollout: &Rollout, config: &TrainConfig, step: u64) -> Result<Metrics> {
+        self.learner.update(vs, &self.actor.actor, rollout, config, step)
+    }
+
+    fn progress(&self, metrics: &Metrics) -> String {
+        let critic = metrics.number("critic_loss").map_or("-".into(), |v| format!("{v:.3}"));
+        format!(" noise {:.2} critic loss {critic}", metrics.number("noise_std").unwrap_or(0.0))
     }
 
     /// The target networks, the optimisers and the transition count.

@@ -4,7 +4,24 @@
 use tch::{Kind, Tensor};
 
 use super::vq::Vqgc;
-use crate::algo::stats::UpdateGroups;
+
+/// The groups of one update (VQ variants).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct UpdateGroups {
+    /// Each entry's share of the rollout's agent-steps.
+    pub shares: Vec<f64>,
+    /// How far each entry moved during the update (Euclidean, where quantisation happens).
+    pub entry_shift: Vec<f64>,
+    /// The spread of the encoder outputs over the rollout: the root mean squared distance from
+    /// their mean (after the update, where quantisation happens).
+    pub z_spread: f64,
+    /// The smallest distance between two entries (after the update).
+    pub entry_gap_min: f64,
+    /// The share of env-steps whose agents all share one group.
+    pub one_group_share: f64,
+    /// The share of an agent's consecutive steps within an episode that keep its group.
+    pub group_keep_rate: f64,
+}
 
 /// The measures of an update from the rollout's tokens `[T, B, c, token]`, groups `[T, B]` and
 /// masks `[T, B]` (0 where an episode starts), `agents` rows per env-step, and the entries

@@ -15,7 +15,7 @@ use tch::{nn::VarStore, Tensor};
 
 use crate::algo::family::{Actor, Family};
 use crate::algo::rollout::Rollout;
-use crate::algo::stats::UpdateStats;
+use crate::algo::stats::{Metrics, Value};
 use crate::config::TrainConfig;
 use crate::env::EnvInfo;
 use crate::nn::{optim::Adam, value_norm::ValueNorm};
@@ -46,9 +46,21 @@ impl Family for PpoFamily {
         &self.policy
     }
 
-    fn update(&mut self, _vs: &VarStore, rollout: &Rollout, config: &TrainConfig, step: u64) -> Result<UpdateStats> {
+    fn update(&mut self, _vs: &VarStore, rollout: &Rollout, config: &TrainConfig, step: u64) -> Result<Metrics> {
         self.opt.scale_learning_rates(config, config.lr_fraction(step));
-        update::update(&mut self.policy, &mut self.opt, rollout, self.value_norm.as_mut(), config)
+        let stats = update::update(&mut self.policy, &mut self.opt, rollout, self.value_norm.as_mut(), config)?;
+        Ok(stats.metrics(&self.policy, rollout.gcp_weight))
+    }
+
+    fn progress(&self, metrics: &Metrics) -> String {
+        match (metrics.get("group_shares"), metrics.number("one_group_share")) {
+            (Some(Value::Text(shares)), Some(one)) => {
+                let perplexity = metrics.number("codebook_perplexity").unwrap_or(0.0);
+                let entries = shares.split(' ').count();
+                format!(" | groups {perplexity:.1}/{entries}, all in one {:.0}%", 100.0 * one)
+            }
+            _ => String::new(),
+        }
     }
 
     /// The optimisers' moments and per-parameter step counts, the value normaliser and the

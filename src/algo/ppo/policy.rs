@@ -143,6 +143,11 @@ impl Policy {
         }
     }
 
+    /// Whether the policy has a GCP (CoS and its ablation without a GGP).
+    pub fn has_gcp(&self) -> bool {
+        self.gcp.is_some()
+    }
+
     /// How much the GCP takes part at this stage of training, in [0, 1] (0: not at all).
     /// Jump-start: nothing before `jump * total_steps`, then a linear rise to 1 over
     /// `jump_ramp * total_steps`, so that switching the GCP on does not change the acting policy

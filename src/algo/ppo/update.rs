@@ -6,10 +6,11 @@
 
 use tch::{Kind, Tensor};
 
+use super::group_stats::UpdateGroups;
 use super::{gae, policy::Policy, vq::codebook_usage};
 use crate::algo::family::Actor;
 use crate::algo::rollout::Rollout;
-use crate::algo::stats::UpdateStats;
+use crate::algo::stats::Metrics;
 use crate::config::TrainConfig;
 use crate::nn::{optim::Adam, value_norm::ValueNorm};
 
@@ -28,6 +29,83 @@ impl Optimisers {
             vq.lr = config.vq_lr * fraction;
         }
     }
+}
+
+/// The PPO family's averages over an update (their columns: [`PpoStats::metrics`]).
+#[derive(Clone, Debug, Default)]
+pub struct PpoStats {
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub explained_variance: f64,
+    pub grad_norm_actor: f64,
+    pub grad_norm_critic: f64,
+    pub vq_loss: f64,
+    pub recon_loss: f64,
+    pub commit_loss: f64,
+    pub poincare_loss: f64,
+    pub codebook_usage: f64,
+    pub codebook_perplexity: f64,
+    /// The VQ module's assignment terms (unweighted) and the entries it restarted.
+    pub usage_loss: f64,
+    pub split_loss: f64,
+    pub consistency_loss: f64,
+    pub vq_restarts: u64,
+    /// What the groups of the rollout and the codebook were (see `ppo::group_stats`).
+    pub groups: Option<UpdateGroups>,
+    /// Seconds of the update spent in the VQ module's own epochs (0 without them).
+    pub vq_update_s: f64,
+}
+
+impl PpoStats {
+    /// The columns of `train.csv` this update fills: the PPO losses and diagnostics, the VQ
+    /// module's and the groups' where the policy has one, the GCP's share where it has a GCP.
+    pub fn metrics(&self, policy: &Policy, gcp_weight: f64) -> Metrics {
+        let mut m = Metrics::new();
+        m.push_guarded("policy_loss", self.policy_loss);
+        m.push_guarded("value_loss", self.value_loss);
+        m.push_guarded("entropy", self.entropy);
+        m.push("approx_kl", self.approx_kl);
+        m.push("clip_fraction", self.clip_fraction);
+        m.push("explained_variance", self.explained_variance);
+        m.push_guarded("grad_norm_actor", self.grad_norm_actor);
+        m.push_guarded("grad_norm_critic", self.grad_norm_critic);
+        let vq = policy.vq.is_some();
+        if vq {
+            m.push_guarded("vq_loss", self.vq_loss);
+            m.push("recon_loss", self.recon_loss);
+            m.push("commit_loss", self.commit_loss);
+            m.push("poincare_loss", self.poincare_loss);
+            m.push("codebook_usage", self.codebook_usage);
+            m.push("codebook_perplexity", self.codebook_perplexity);
+            m.push("usage_loss", self.usage_loss);
+            m.push("split_loss", self.split_loss);
+            m.push("consistency_loss", self.consistency_loss);
+            m.push("vq_restarts", self.vq_restarts);
+            let groups = self.groups.as_ref();
+            m.push("group_shares", groups.map(|g| spaced(&g.shares)));
+            m.push("entry_shift", groups.map(|g| spaced(&g.entry_shift)));
+            m.push("z_spread", groups.map(|g| g.z_spread));
+            m.push("entry_gap_min", groups.map(|g| g.entry_gap_min));
+            m.push("one_group_share", groups.map(|g| g.one_group_share));
+            m.push("group_keep_rate", groups.map(|g| g.group_keep_rate));
+        }
+        if policy.has_gcp() {
+            m.push("gcp_active", gcp_weight > 0.0);
+            m.push("gcp_weight", gcp_weight);
+        }
+        if vq {
+            m.push("vq_update_s", self.vq_update_s);
+        }
+        m
+    }
+}
+
+/// Numbers in one CSV field, space-separated.
+fn spaced(values: &[f64]) -> String {
+    values.iter().map(|v| format!("{v:.4}")).collect::<Vec<_>>().join(" ")
 }
 
 /// The clipped surrogate, `-mean(min(r A, clip(r, 1 - eps, 1 + eps) A))`, with the approximate
@@ -107,7 +185,7 @@ pub fn update(
     rollout: &Rollout,
     value_norm: Option<&mut ValueNorm>,
     config: &TrainConfig,
-) -> anyhow::Result<UpdateStats> {
+) -> anyhow::Result<PpoStats> {
     let (t, e, n) = (rollout.steps as i64, rollout.envs as i64, rollout.agents as i64);
     let (advantages, returns) = gae::gae(
         &rollout.rewards,
@@ -178,7 +256,7 @@ pub fn update(
     };
 
     let ppo_epochs =
-        |policy: &Policy, opt: &mut Optimisers, stats: &mut UpdateStats, before_step: &mut dyn FnMut(usize)| {
+        |policy: &Policy, opt: &mut Optimisers, stats: &mut PpoStats, before_step: &mut dyn FnMut(usize)| {
             let mut count = 0.0;
             let mut step = 0;
             for (order, env_order) in &ppo_orders {
@@ -252,7 +330,7 @@ pub fn update(
             anyhow::Ok(count)
         };
 
-    let mut stats = UpdateStats { explained_variance, ..Default::default() };
+    let mut stats = PpoStats { explained_variance, ..Default::default() };
     let threads = config.update_thread_count();
     let (count, vq_stats) = match vq_data {
         // The VQ module's own epochs read nothing the PPO epochs write (these take the groups
@@ -344,7 +422,7 @@ pub fn update(
 }
 
 /// The VQ losses an update averages over its steps.
-fn vq_means(stats: &mut UpdateStats) -> [&mut f64; 7] {
+fn vq_means(stats: &mut PpoStats) -> [&mut f64; 7] {
     [
         &mut stats.vq_loss,
         &mut stats.recon_loss,
@@ -356,7 +434,7 @@ fn vq_means(stats: &mut UpdateStats) -> [&mut f64; 7] {
     ]
 }
 
-fn record_vq(stats: &mut UpdateStats, losses: &super::vq::VqLosses) {
+fn record_vq(stats: &mut PpoStats, losses: &super::vq::VqLosses) {
     stats.vq_loss += losses.total.double_value(&[]);
     stats.recon_loss += losses.recon;
     stats.commit_loss += losses.commit;
@@ -429,9 +507,9 @@ fn train_vq(
     data: &VqData,
     orders: Vec<Option<Tensor>>,
     config: &TrainConfig,
-) -> UpdateStats {
+) -> PpoStats {
     let started = std::time::Instant::now();
-    let mut stats = UpdateStats::default();
+    let mut stats = PpoStats::default();
     let per = data.units() / config.minibatches as i64;
     let mut count = 0.0;
     for order in &orders {
@@ -479,7 +557,7 @@ mod tests {
     /// CoS from one seed and rollout, updated once with one update thread (the VQ epochs after
     /// the PPO epochs) or with more (beside them): the variables before and after, the update's
     /// stats, and whether the VQ module and its optimiser are back in place.
-    fn cos_update(update_threads: usize) -> (Named, Named, UpdateStats, bool) {
+    fn cos_update(update_threads: usize) -> (Named, Named, PpoStats, bool) {
         let config = TrainConfig {
             variant: crate::config::Variant::Cos,
             jump: 0.0,
@@ -492,8 +570,8 @@ mod tests {
     }
 
     /// One update of a fresh learner on a `dcn-2` rollout, as the run loop makes it at `step`.
-    fn one_update(config: &TrainConfig, step: u64) -> (Named, Named, UpdateStats, bool) {
-        use crate::algo::family::{Actor, Family};
+    fn one_update(config: &TrainConfig, step: u64) -> (Named, Named, PpoStats, bool) {
+        use crate::algo::family::Actor;
         use crate::{seeding::Stream, train::rollout::Runner};
         let scenario = crate::scenario::Scenario::load("dcn-2").unwrap();
         // One thread while collecting, so that both runs collect the same rollout to the bit.
@@ -511,7 +589,9 @@ mod tests {
             all
         };
         let before = variables(&vs);
-        let stats = family.update(&vs, &rollout, config, step).unwrap();
+        // What PpoFamily::update does, keeping the family's own averages.
+        family.opt.scale_learning_rates(config, config.lr_fraction(step));
+        let stats = update(&mut family.policy, &mut family.opt, &rollout, family.value_norm.as_mut(), config).unwrap();
         let vq_back = family.policy.vq.is_some() && family.opt.vq.is_some();
         (before, variables(&vs), stats, vq_back)
     }

@@ -13,7 +13,7 @@ use super::qnet::{mixer, Mixer, QAgent, QMixer};
 use super::replay::{Batch, EpisodeAssembler, ReplayBuffer};
 use super::rode::{ActionEncoder, Rode};
 use crate::algo::rollout::Rollout;
-use crate::algo::stats::UpdateStats;
+use crate::algo::stats::Metrics;
 use crate::config::{RodeTargets, TrainConfig};
 use crate::env::{ActionSpace, EnvInfo};
 use crate::nn::optim::Adam;
@@ -119,14 +119,16 @@ impl QLearner {
     }
 
     /// Stores the rollout's finished episodes and takes the gradient steps they are due
-    /// (none until the buffer holds a batch). `vs` is the learner's store, the targets' source.
+    /// (none until the buffer holds a batch). `vs` is the learner's store, the targets' source;
+    /// `step` the environment steps before the update (the exploration rate it acted with).
     pub fn update(
         &mut self,
         vs: &VarStore,
         agent: &QAgent,
         rollout: &Rollout,
         config: &TrainConfig,
-    ) -> Result<UpdateStats> {
+        step: u64,
+    ) -> Result<Metrics> {
         let mut sums = StepStats::default();
         let mut steps = 0usize;
         self.steps_seen += (rollout.steps * rollout.envs) as u64;
@@ -152,21 +154,25 @@ impl QLearner {
             }
         }
         let mean = |x: f64| (steps > 0).then(|| x / steps as f64);
-        let rode = agent.rode().is_some();
-        Ok(UpdateStats {
-            td_error: mean(sums.td_error),
-            q_taken_mean: mean(sums.q_taken),
-            target_mean: mean(sums.target),
-            q_loss: mean(sums.loss),
-            grad_norm_q: mean(sums.grad_norm),
-            role_ce_loss: mean(sums.role_ce).filter(|_| agent.roma().is_some()),
-            role_dis_loss: mean(sums.role_dis).filter(|_| agent.roma().is_some()),
-            role_td_loss: mean(sums.role_td).filter(|_| rode),
-            action_model_loss: (sums.action_model_steps > 0.0).then(|| sums.action_model / sums.action_model_steps),
-            gradient_steps: steps as u64,
-            buffer_episodes: self.buffer.len() as u64,
-            ..UpdateStats::default()
-        })
+        let mut m = Metrics::new();
+        m.push("epsilon", config.epsilon(step));
+        m.push("td_error", mean(sums.td_error));
+        m.push("q_taken_mean", mean(sums.q_taken));
+        m.push("target_mean", mean(sums.target));
+        m.push_guarded("q_loss", mean(sums.loss));
+        m.push_guarded("grad_norm_q", mean(sums.grad_norm));
+        m.push("gradient_steps", steps as u64);
+        m.push("buffer_episodes", self.buffer.len() as u64);
+        if agent.roma().is_some() {
+            m.push_guarded("role_ce_loss", mean(sums.role_ce));
+            m.push_guarded("role_dis_loss", mean(sums.role_dis));
+        }
+        if agent.rode().is_some() {
+            m.push_guarded("role_td_loss", mean(sums.role_td));
+            let action_model = (sums.action_model_steps > 0.0).then(|| sums.action_model / sums.action_model_steps);
+            m.push_guarded("action_model_loss", action_model);
+        }
+        Ok(m)
     }
 
     /// The target networks take the online networks' parameters.
@@ -549,11 +555,12 @@ mod tests {
             let agent = QAgent::for_run(vs.root() / "q" / "agent", &info, &config).unwrap();
             let mut learner = QLearner::new(&vs, &info, &config).unwrap();
             let initial = params(&vs);
-            let stats = learner.update(&vs, &agent, &rollout, &config).unwrap();
-            assert_eq!((stats.gradient_steps, stats.buffer_episodes, learner.episodes_seen), (2, 3, 3));
+            let stats = learner.update(&vs, &agent, &rollout, &config, 0).unwrap();
+            let (gradient_steps, buffer_episodes) = (stats.count("gradient_steps"), stats.count("buffer_episodes"));
+            assert_eq!((gradient_steps, buffer_episodes, learner.episodes_seen), (Some(2), Some(3), 3));
             assert!(!same(&params(&vs), &initial), "the online networks learned");
             assert!(same(&params(&learner.target_vs), &initial), "no target update before episode {every}");
-            learner.update(&vs, &agent, &rollout, &config).unwrap();
+            learner.update(&vs, &agent, &rollout, &config, 0).unwrap();
             let (online, target) = (params(&vs), params(&learner.target_vs));
             assert_eq!(same(&online, &target), copied_after_second, "every {every}");
             assert!(!same(&target, &initial), "every {every}: copied at episode {every}");

@@ -15,7 +15,7 @@ use tch::{nn::VarStore, Device, Tensor};
 
 use crate::algo::family::{Acted, Acting, Actor, Family, StepInput};
 use crate::algo::rollout::Rollout;
-use crate::algo::stats::UpdateStats;
+use crate::algo::stats::Metrics;
 use crate::config::TrainConfig;
 use crate::env::EnvInfo;
 use learner::QLearner;
@@ -83,8 +83,13 @@ impl Family for QFamily {
         &self.actor
     }
 
-    fn update(&mut self, vs: &VarStore, rollout: &Rollout, config: &TrainConfig, _step: u64) -> Result<UpdateStats> {
-        self.learner.update(vs, &self.actor.agent, rollout, config)
+    fn update(&mut self, vs: &VarStore, rollout: &Rollout, config: &TrainConfig, step: u64) -> Result<Metrics> {
+        self.learner.update(vs, &self.actor.agent, rollout, config, step)
+    }
+
+    fn progress(&self, metrics: &Metrics) -> String {
+        let td = metrics.number("td_error").map_or("-".into(), |v| format!("{v:.3}"));
+        format!(" epsilon {:.2} td {td}", metrics.number("epsilon").unwrap_or(0.0))
     }
 
     /// The target networks, the optimiser and the episode count.
