@@ -58,7 +58,8 @@ impl<E: VecEnv> Runner<E> {
         let mut out = StepBuffers::new(&info, env.num_envs());
         env.reset(&mut out)?;
         let b = (env.num_envs() * info.n_agents) as i64;
-        let source = policy.history_token().unwrap_or(VqToken::Observation);
+        let history = policy.history_token();
+        let source = history.unwrap_or(VqToken::Observation);
         let token = token_dim(&info, source);
         let observed = observed_width(&info, source);
         let device = policy.device();
@@ -85,7 +86,7 @@ impl<E: VecEnv> Runner<E> {
             info,
             env,
             env_seconds: 0.0,
-            keeps_history: policy.history_token().is_some(),
+            keeps_history: history.is_some(),
         })
     }
 
@@ -448,7 +449,8 @@ impl<E: VecEnv> Runner<E> {
                 None => last_values[k % envs],
             })
             .collect();
-        let vq = policy.history_token().is_some();
+        // The VQ variants keep their history windows and their groups.
+        let vq = self.keeps_history;
         Ok((
             Rollout {
                 steps,

@@ -1,7 +1,7 @@
-//! The networks of one learner, for every variant: VQGC, the group consensus policy (GCP, a
-//! hypernetwork fed with `e^j`), the group-guided policy (GGP, MLP + GRU + MLP over `[o, e^j]`)
-//! and the centralised critic on the global state. `act` is what the runner calls at each step,
-//! `evaluate_chunk` what the trainer calls on stored sequences.
+//! The PPO family's networks (CoS, its ablations, MAPPO): VQGC, the group consensus policy (GCP,
+//! a hypernetwork fed with `e^j`), the group-guided policy (GGP, MLP + GRU + MLP over
+//! `[o, e^j]`) and the centralised critic on the global state. `Actor::act` is what the runner
+//! calls at each step, `evaluate_chunk` what the update calls on stored sequences.
 
 use anyhow::{bail, Result};
 use tch::{nn, nn::Module, Device, Tensor};
@@ -45,8 +45,6 @@ pub struct Policy {
     critic: nn::Sequential,
     /// Width of the GGP's recurrent state (0 without a GGP).
     pub hidden_dim: i64,
-    /// Numbers per agent in an action: 1 (an index) or the continuous dimension.
-    pub action_width: i64,
     pub discrete: bool,
     /// Where the parameters live; whatever the networks are given must be there too.
     pub device: Device,
@@ -137,7 +135,6 @@ impl Policy {
             ggp,
             log_std,
             critic,
-            action_width: if discrete { 1 } else { head_dim },
             discrete,
             device: root.device(),
         }
