@@ -189,10 +189,10 @@ impl Overrides {
     pub fn resolve(&self, scenario: &Scenario) -> Result<crate::config::TrainConfig> {
         let mut config = scenario.train.clone().unwrap_or_default();
         macro_rules! set {
-            ($($flag:ident => $field:ident),*) => { $(if let Some(v) = self.$flag { config.$field = v; })* };
+            ($($flag:ident => $($field:ident).+),*) => { $(if let Some(v) = self.$flag { config.$($field).+ = v; })* };
         }
-        set!(variant => variant, seed => seed, steps => total_steps, num_envs => num_envs, threads => threads,
-             device => device, eval_interval => eval_interval, eval_episodes => eval_episodes);
+        set!(variant => variant, seed => seed, steps => total_steps, num_envs => num_envs, threads => run.threads,
+             device => run.device, eval_interval => eval_interval, eval_episodes => eval_episodes);
         for assignment in &self.set {
             config = config.with_assignment(assignment)?;
         }
@@ -583,7 +583,7 @@ fn run_eval(args: &EvalArgs, checkpoint_path: &std::path::Path) -> Result<()> {
     }
     // Before libtorch first looks for CUDA (see `device`).
     let device = args.device.resolve()?;
-    tch::set_num_threads(run.train.threads as i32);
+    tch::set_num_threads(run.train.run.threads as i32);
     let mut learner = train::Learner::new(&meta.env_info, &run.train, device)?;
     learner.load(&dir, false)?;
     if let Some(seed) = args.eval_seed {

@@ -142,14 +142,16 @@ impl Scenario {
         check_name(name)?;
         let plain = |e: toml::de::Error| anyhow::anyhow!("{}", e.to_string().trim_end());
         let mut table: toml::Table = toml::from_str(text).map_err(plain)?;
-        let mut scenario: Scenario = match table.get_mut("train") {
-            // A preset expands into its fields first (the table's own keys win).
-            Some(toml::Value::Table(train)) if train.contains_key(crate::config::PRESET_KEY) => {
-                crate::config::expand_preset(train).context("in [train]")?;
-                toml::Value::Table(table).try_into().map_err(plain)?
-            }
+        // Older forms (flat keys, a preset) are brought into the current one first.
+        let normalised = match table.get_mut("train") {
+            Some(toml::Value::Table(train)) => crate::config::normalise(train).context("in [train]")?,
+            _ => false,
+        };
+        let mut scenario: Scenario = if normalised {
+            toml::Value::Table(table).try_into().map_err(plain)?
+        } else {
             // Straight from the text otherwise, so that errors point at its lines.
-            _ => toml::from_str(text).map_err(plain)?,
+            toml::from_str(text).map_err(plain)?
         };
         scenario.name = name.to_string();
         match &scenario.env {

@@ -173,14 +173,17 @@ fn config_prints_what_train_runs_and_it_parses_back() {
     let printed: toml::Table = toml::from_str(&text(&out.stdout)).expect("the output is TOML");
     let parsed: cos_grf::config::TrainConfig = printed["train"].clone().try_into().expect("a [train] table");
     let scenario = cos_grf::scenario::Scenario::load("dcn-4").unwrap();
-    let want = cos_grf::config::TrainConfig {
-        variant: cos_grf::config::Variant::Mappo,
-        seed: 3,
-        jump: 0.5,
-        ..scenario.train.clone().unwrap()
+    let want = {
+        let mut c = cos_grf::config::TrainConfig {
+            variant: cos_grf::config::Variant::Mappo,
+            seed: 3,
+            ..scenario.train.clone().unwrap()
+        };
+        c.cos.jump = 0.5;
+        c
     };
     assert_eq!(parsed, want);
-    assert_eq!(want.actor_lr, 7e-4, "the scenario's [train] table is applied, not only the built-in defaults");
+    assert_eq!(want.ppo.actor_lr, 7e-4, "the scenario's [train] table is applied, not only the built-in defaults");
     let bad = cos_grf(&["config", "dcn-4", "--set", "jumpp=0.5"]);
     assert!(!bad.status.success());
     assert!(text(&bad.stderr).contains("--set jumpp: unknown training option"), "{}", text(&bad.stderr));

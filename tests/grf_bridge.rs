@@ -403,7 +403,7 @@ fn an_evaluation_on_workers_is_the_evaluation_on_in_process_engines() {
     let policy = Policy::new(&vs.root(), &info, &train);
     let evaluate = |placement: Placement, greedy: bool| {
         let env = GrfVecEnv::new(&config, 3, 5, Stream::EvalEnv, placement).unwrap();
-        let mut runner = Runner::new(env, &policy, train.context_length as i64).unwrap();
+        let mut runner = Runner::new(env, &policy, train.vq.context_length as i64).unwrap();
         tch::manual_seed(9);
         runner.evaluate(&policy, 6, Acting { gcp_weight: 1.0, ..Acting::default() }, greedy, None).unwrap()
     };

@@ -35,14 +35,12 @@ fn smoke_on(scenario: &str, variant: Variant, steps: u64) -> RunConfig {
 /// A few updates of a small batch: for the bookkeeping tests, where nothing needs learning.
 fn tiny(variant: Variant, updates: u64) -> RunConfig {
     let mut run = smoke(variant, 0);
-    run.train = TrainConfig {
-        num_envs: 4,
-        rollout_length: 20,
-        epochs: 2,
-        minibatches: 2,
-        eval_episodes: 8,
-        checkpoint_interval: 1,
-        ..run.train
+    run.train = {
+        let mut c = TrainConfig { num_envs: 4, rollout_length: 20, eval_episodes: 8, ..run.train };
+        c.ppo.epochs = 2;
+        c.ppo.minibatches = 2;
+        c.run.checkpoint_interval = 1;
+        c
     };
     run.train.total_steps = updates * run.train.steps_per_update();
     run.train.eval_interval = run.train.total_steps;
@@ -185,8 +183,8 @@ fn matd3_learns_to_reach_the_landmark() {
 fn a_value_based_run_checkpoints_its_targets_and_resumes() {
     let dir = temp_dir("qmix-resume");
     let mut run = tiny(Variant::Qmix, 6);
-    run.train.batch_episodes = 2;
-    run.train.target_update_episodes = 3;
+    run.train.q.batch_episodes = 2;
+    run.train.q.target_update_episodes = 3;
     let per_update = run.train.steps_per_update();
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
     assert_eq!(first.meta.step, 6 * per_update);
@@ -235,7 +233,7 @@ fn a_value_based_run_checkpoints_its_targets_and_resumes() {
 fn a_roma_run_logs_its_role_losses_checkpoints_its_roles_and_resumes() {
     let dir = temp_dir("roma-resume");
     let mut run = tiny(Variant::Roma, 5);
-    run.train.batch_episodes = 2;
+    run.train.q.batch_episodes = 2;
     let per_update = run.train.steps_per_update();
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
     let rows = train_rows(&dir);
@@ -274,10 +272,10 @@ fn a_roma_run_logs_its_role_losses_checkpoints_its_roles_and_resumes() {
 fn a_rode_run_clusters_its_actions_checkpoints_its_roles_and_resumes() {
     let dir = temp_dir("rode-resume");
     let mut run = tiny(Variant::Rode, 5);
-    run.train.batch_episodes = 2;
+    run.train.q.batch_episodes = 2;
     let per_update = run.train.steps_per_update();
     // The first phase ends after update 3.
-    run.train.rode_pretrain_steps = 3 * per_update;
+    run.train.rode.pretrain_steps = 3 * per_update;
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
     let rows = train_rows(&dir);
     let model: Vec<bool> = rows.iter().map(|r| r.action_model_loss.is_some()).collect();
@@ -300,7 +298,7 @@ fn a_rode_run_clusters_its_actions_checkpoints_its_roles_and_resumes() {
     let spaces = &saved["param.q.agent.rode.role_spaces"];
     assert_eq!(Vec::<f32>::try_from(spaces.sum_dim_intlist(0i64, false, tch::Kind::Float)).unwrap(), vec![1.0; 5]);
     let roles = read_rows(&dir.join("role_actions.csv"));
-    assert_eq!(roles.len(), run.train.rode_role_clusters);
+    assert_eq!(roles.len(), run.train.rode.role_clusters);
     // The traced episode colours the agents by role.
     let trace = read_rows(&dir.join("final_episode").join("groups.csv"));
     let header = read_header(&dir.join("final_episode").join("groups.csv"));
@@ -323,7 +321,13 @@ fn a_rode_run_clusters_its_actions_checkpoints_its_roles_and_resumes() {
 fn a_deterministic_actor_critic_run_checkpoints_its_targets_and_resumes() {
     let dir = temp_dir("matd3-resume");
     let mut run = RunConfig::new(Scenario::load("ccn-2").unwrap(), tiny(Variant::Matd3, 4).train);
-    run.train = TrainConfig { ddpg_batch: 16, ddpg_warmup_steps: 150, ddpg_train_every_steps: 10, ..run.train };
+    run.train = {
+        let mut c = run.train;
+        c.ddpg.batch = 16;
+        c.ddpg.warmup_steps = 150;
+        c.ddpg.train_every_steps = 10;
+        c
+    };
     let per_update = run.train.steps_per_update();
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
     let rows = train_rows(&dir);
@@ -334,7 +338,7 @@ fn a_deterministic_actor_critic_run_checkpoints_its_targets_and_resumes() {
     let steps: Vec<u64> = rows.iter().map(|r| r.gradient_steps).collect();
     assert_eq!(steps, vec![0, 8, 8, 8]);
     assert_eq!((rows[0].critic_loss, rows[0].actor_loss), (None, None));
-    assert!(rows[0].noise_std.is_some_and(|n| (n - run.train.noise_std(0)).abs() < 1e-12), "{:?}", rows[0]);
+    assert!(rows[0].noise_std.is_some_and(|n| (n - run.train.ddpg.noise_std(0)).abs() < 1e-12), "{:?}", rows[0]);
     let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
     for key in [
         "optim.ddpg.actor.steps",
@@ -555,8 +559,8 @@ fn the_same_seed_on_one_thread_reproduces_the_run() {
 fn a_diverging_run_stops_and_keeps_its_last_good_checkpoint() {
     let dir = temp_dir("nan");
     let mut run = tiny(Variant::Mappo, 6);
-    run.train.actor_lr = 1e30;
-    run.train.critic_lr = 1e30;
+    run.train.ppo.actor_lr = 1e30;
+    run.train.ppo.critic_lr = 1e30;
     let err = format!("{:#}", train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run) }, true).unwrap_err());
     assert!(err.contains("non-finite") && err.contains("last good checkpoint"), "{err}");
     let meta = checkpoint::load_meta(&dir).expect("the good checkpoint stays");
@@ -708,7 +712,7 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
     for variant in variants {
         for scenario in [Scenario::load("dcn-2").unwrap(), continuous.clone()] {
             let mut run = tiny(variant, 2);
-            run.train.jump = 0.0;
+            run.train.cos.jump = 0.0;
             cases.push((format!("{} on {}", variant.name(), scenario.name), RunConfig::new(scenario, run.train)));
         }
     }
@@ -720,18 +724,24 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
     ] {
         let mut run = tiny(Variant::Cos, 2);
         run.train = run.train.with_assignment(assignment).unwrap().with_assignment("context_length=3").unwrap();
-        run.train.jump = 0.0;
+        run.train.cos.jump = 0.0;
         cases.push((format!("cos, {name}, context 3"), run));
     }
     for variant in [Variant::Vdn, Variant::Qmix] {
         let mut run = tiny(variant, 3);
-        run.train.batch_episodes = 2;
+        run.train.q.batch_episodes = 2;
         cases.push((format!("{} on dcn-2", variant.name()), run));
     }
     for (variant, shared) in [(Variant::Maddpg, true), (Variant::Matd3, true), (Variant::Matd3, false)] {
         let mut run = tiny(variant, 3);
-        run.train = TrainConfig { ddpg_batch: 16, ddpg_warmup_steps: 80, ddpg_train_every_steps: 20, ..run.train };
-        run.train.ddpg_shared = shared;
+        run.train = {
+            let mut c = run.train;
+            c.ddpg.batch = 16;
+            c.ddpg.warmup_steps = 80;
+            c.ddpg.train_every_steps = 20;
+            c
+        };
+        run.train.ddpg.shared = shared;
         let name = format!("{} on ccn-2 (shared {shared})", variant.name());
         cases.push((name, RunConfig::new(continuous.clone(), run.train)));
     }
@@ -794,7 +804,7 @@ fn a_run_moves_between_devices_through_its_checkpoint() {
     let (run_s, scenario_s) = (run_dir.to_str().unwrap(), scenario.to_str().unwrap());
     let (ok, _, err) = cli(&["train", scenario_s, "--quiet", "--device", "cpu", "--steps", "80", "--run-dir", run_s]);
     assert!(ok, "{err}");
-    assert_eq!(RunConfig::read(&run_dir).unwrap().train.device, DeviceChoice::Cpu, "the device is recorded");
+    assert_eq!(RunConfig::read(&run_dir).unwrap().train.run.device, DeviceChoice::Cpu, "the device is recorded");
     let eval = |device: &str| {
         let (ok, out, err) = cli(&["eval", "--checkpoint", run_s, "--episodes", "8", "--device", device]);
         assert!(ok, "{err}");
@@ -825,12 +835,16 @@ fn a_run_moves_between_devices_through_its_checkpoint() {
     let (ok, _, err) = cli(&["train", "--resume", run_s, "--quiet", "--steps", "160", "--device", "cpu"]);
     assert!(ok, "{err}");
     assert_eq!(checkpoint::load_meta(&run_dir).unwrap().step, 160);
-    assert_eq!(RunConfig::read(&run_dir).unwrap().train.device, DeviceChoice::Cpu, "it records where it went on");
+    assert_eq!(RunConfig::read(&run_dir).unwrap().train.run.device, DeviceChoice::Cpu, "it records where it went on");
     if matches!(cos_grf::device::cuda(), cos_grf::device::Cuda::Unavailable(_)) {
         let (ok, _, err) = cli(&["train", "--resume", run_s, "--quiet", "--steps", "240", "--device", "cuda"]);
         assert!(!ok && err.contains("--device cuda:0"), "{err}");
         let run = RunConfig::read(&run_dir).unwrap().train;
-        assert_eq!((run.device, run.total_steps), (DeviceChoice::Cpu, 160), "a device it cannot have is not recorded");
+        assert_eq!(
+            (run.run.device, run.total_steps),
+            (DeviceChoice::Cpu, 160),
+            "a device it cannot have is not recorded"
+        );
     }
     std::fs::remove_dir_all(dir).unwrap();
 }

@@ -27,7 +27,7 @@ fn fake_run(dir: &Path, variant: Variant, seed: u64, end_steps: [f64; 2], finish
     let mut train = scenario.train.clone().unwrap();
     train.variant = variant;
     train.seed = seed;
-    train.actor_lr = lr;
+    train.ppo.actor_lr = lr;
     let info = scenario.env.info();
     let run = RunConfig::new(scenario, train);
     std::fs::create_dir_all(dir.join("checkpoints")).unwrap();

@@ -215,7 +215,7 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
         let run = loaded.train.clone().unwrap_or_default();
         // The training layout: `train.workers` of the scenario (0: four per core), at most one
         // worker per environment.
-        let workers = match run.workers {
+        let workers = match run.run.workers {
             0 => 4 * cores,
             n => n,
         }
@@ -225,8 +225,13 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
         for _ in 0..spec.rounds {
             let plain_w = bench.plain(w)?;
             let alone = engine.pool(workers)?;
-            let setting =
-                LoopSetting { threads: run.threads, update_threads: None, workers, device: run.device, num_envs: None };
+            let setting = LoopSetting {
+                threads: run.run.threads,
+                update_threads: None,
+                workers,
+                device: run.run.device,
+                num_envs: None,
+            };
             let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, setting)?;
             let mut rates: Vec<f64> = rows.iter().map(|r| r.steps_per_s).collect();
             let whole = median(&mut rates);

@@ -101,26 +101,26 @@ pub struct Aggregate {
 fn comparable(config: &TrainConfig, vs: Option<&str>) -> Result<toml::Table> {
     let mut table = config.learning_settings()?;
     table.remove("seed");
-    if let Some(key) = vs {
-        table.remove(key);
+    for path in vs.map(TrainConfig::paths).unwrap_or_default() {
+        table.remove(&path);
     }
     Ok(table)
 }
 
-/// The numeric value of `key` in a run's configuration (`codebook_size = 0` reads as the number
-/// of agents it stands for, a switch as 0 or 1).
+/// The numeric value of `key` (a `table.key` path or an old flat name) in a run's configuration
+/// (`vq.codebook_size = 0` reads as the number of agents it stands for, a switch as 0 or 1).
 fn key_value(run: &RunConfig, key: &str, n_agents: usize) -> Result<f64> {
-    if key == "codebook_size" {
-        return Ok(run.train.codebook_entries(n_agents) as f64);
+    let path = TrainConfig::paths(key).swap_remove(0);
+    if path == "vq.codebook_size" {
+        return Ok(run.train.vq.codebook_entries(n_agents) as f64);
     }
-    let table = toml::Table::try_from(&run.train)?;
-    match table.get(key) {
-        Some(toml::Value::Integer(i)) => Ok(*i as f64),
-        Some(toml::Value::Float(f)) => Ok(*f),
-        // A switch (`layer_norm`, `input_norm`) is a study of two cells: 0 off, 1 on.
-        Some(toml::Value::Boolean(on)) => Ok(f64::from(u8::from(*on))),
+    match run.train.value_at(&path)? {
+        Some(toml::Value::Integer(i)) => Ok(i as f64),
+        Some(toml::Value::Float(f)) => Ok(f),
+        // A switch (`ppo.layer_norm`, `ppo.input_norm`) is a study of two cells: 0 off, 1 on.
+        Some(toml::Value::Boolean(on)) => Ok(f64::from(u8::from(on))),
         Some(other) => bail!("--vs {key}: its values ({other}) are not numbers"),
-        None => bail!("--vs {key}: not a training option"),
+        None => bail!("--vs {key}: not a training option (a `table.key` path, e.g. ppo.epochs)"),
     }
 }
 

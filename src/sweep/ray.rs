@@ -263,10 +263,10 @@ pub fn entrypoint(exe: &Path, out: &Path, dir: &Path, args: &[String]) -> String
 pub fn cpus_needed(scenario: &Scenario, cell: &Cell) -> usize {
     let config = &cell.config;
     match scenario.env {
-        EnvConfig::Cn(_) => config.threads.max(config.update_threads).max(1),
+        EnvConfig::Cn(_) => config.run.threads.max(config.run.update_threads).max(1),
         EnvConfig::Grf(_) => {
-            let workers = if config.workers == 0 { config.num_envs.min(8) } else { config.workers };
-            workers.div_ceil(4).max(config.threads)
+            let workers = if config.run.workers == 0 { config.num_envs.min(8) } else { config.run.workers };
+            workers.div_ceil(4).max(config.run.threads)
         }
     }
 }

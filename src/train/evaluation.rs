@@ -64,7 +64,7 @@ pub fn eval_file(config: &TrainConfig, greedy: bool) -> &'static str {
 /// and, with `eval_both`, the other actions' file.
 pub fn eval_files(config: &TrainConfig) -> Vec<(&'static str, bool)> {
     let mut modes = vec![config.eval_greedy];
-    if config.eval_both {
+    if config.run.eval_both {
         modes.push(!config.eval_greedy);
     }
     modes.into_iter().map(|greedy| (eval_file(config, greedy), greedy)).collect()
@@ -123,7 +123,7 @@ pub fn run_episodes_with_groups(
 ) -> Result<Played> {
     let env = eval_env(scenario, spec.episodes, config.eval_seed, &Hosting::of(config, None))?;
     let info = env.info().clone();
-    let mut runner = Runner::new(env, policy, config.context_length as i64)?;
+    let mut runner = Runner::new(env, policy, config.vq.context_length as i64)?;
     runner.seed_groups(config.eval_seed);
     let scene = |obs: &[f32]| scene_of(&scenario.env, &info, obs);
     let scene: Option<crate::env::scene::SceneOf<'_>> = if spec.trace { Some(&scene) } else { None };
@@ -470,7 +470,11 @@ mod tests {
     #[test]
     fn eval_csv_holds_the_runs_own_actions_and_eval_both_adds_the_others() {
         let files = |eval_greedy, eval_both| {
-            let config = TrainConfig { eval_greedy, eval_both, ..TrainConfig::default() };
+            let config = {
+                let mut c = TrainConfig { eval_greedy, ..TrainConfig::default() };
+                c.run.eval_both = eval_both;
+                c
+            };
             (eval_files(&config), eval_file(&config, true), eval_file(&config, false))
         };
         assert_eq!(files(false, false), (vec![("eval.csv", false)], "eval_greedy.csv", "eval.csv"));

@@ -36,7 +36,7 @@ struct Points {
 fn vq_points(run: &RunConfig, policy: &dyn Actor, rollout: &Rollout) -> Result<Option<Points>> {
     let vq = policy.as_any().downcast_ref::<Policy>().and_then(|p| p.vq.as_ref());
     let (Some(vq), Some(tokens)) = (vq, &rollout.tokens) else { return Ok(None) };
-    let window = run.train.group_window.clamp(1, rollout.steps) as i64;
+    let window = run.train.vq.group_window.clamp(1, rollout.steps) as i64;
     let first = rollout.steps as i64 - window;
     let q = tch::no_grad(|| vq.forward(&tokens.narrow(0, first, window).flatten(0, 1)));
     let codebook = tch::no_grad(|| vq.codebook.detach().flatten(0, -1));
@@ -59,7 +59,7 @@ fn role_points(run: &RunConfig, policy: &dyn Actor, rollout: &Rollout) -> Result
     if rollout.steps < 2 {
         return Ok(None);
     }
-    let window = run.train.group_window.clamp(1, rollout.steps - 1);
+    let window = run.train.vq.group_window.clamp(1, rollout.steps - 1);
     let (window, first) = (window as i64, (rollout.steps - window) as i64);
     let previous = rollout.actions.narrow(0, first - 1, window);
     let masks = rollout.masks.narrow(0, first, window);

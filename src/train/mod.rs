@@ -48,7 +48,7 @@ impl RunConfig {
     pub fn validate(&self) -> Result<()> {
         self.train.validate()?;
         let variant = self.train.variant;
-        if variant.uses_vq() && self.train.vq_token == crate::config::VqToken::Intention {
+        if variant.uses_vq() && self.train.vq.token == crate::config::VqToken::Intention {
             if let EnvConfig::Grf(_) = self.scenario.env {
                 bail!(
                     "train.vq_token = \"intention\" reads CN's landmarks, and {} is a GRF scenario: use \
@@ -75,7 +75,16 @@ impl RunConfig {
         let path = dir.join("config.toml");
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("{} is not a run folder (no config.toml)", dir.display()))?;
-        let mut run: RunConfig = toml::from_str(&text).with_context(|| format!("unreadable {}", path.display()))?;
+        let unreadable = || format!("unreadable {}", path.display());
+        let mut table: toml::Table = toml::from_str(&text).with_context(unreadable)?;
+        // Folders written before the settings were nested hold the flat form, in both places.
+        if let Some(toml::Value::Table(train)) = table.get_mut("train") {
+            crate::config::normalise(train).with_context(unreadable)?;
+        }
+        if let Some(toml::Value::Table(train)) = table.get_mut("scenario").and_then(|s| s.get_mut("train")) {
+            crate::config::normalise(train).with_context(unreadable)?;
+        }
+        let mut run: RunConfig = toml::Value::Table(table).try_into().with_context(unreadable)?;
         crate::scenario::check_name(&run.scenario_name).with_context(|| format!("in {}", path.display()))?;
         run.scenario.name = run.scenario_name.clone();
         Ok(run)
@@ -270,9 +279,9 @@ pub struct Hosting {
 impl Hosting {
     pub fn of(config: &TrainConfig, log: Option<PathBuf>) -> Hosting {
         Hosting {
-            workers: config.workers,
-            timeout_s: config.worker_timeout_s,
-            max_losses: config.max_worker_losses,
+            workers: config.run.workers,
+            timeout_s: config.run.worker_timeout_s,
+            max_losses: config.run.max_worker_losses,
             log,
         }
     }
@@ -410,7 +419,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         Start::Fresh { dir, run } => {
             let run = *run;
             run.validate()?;
-            let device = run.train.device.resolve()?;
+            let device = run.train.run.device.resolve()?;
             // Taken before anything in the folder is looked at or written, and held to the end.
             let lock = run_lock::acquire(&dir)?;
             if dir.join("config.toml").exists() {
@@ -433,9 +442,9 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             let lock = run_lock::acquire(&dir)?;
             let mut run = RunConfig::read(&dir)?;
             run.train.total_steps = total_steps.unwrap_or(run.train.total_steps);
-            run.train.device = device.unwrap_or(run.train.device);
+            run.train.run.device = device.unwrap_or(run.train.run.device);
             run.validate()?;
-            let resolved = run.train.device.resolve()?;
+            let resolved = run.train.run.device.resolve()?;
             let meta = if checkpoint::exists(&dir) {
                 Some(checkpoint::load_meta(&dir)?)
             } else {
@@ -461,7 +470,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     let config = &run.train;
     // Before any engine exists (see `stop::install`).
     crate::stop::install();
-    tch::set_num_threads(config.threads as i32);
+    tch::set_num_threads(config.run.threads as i32);
     let segment = resumed.as_ref().map_or(0, |m| m.segments);
     seeding::seed_torch(config.seed, Stream::Torch, segment);
     let env_seed = if segment == 0 { config.seed } else { seeding::derive_seed(config.seed, Stream::Resume, segment) };
@@ -505,7 +514,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             eprintln!("{line}");
         }
     }
-    let mut runner = Runner::new(env, learner.actor(), config.context_length as i64)?;
+    let mut runner = Runner::new(env, learner.actor(), config.vq.context_length as i64)?;
     let total_updates = config.total_updates();
     let progress = progress_bar(config.total_steps, meta.step, quiet);
     let started = Instant::now();
@@ -522,7 +531,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             config.rollout_length,
             acting,
             learner.family.value_norm(),
-            config.bootstrap_truncated,
+            config.ppo.bootstrap_truncated,
         );
         let (rollout, episodes) = match collected {
             Err(e) if e.is::<crate::stop::Interrupted>() => {
@@ -537,9 +546,9 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         let collect_s = update_started.elapsed().as_secs_f64();
         // The environments wait during the update (GRF's engines sit idle in their workers), so
         // the update may take the cores they leave.
-        tch::set_num_threads(config.update_thread_count() as i32);
+        tch::set_num_threads(config.run.update_thread_count() as i32);
         let stats = learner.update(&rollout, config, meta.step)?;
-        tch::set_num_threads(config.threads as i32);
+        tch::set_num_threads(config.run.threads as i32);
         let update_s = update_started.elapsed().as_secs_f64() - collect_s;
         if let Some((name, value)) = stats.non_finite() {
             bail!(
@@ -602,7 +611,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         if last {
             groups::save(&dir, &run, learner.actor(), &rollout, meta.step)?;
         }
-        if last || meta.update.is_multiple_of(config.checkpoint_interval as u64) {
+        if last || meta.update.is_multiple_of(config.run.checkpoint_interval as u64) {
             meta.finished = last;
             checkpoint::save(&dir, &learner.vs, learner.extra_state(), &meta)?;
         }

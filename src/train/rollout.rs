@@ -960,7 +960,11 @@ mod tests {
         // Each evaluation step must take every part's answer before the next: a part sent again
         // before its answer was taken (what half-received steps did) panics in `Starving`.
         for variant in [Variant::Mappo, Variant::Cos] {
-            let config = TrainConfig { variant, context_length: 2, ..Default::default() };
+            let config = {
+                let mut c = TrainConfig { variant, ..Default::default() };
+                c.vq.context_length = 2;
+                c
+            };
             let vs = VarStore::new(tch::Device::Cpu);
             let lockstep = lockstep_dcn2(5);
             tch::manual_seed(5);
@@ -986,7 +990,12 @@ mod tests {
         // ROMA and RODE draw roles while acting: from the rollout's noise too.
         for variant in [Variant::Mappo, Variant::Cos, Variant::Roma, Variant::Rode] {
             let lockstep = lockstep_dcn2(5);
-            let config = TrainConfig { variant, context_length: 2, rode_role_interval: 2, ..Default::default() };
+            let config = {
+                let mut c = TrainConfig { variant, ..Default::default() };
+                c.vq.context_length = 2;
+                c.rode.role_interval = 2;
+                c
+            };
             let vs = VarStore::new(tch::Device::Cpu);
             tch::manual_seed(5);
             let family = crate::algo::new_family(&vs, lockstep.info(), &config).unwrap();

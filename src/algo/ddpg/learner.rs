@@ -59,7 +59,7 @@ fn critics(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<Vec<Ce
 /// MATD3's target policy smoothing: Gaussian noise clipped to +-`td3_noise_clip` on the target
 /// actions, the result clipped to the action box.
 pub fn smoothed(actions: &Tensor, actor: &DeterministicActor, config: &TrainConfig) -> Tensor {
-    let noise = (actions.randn_like() * config.td3_target_noise).clamp(-config.td3_noise_clip, config.td3_noise_clip);
+    let noise = (actions.randn_like() * config.td3.target_noise).clamp(-config.td3.noise_clip, config.td3.noise_clip);
     (actions + noise).clamp(actor.low, actor.high)
 }
 
@@ -83,10 +83,10 @@ impl DdpgLearner {
             target_vs,
             target_actor,
             target_critics,
-            actor_opt: Adam::new(vs, "ddpg.actor", config.ddpg_lr, 1e-8, 0.0),
-            critic_opt: Adam::new(vs, "ddpg.critic", config.ddpg_lr, 1e-8, 0.0),
+            actor_opt: Adam::new(vs, "ddpg.actor", config.ddpg.lr, 1e-8, 0.0),
+            critic_opt: Adam::new(vs, "ddpg.critic", config.ddpg.lr, 1e-8, 0.0),
             assembler: TransitionAssembler::default(),
-            buffer: TransitionBuffer::new(config.ddpg_buffer_steps),
+            buffer: TransitionBuffer::new(config.ddpg.buffer_steps),
             steps_seen: 0,
             critic_updates: 0,
         })
@@ -104,14 +104,14 @@ impl DdpgLearner {
     ) -> Result<Metrics> {
         let transitions = self.assembler.absorb(rollout)?;
         self.buffer.push(&transitions);
-        let every = config.ddpg_train_every_steps as u64;
+        let every = config.ddpg.train_every_steps as u64;
         let before = self.steps_seen;
         self.steps_seen += transitions.len() as u64;
         let due = steps_due(before, self.steps_seen, every);
         let ready = self.buffer.len() >= super::transitions::learning_starts(config);
         let mut all = Vec::new();
         for _ in 0..if ready { due } else { 0 } {
-            let batch = self.buffer.sample(config.ddpg_batch).expect("the buffer holds a batch");
+            let batch = self.buffer.sample(config.ddpg.batch).expect("the buffer holds a batch");
             all.push(self.gradient_step(vs, actor, &batch, config));
         }
         let mean = |f: &dyn Fn(&StepStats) -> Option<f64>| {
@@ -125,7 +125,7 @@ impl DdpgLearner {
         m.push_guarded("critic_loss", mean(&|s| Some(s.critic_loss)));
         m.push_guarded("actor_loss", mean(&|s| s.actor_loss));
         m.push("q_mean", mean(&|s| Some(s.q_mean)));
-        m.push("noise_std", config.noise_std(step));
+        m.push("noise_std", config.ddpg.noise_std(step));
         m.push("buffer_steps", self.buffer.len() as u64);
         Ok(m)
     }
@@ -140,7 +140,7 @@ impl DdpgLearner {
             }
             let values: Vec<Tensor> = self.target_critics.iter().map(|c| c.values(&batch.next_state, &next)).collect();
             let next_q = if self.twin() { values[0].minimum(&values[1]) } else { values[0].shallow_clone() };
-            let keep = (1.0f64 - &batch.terminal).unsqueeze(-1) * config.ddpg_gamma;
+            let keep = (1.0f64 - &batch.terminal).unsqueeze(-1) * config.ddpg.gamma;
             batch.rewards.unsqueeze(-1) + keep * next_q
         })
     }
@@ -158,7 +158,7 @@ impl DdpgLearner {
             values.iter().map(|q| (q - &targets).square().mean(Kind::Float)).reduce(|a, b| a + b).expect("a critic");
         self.critic_opt.zero_grad();
         critic_loss.backward();
-        let grad_norm_critic = self.critic_opt.clip_and_step(config.ddpg_max_grad_norm);
+        let grad_norm_critic = self.critic_opt.clip_and_step(config.ddpg.max_grad_norm);
         self.critic_updates += 1;
         let mut stats = StepStats {
             critic_loss: critic_loss.double_value(&[]),
@@ -172,9 +172,9 @@ impl DdpgLearner {
             let actor_loss = -q.mean(Kind::Float) + pre.square().mean(Kind::Float) * PREACTIVATION_PENALTY;
             self.actor_opt.zero_grad();
             actor_loss.backward();
-            stats.grad_norm_actor = Some(self.actor_opt.clip_and_step(config.ddpg_max_grad_norm));
+            stats.grad_norm_actor = Some(self.actor_opt.clip_and_step(config.ddpg.max_grad_norm));
             stats.actor_loss = Some(actor_loss.double_value(&[]));
-            self.soft_update(vs, config.ddpg_tau);
+            self.soft_update(vs, config.ddpg.tau);
         }
         stats
     }
@@ -187,7 +187,7 @@ impl DdpgLearner {
     /// Whether the critic update just taken is followed by an actor update: every one for
     /// MADDPG, every `td3_policy_delay`-th for MATD3.
     fn actor_due(&self, config: &TrainConfig) -> bool {
-        !self.twin() || self.critic_updates.is_multiple_of(config.td3_policy_delay as u64)
+        !self.twin() || self.critic_updates.is_multiple_of(config.td3.policy_delay as u64)
     }
 
     /// `target <- (1 - tau) target + tau online`, every target parameter.
@@ -287,7 +287,11 @@ mod tests {
     fn matd3_takes_the_smaller_twin_on_smoothed_target_actions() {
         tch::manual_seed(0);
         // No smoothing noise: the target is exactly the twin minimum at the target actions.
-        let quiet = TrainConfig { td3_target_noise: 0.0, ..TrainConfig::default() };
+        let quiet = {
+            let mut c = TrainConfig::default();
+            c.td3.target_noise = 0.0;
+            c
+        };
         let (_vs, _actor, learner, config) = build(Variant::Matd3, quiet);
         let b = batch(6);
         let (next, _) = learner.target_actor.forward(&b.next_obs);
@@ -298,8 +302,11 @@ mod tests {
         let want = b.rewards.unsqueeze(-1) + keep * q0.minimum(&q1);
         assert!(learner.targets(&b, &config).allclose(&want, 1e-5, 1e-5, false));
         // With smoothing noise the target actions move by at most the clip, and stay in the box.
-        let (_vs, _actor, learner, config) =
-            build(Variant::Matd3, TrainConfig { td3_target_noise: 10.0, ..TrainConfig::default() });
+        let (_vs, _actor, learner, config) = build(Variant::Matd3, {
+            let mut c = TrainConfig::default();
+            c.td3.target_noise = 10.0;
+            c
+        });
         let b = batch(200);
         let (next, _) = learner.target_actor.forward(&b.next_obs);
         let noisy = tch::no_grad(|| smoothed(&next, &learner.target_actor, &config));

@@ -36,7 +36,7 @@ impl Actor for DdpgActor {
     }
 
     fn acting(&self, step: u64, config: &TrainConfig) -> Acting {
-        Acting { noise_std: config.noise_std(step), ..Acting::default() }
+        Acting { noise_std: config.ddpg.noise_std(step), ..Acting::default() }
     }
 
     fn act(

@@ -135,8 +135,8 @@ impl DeterministicActor {
     /// The run's actors under `p`, sized by `info` and `config` (`ddpg_hidden`, `ddpg_shared`).
     pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> anyhow::Result<DeterministicActor> {
         let (dim, low, high) = continuous(info, config)?;
-        let (n, hidden) = (info.n_agents as i64, config.ddpg_hidden as i64);
-        Ok(DeterministicActor::new(p, info.obs_dim as i64, dim, n, hidden, config.ddpg_shared, low, high))
+        let (n, hidden) = (info.n_agents as i64, config.ddpg.hidden as i64);
+        Ok(DeterministicActor::new(p, info.obs_dim as i64, dim, n, hidden, config.ddpg.shared, low, high))
     }
 
     /// `obs [M, N, obs]` -> `(actions [M, N, A], pre-activations [M, N, A])`; MADDPG's actor
@@ -179,8 +179,8 @@ impl CentralCritic {
     /// The run's critics under `p`, sized by `info` and `config`.
     pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> anyhow::Result<CentralCritic> {
         let (dim, _, _) = continuous(info, config)?;
-        let (n, s, hidden) = (info.n_agents as i64, info.state_dim as i64, config.ddpg_hidden as i64);
-        Ok(CentralCritic::new(p, s, dim, n, hidden, config.ddpg_shared))
+        let (n, s, hidden) = (info.n_agents as i64, info.state_dim as i64, config.ddpg.hidden as i64);
+        Ok(CentralCritic::new(p, s, dim, n, hidden, config.ddpg.shared))
     }
 
     /// `Q_i` of every agent for one joint action: `state [M, S]`, `actions [M, N, A]` -> `[M, N]`.

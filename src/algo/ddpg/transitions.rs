@@ -192,13 +192,13 @@ pub fn most_bytes(info: &EnvInfo, config: &TrainConfig) -> usize {
         crate::env::ActionSpace::Discrete { .. } => 1,
     };
     let per_step = 4 * (2 * (info.n_agents * info.obs_dim + info.state_dim) + info.n_agents * action + 2);
-    per_step * config.ddpg_buffer_steps
+    per_step * config.ddpg.buffer_steps
 }
 
 /// The transitions the buffer must hold before the first gradient step: the warm-up, and at
 /// least a batch.
 pub fn learning_starts(config: &TrainConfig) -> usize {
-    config.ddpg_warmup_steps.max(config.ddpg_batch)
+    config.ddpg.warmup_steps.max(config.ddpg.batch)
 }
 
 /// The line a MADDPG or MATD3 run prints at its start: what the buffer may take, and on a
@@ -206,7 +206,7 @@ pub fn learning_starts(config: &TrainConfig) -> usize {
 pub fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> String {
     let mut line = format!(
         "replay buffer: up to {} transitions, at most {:.0} MiB (taken as it fills)",
-        config.ddpg_buffer_steps,
+        config.ddpg.buffer_steps,
         most_bytes(info, config) as f64 / (1 << 20) as f64
     );
     if resumed {

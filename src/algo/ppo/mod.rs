@@ -33,11 +33,11 @@ impl PpoFamily {
     pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> PpoFamily {
         let policy = Policy::new(&vs.root(), info, config);
         let opt = Optimisers {
-            actor: Adam::new(vs, "actor", config.actor_lr, config.adam_eps, 0.0),
-            critic: Adam::new(vs, "critic", config.critic_lr, config.adam_eps, 0.0),
-            vq: policy.vq.is_some().then(|| Adam::new(vs, "vq", config.vq_lr, 1e-8, config.vq_weight_decay)),
+            actor: Adam::new(vs, "actor", config.ppo.actor_lr, config.ppo.adam_eps, 0.0),
+            critic: Adam::new(vs, "critic", config.ppo.critic_lr, config.ppo.adam_eps, 0.0),
+            vq: policy.vq.is_some().then(|| Adam::new(vs, "vq", config.vq.lr, 1e-8, config.vq.weight_decay)),
         };
-        PpoFamily { policy, opt, value_norm: config.value_norm.then(ValueNorm::default) }
+        PpoFamily { policy, opt, value_norm: config.ppo.value_norm.then(ValueNorm::default) }
     }
 }
 

@@ -6,7 +6,7 @@
 use anyhow::{bail, Result};
 use tch::{nn, nn::Module, Device, Tensor};
 
-use super::vq::{VqSettings, VqShape, Vqgc};
+use super::vq::{VqShape, Vqgc};
 use crate::algo::family::{Acted, Acting, Actor, Groups, StepInput};
 use crate::config::{Combine, TrainConfig, Variant, VqToken};
 use crate::env::{ActionSpace, EnvInfo};
@@ -78,30 +78,30 @@ impl Policy {
             ActionSpace::Discrete { n } => (true, n as i64),
             ActionSpace::Continuous { dim, .. } => (false, dim as i64),
         };
-        let d = config.embedding_dim as i64;
+        let d = config.vq.embedding_dim as i64;
         let layers = Layers {
-            init: config.init,
-            activation: config.activation,
-            input_norm: config.input_norm,
-            layer_norm: config.layer_norm,
+            init: config.ppo.init,
+            activation: config.ppo.activation,
+            input_norm: config.ppo.input_norm,
+            layer_norm: config.ppo.layer_norm,
         };
         let vq = variant.uses_vq().then(|| {
             let shape = VqShape {
-                token_dim: token_dim(info, config.vq_token),
-                context: config.context_length as i64,
+                token_dim: token_dim(info, config.vq.token),
+                context: config.vq.context_length as i64,
                 dim: d,
-                heads: config.attention_heads as i64,
-                entries: config.codebook_entries(info.n_agents) as i64,
+                heads: config.vq.attention_heads as i64,
+                entries: config.vq.codebook_entries(info.n_agents) as i64,
             };
-            Vqgc::new(root / "vq", shape, config.snapshot_buffer, VqSettings::of(config))
+            Vqgc::new(root / "vq", shape, config.vq.snapshot_buffer, config.vq)
         });
         let actor = root / "actor";
-        let gcp = variant.uses_gcp().then(|| HyperPolicy::new(&actor / "gcp", d, config.gcp_hidden as i64, head_dim));
-        let hidden = config.ggp_hidden as i64;
+        let gcp = variant.uses_gcp().then(|| HyperPolicy::new(&actor / "gcp", d, config.gcp.hidden as i64, head_dim));
+        let hidden = config.ggp.hidden as i64;
         let ggp = variant.uses_ggp().then(|| {
             let p = &actor / "ggp";
             let in_dim = info.obs_dim as i64 + if variant.uses_vq() { d } else { 0 };
-            let head = config.ggp_head_hidden as i64;
+            let head = config.ggp.head_hidden as i64;
             Ggp {
                 norm: layers.input_norm(&p / "norm", info.obs_dim as i64),
                 input: layers.hidden(&p / "input", in_dim, hidden),
@@ -114,7 +114,7 @@ impl Policy {
         let log_std = (!discrete).then(|| actor.var("log_std", &[head_dim], nn::Init::Const(-0.5)));
         let critic = {
             let c = root / "critic";
-            let ch = config.critic_hidden as i64;
+            let ch = config.ppo.critic_hidden as i64;
             let mut critic = nn::seq();
             if let Some(norm) = layers.input_norm(&c / "norm", info.state_dim as i64) {
                 critic = critic.add(norm);
@@ -127,7 +127,7 @@ impl Policy {
         let hidden_dim = if ggp.is_some() { hidden } else { 0 };
         Policy {
             variant,
-            combine: config.combine,
+            combine: config.cos.combine,
             codebook_entries: vq.as_ref().map(|vq| vq.shape.entries),
             vq,
             gcp,
@@ -157,14 +157,14 @@ impl Policy {
             return 1.0;
         }
         let total = config.total_steps as f64;
-        let since = step as f64 - config.jump * total;
+        let since = step as f64 - config.cos.jump * total;
         if since < 0.0 {
             0.0
-        } else if config.jump_ramp <= 0.0 {
+        } else if config.cos.jump_ramp <= 0.0 {
             1.0
         } else {
             // The first rollout after the jump already acts a little.
-            ((since + 1.0) / (config.jump_ramp * total)).min(1.0)
+            ((since + 1.0) / (config.cos.jump_ramp * total)).min(1.0)
         }
     }
 
@@ -408,13 +408,22 @@ mod tests {
     #[test]
     fn jump_start_keeps_the_gcp_out_until_its_fraction_of_training_then_ramps_it_in() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let config = TrainConfig { total_steps: 1000, jump: 0.3, jump_ramp: 0.1, ..Default::default() };
+        let config = {
+            let mut c = TrainConfig { total_steps: 1000, ..Default::default() };
+            c.cos.jump = 0.3;
+            c.cos.jump_ramp = 0.1;
+            c
+        };
         let policy = Policy::new(&vs.root(), &info(true), &config);
         let w = |step| policy.gcp_weight(step, &config);
         assert_eq!(w(299), 0.0);
         assert!((w(300) - 0.01).abs() < 1e-12 && (w(349) - 0.5).abs() < 1e-12, "{} {}", w(300), w(349));
         assert_eq!((w(399), w(999)), (1.0, 1.0));
-        let abrupt = TrainConfig { jump_ramp: 0.0, ..config.clone() };
+        let abrupt = {
+            let mut c = config.clone();
+            c.cos.jump_ramp = 0.0;
+            c
+        };
         assert_eq!((policy.gcp_weight(299, &abrupt), policy.gcp_weight(300, &abrupt)), (0.0, 1.0));
         let no_ggp = TrainConfig { variant: Variant::CosNoGgp, ..config.clone() };
         let vs = nn::VarStore::new(Device::Cpu);
@@ -430,7 +439,11 @@ mod tests {
         // weight, under either combination: the jump is smooth.
         for combine in [Combine::Mixture, Combine::Product] {
             let vs = nn::VarStore::new(Device::Cpu);
-            let config = TrainConfig { combine, ..Default::default() };
+            let config = {
+                let mut c = TrainConfig::default();
+                c.cos.combine = combine;
+                c
+            };
             let policy = Policy::new(&vs.root(), &info(true), &config);
             let obs = Tensor::randn([8, 6], (Kind::Float, Device::Cpu));
             let tokens =

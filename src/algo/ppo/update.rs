@@ -23,10 +23,10 @@ pub struct Optimisers {
 impl Optimisers {
     /// Every learning rate at `fraction` of its configured value (`TrainConfig::lr_fraction`).
     pub fn scale_learning_rates(&mut self, config: &TrainConfig, fraction: f64) {
-        self.actor.lr = config.actor_lr * fraction;
-        self.critic.lr = config.critic_lr * fraction;
+        self.actor.lr = config.ppo.actor_lr * fraction;
+        self.critic.lr = config.ppo.critic_lr * fraction;
         if let Some(vq) = self.vq.as_mut() {
-            vq.lr = config.vq_lr * fraction;
+            vq.lr = config.vq.lr * fraction;
         }
     }
 }
@@ -193,8 +193,8 @@ pub fn update(
         &rollout.next_values,
         &rollout.dones,
         rollout.envs,
-        config.gamma as f32,
-        config.gae_lambda as f32,
+        config.ppo.gamma as f32,
+        config.ppo.gae_lambda as f32,
     );
     let explained_variance = explained_variance(&rollout.values, &returns);
     // The rollout lies on the policy's device; what GAE computed on the host goes there once.
@@ -216,9 +216,9 @@ pub fn update(
     let flat_targets = tensor(&targets);
     let flat_old_values = tensor(&rollout.values_raw);
     let env_rows = t * e;
-    let per_env_minibatch = env_rows / config.minibatches as i64;
+    let per_env_minibatch = env_rows / config.ppo.minibatches as i64;
 
-    let l = config.chunk_length as i64;
+    let l = config.ppo.chunk_length as i64;
     let c_obs = chunks(&rollout.obs, l);
     let c_group = rollout.group.as_ref().map(|g| chunks(g, l));
     let c_group_index = rollout.group_index.as_ref().map(|g| chunks(g, l));
@@ -229,20 +229,22 @@ pub fn update(
     let c_logp = chunks(&rollout.log_probs, l);
     let c_adv = chunks(&adv, l);
     let total_chunks = c_obs.size()[1];
-    let per_minibatch = total_chunks / config.minibatches as i64;
+    let per_minibatch = total_chunks / config.ppo.minibatches as i64;
 
     if let Some(vq) = policy.vq.as_mut() {
         let tokens = rollout.tokens.as_ref().expect("VQ variants record tokens").flatten(0, 1);
-        let rows_per_step = tokens.size()[0] / config.minibatches as i64;
+        let rows_per_step = tokens.size()[0] / config.ppo.minibatches as i64;
         vq.initialise_from(&tokens, rows_per_step);
     }
     let entries_before = policy.vq.as_ref().map(|vq| tch::no_grad(|| vq.entries().detach().copy()));
-    let joint_vq = config.rl_grad_to_codebook && policy.vq.is_some();
+    let joint_vq = config.vq.rl_grad_to_codebook && policy.vq.is_some();
     // Every shuffle drawn up front, the PPO epochs' and then the VQ epochs', in the order the
     // two loops would draw them one after the other: the generator is process-wide, so this
     // keeps the draws the same whether the VQ epochs run after the PPO epochs or beside them.
-    let ppo_orders: Vec<(Option<Tensor>, Option<Tensor>)> = (0..config.epochs)
-        .map(|_| (shuffled(total_chunks, config.minibatches, device), shuffled(env_rows, config.minibatches, device)))
+    let ppo_orders: Vec<(Option<Tensor>, Option<Tensor>)> = (0..config.ppo.epochs)
+        .map(|_| {
+            (shuffled(total_chunks, config.ppo.minibatches, device), shuffled(env_rows, config.ppo.minibatches, device))
+        })
         .collect();
     let vq_data = policy
         .vq
@@ -251,7 +253,7 @@ pub fn update(
         .zip(rollout.tokens.as_ref())
         .map(|(vq, tokens)| VqData::of(tokens, &rollout.masks, vq.settings.assignment_terms(), l, n));
     let vq_orders: Vec<Option<Tensor>> = match &vq_data {
-        Some(data) => (0..config.epochs).map(|_| shuffled(data.units(), config.minibatches, device)).collect(),
+        Some(data) => (0..config.ppo.epochs).map(|_| shuffled(data.units(), config.ppo.minibatches, device)).collect(),
         None => Vec::new(),
     };
 
@@ -260,7 +262,7 @@ pub fn update(
             let mut count = 0.0;
             let mut step = 0;
             for (order, env_order) in &ppo_orders {
-                for m in 0..config.minibatches as i64 {
+                for m in 0..config.ppo.minibatches as i64 {
                     before_step(step);
                     step += 1;
                     let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
@@ -292,7 +294,7 @@ pub fn update(
                         rollout.gcp_weight,
                     )?;
                     let (policy_loss, approx_kl, clip_fraction) =
-                        clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.clip);
+                        clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.ppo.clip);
                     // The critic sees one state per environment: its minibatch is its own shuffled
                     // share of the rollout's env steps (no row repeated per agent).
                     let values = policy.value(&rows(&flat_state));
@@ -300,11 +302,12 @@ pub fn update(
                         &values,
                         &rows(&flat_old_values),
                         &rows(&flat_targets),
-                        config.value_clip,
-                        config.huber_delta,
+                        config.ppo.value_clip,
+                        config.ppo.huber_delta,
                     );
                     let entropy = entropy.mean(Kind::Float);
-                    let mut loss = &policy_loss - &entropy * config.entropy_coef + &value_loss * config.value_coef;
+                    let mut loss =
+                        &policy_loss - &entropy * config.ppo.entropy_coef + &value_loss * config.ppo.value_coef;
                     if let Some(vq_total) = vq_total {
                         loss += vq_total;
                     }
@@ -314,10 +317,10 @@ pub fn update(
                         vq_opt.zero_grad();
                     }
                     loss.backward();
-                    stats.grad_norm_actor += opt.actor.clip_and_step(config.max_grad_norm);
-                    stats.grad_norm_critic += opt.critic.clip_and_step(config.max_grad_norm);
+                    stats.grad_norm_actor += opt.actor.clip_and_step(config.ppo.max_grad_norm);
+                    stats.grad_norm_critic += opt.critic.clip_and_step(config.ppo.max_grad_norm);
                     if joint_vq {
-                        opt.vq.as_mut().unwrap().clip_and_step(config.max_grad_norm);
+                        opt.vq.as_mut().unwrap().clip_and_step(config.ppo.max_grad_norm);
                     }
                     stats.policy_loss += policy_loss.double_value(&[]);
                     stats.value_loss += value_loss.double_value(&[]);
@@ -331,7 +334,7 @@ pub fn update(
         };
 
     let mut stats = PpoStats { explained_variance, ..Default::default() };
-    let threads = config.update_thread_count();
+    let threads = config.run.update_thread_count();
     let (count, vq_stats) = match vq_data {
         // The VQ module's own epochs read nothing the PPO epochs write (these take the groups
         // the rollout recorded), so with cores to spare they run beside the first half of the
@@ -343,7 +346,7 @@ pub fn update(
         Some(tokens) if threads > 1 => {
             let vq = policy.vq.take().expect("VQ tokens come with a VQ module");
             let mut vq_opt = opt.vq.take().expect("a VQ optimiser");
-            let split = config.epochs * config.minibatches / 2;
+            let split = config.ppo.epochs * config.ppo.minibatches / 2;
             let (count, (vq_back, vq_opt_back, vq_stats)) = std::thread::scope(|scope| {
                 let mut beside = Some(scope.spawn(move || {
                     tch::set_num_threads(1);
@@ -410,7 +413,7 @@ pub fn update(
     }
     if let (Some(vq), Some(tokens)) = (policy.vq.as_mut(), rollout.tokens.as_ref()) {
         let index = rollout.group_index.as_ref().expect("VQ variants record indices");
-        if config.vq_restart_unused {
+        if config.vq.restart_unused {
             stats.vq_restarts += vq.restart_unused(index, &tokens.flatten(0, 1)) as u64;
         }
         vq.push_snapshot();
@@ -510,15 +513,15 @@ fn train_vq(
 ) -> PpoStats {
     let started = std::time::Instant::now();
     let mut stats = PpoStats::default();
-    let per = data.units() / config.minibatches as i64;
+    let per = data.units() / config.ppo.minibatches as i64;
     let mut count = 0.0;
     for order in &orders {
-        for m in 0..config.minibatches as i64 {
+        for m in 0..config.ppo.minibatches as i64 {
             let ids = order.as_ref().map(|o| o.narrow(0, m * per, per));
             let losses = data.losses(vq, ids.as_ref());
             opt.zero_grad();
             losses.total.backward();
-            opt.clip_and_step(config.max_grad_norm);
+            opt.clip_and_step(config.ppo.max_grad_norm);
             stats.vq_restarts += vq.ema_step(&losses) as u64;
             record_vq(&mut stats, &losses);
             count += 1.0;
@@ -558,13 +561,13 @@ mod tests {
     /// the PPO epochs) or with more (beside them): the variables before and after, the update's
     /// stats, and whether the VQ module and its optimiser are back in place.
     fn cos_update(update_threads: usize) -> (Named, Named, PpoStats, bool) {
-        let config = TrainConfig {
-            variant: crate::config::Variant::Cos,
-            jump: 0.0,
-            epochs: 4,
-            minibatches: 2,
-            update_threads,
-            ..Default::default()
+        let config = {
+            let mut c = TrainConfig { variant: crate::config::Variant::Cos, ..Default::default() };
+            c.cos.jump = 0.0;
+            c.ppo.epochs = 4;
+            c.ppo.minibatches = 2;
+            c.run.update_threads = update_threads;
+            c
         };
         one_update(&config, 0)
     }
@@ -580,7 +583,7 @@ mod tests {
         let env = crate::train::make_env(&scenario, 4, 0, Stream::Env, &Default::default()).unwrap();
         let vs = tch::nn::VarStore::new(tch::Device::Cpu);
         let mut family = super::super::PpoFamily::new(&vs, env.info(), config);
-        let mut runner = Runner::new(env, &family.policy, config.context_length as i64).unwrap();
+        let mut runner = Runner::new(env, &family.policy, config.vq.context_length as i64).unwrap();
         let acting = family.policy.acting(step, config);
         let (rollout, _) = runner.collect(&family.policy, 40, acting, None, true).unwrap();
         let variables = |vs: &tch::nn::VarStore| {
@@ -598,19 +601,26 @@ mod tests {
 
     #[test]
     fn an_annealed_update_scales_every_learning_rate_by_the_budget_left() {
-        let config = TrainConfig {
-            variant: crate::config::Variant::Cos,
-            jump: 0.0,
-            epochs: 2,
-            total_steps: 1000,
-            lr_anneal: true,
-            ..Default::default()
+        let config = {
+            let mut c = TrainConfig { variant: crate::config::Variant::Cos, total_steps: 1000, ..Default::default() };
+            c.cos.jump = 0.0;
+            c.ppo.epochs = 2;
+            c.ppo.lr_anneal = true;
+            c
         };
         assert_eq!(config.lr_fraction(0), 1.0);
         assert_eq!(config.lr_fraction(250), 0.75);
         assert_eq!(config.lr_fraction(1000), 0.0);
         assert_eq!(config.lr_fraction(1500), 0.0, "a run past its budget does not climb back");
-        assert_eq!(TrainConfig { lr_anneal: false, ..config.clone() }.lr_fraction(1000), 1.0);
+        assert_eq!(
+            {
+                let mut c = config.clone();
+                c.ppo.lr_anneal = false;
+                c
+            }
+            .lr_fraction(1000),
+            1.0
+        );
         // The codebook is set from the first rollout's data, not by a learning step.
         let by_adam = |name: &str| !name.contains("codebook") && !name.contains("initialised");
         // Both lists hold the same variables in name order.

@@ -6,7 +6,7 @@ use std::collections::VecDeque;
 
 use tch::{nn, Kind, Tensor};
 
-use crate::config::{CodebookUpdate, PolicyInput, TrainConfig, VqInit, VqSpace};
+use crate::config::{CodebookUpdate, PolicyInput, VqInit, VqSpace};
 use crate::nn::{kmeans, poincare};
 
 #[derive(Clone, Copy, Debug)]
@@ -22,59 +22,8 @@ pub struct VqShape {
     pub entries: i64,
 }
 
-/// How the module quantises and learns (the `vq_*` settings of a run; see `config::VqPreset`).
-#[derive(Clone, Copy, Debug)]
-pub struct VqSettings {
-    pub space: VqSpace,
-    pub radius: f64,
-    pub update: CodebookUpdate,
-    pub ema_decay: f64,
-    pub init: VqInit,
-    pub dead_share: f64,
-    pub beta: f64,
-    pub poincare_coef: f64,
-    pub poincare_form: poincare::PoincareForm,
-    pub usage_coef: f64,
-    pub split_coef: f64,
-    pub consistency_coef: f64,
-    pub temperature: f64,
-    pub token: crate::config::VqToken,
-    pub policy_input: PolicyInput,
-}
-
-impl VqSettings {
-    pub fn of(config: &TrainConfig) -> VqSettings {
-        VqSettings {
-            space: config.vq_space,
-            radius: config.vq_radius,
-            update: config.codebook_update,
-            ema_decay: config.vq_ema_decay,
-            init: config.vq_init,
-            dead_share: config.vq_dead_share,
-            beta: config.vq_beta,
-            poincare_coef: config.poincare_coef,
-            poincare_form: config.poincare_form,
-            usage_coef: config.vq_usage_coef,
-            split_coef: config.vq_split_coef,
-            consistency_coef: config.vq_consistency_coef,
-            temperature: config.vq_temperature,
-            token: config.vq_token,
-            policy_input: config.vq_policy_input,
-        }
-    }
-
-    /// Whether any assignment term is on: the module then trains on whole env-steps and
-    /// consecutive steps (see [`Layout`]).
-    pub fn assignment_terms(&self) -> bool {
-        self.usage_coef > 0.0 || self.split_coef > 0.0 || self.consistency_coef > 0.0
-    }
-}
-
-impl Default for VqSettings {
-    fn default() -> Self {
-        VqSettings::of(&TrainConfig::default())
-    }
-}
+/// How the module quantises and learns: the run's `[train.vq]` table.
+pub use crate::config::VqSettings;
 
 /// How a batch of token windows lies, for the assignment terms: `[steps, envs * agents]` rows
 /// in time order (rows of one env-step side by side, agent by agent), with `masks [steps,
@@ -161,7 +110,7 @@ impl Vqgc {
         let out = nn::linear(&p / "attn_out", dim, dim, Default::default());
         let (lo, up) = (-1.0 / entries as f64, 1.0 / entries as f64);
         // The EMA codebook learns no gradient: it is not among the optimiser's parameters.
-        let (codebook, ema) = match settings.update {
+        let (codebook, ema) = match settings.codebook_update {
             CodebookUpdate::Gradient => (p.var("codebook", &[entries, dim], nn::Init::Uniform { lo, up }), None),
             CodebookUpdate::Ema => {
                 let codebook = p.zeros_no_train("codebook", &[entries, dim]);
@@ -324,7 +273,7 @@ impl Vqgc {
             q.straight_through.apply(&self.decoder).mse_loss(&tokens.view([b, -1]).detach(), tch::Reduction::Mean);
         let codebook = q.entry.mse_loss(&q.z_e.detach(), tch::Reduction::Mean);
         let commit = q.z_e.mse_loss(&q.entry.detach(), tch::Reduction::Mean);
-        let gradient = s.update == CodebookUpdate::Gradient;
+        let gradient = s.codebook_update == CodebookUpdate::Gradient;
         let poincare = match self.snapshot_tensor() {
             Some(snapshots) if s.poincare_coef > 0.0 => match s.space {
                 VqSpace::Raw => poincare::regulariser(&self.codebook, &snapshots, s.poincare_form),
@@ -701,7 +650,7 @@ mod tests {
     fn ema_kmeans() -> VqSettings {
         VqSettings {
             space: VqSpace::Sphere,
-            update: CodebookUpdate::Ema,
+            codebook_update: CodebookUpdate::Ema,
             init: VqInit::Kmeans,
             dead_share: 0.01,
             beta: 0.25,

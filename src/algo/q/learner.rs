@@ -88,7 +88,7 @@ impl QLearner {
         let target_agent = QAgent::for_run(target_vs.root() / "q" / "agent", info, config)?;
         let target_mixer = mixer(target_vs.root() / "q" / "mixer", config.variant, n, s, config)?;
         let roles = (config.variant == crate::config::Variant::Rode).then(|| {
-            let (embed, hypernet) = (config.mixer_embed as i64, config.hypernet_hidden as i64);
+            let (embed, hypernet) = (config.mixer.embed as i64, config.mixer.hypernet_hidden as i64);
             let ActionSpace::Discrete { n: actions } = info.action_space else {
                 unreachable!("RODE acts on discrete actions")
             };
@@ -99,7 +99,7 @@ impl QLearner {
                 mixer: QMixer::new(vs.root() / "q" / "role_mixer", n, s, embed, hypernet),
                 target_mixer: QMixer::new(target_vs.root() / "q" / "role_mixer", n, s, embed, hypernet),
                 encoder,
-                encoder_opt: Adam::new(vs, "rode", config.q_lr, 1e-8, 0.0),
+                encoder_opt: Adam::new(vs, "rode", config.q.lr, 1e-8, 0.0),
             }
         });
         target_vs.copy(vs).context("the target networks have the online networks' names")?;
@@ -109,9 +109,9 @@ impl QLearner {
             target_vs,
             target_agent,
             target_mixer,
-            opt: Adam::new(vs, "q", config.q_lr, 1e-8, 0.0),
+            opt: Adam::new(vs, "q", config.q.lr, 1e-8, 0.0),
             assembler: EpisodeAssembler::default(),
-            buffer: ReplayBuffer::new(config.buffer_episodes),
+            buffer: ReplayBuffer::new(config.q.buffer_episodes),
             episodes_seen: 0,
             steps_seen: 0,
             roles,
@@ -135,20 +135,20 @@ impl QLearner {
         for episode in self.assembler.absorb(rollout)? {
             self.buffer.push(episode);
             self.episodes_seen += 1;
-            if self.episodes_seen.is_multiple_of(config.train_every_episodes as u64) {
-                if let Some(batch) = self.buffer.sample(config.batch_episodes, vs.device()) {
+            if self.episodes_seen.is_multiple_of(config.q.train_every_episodes as u64) {
+                if let Some(batch) = self.buffer.sample(config.q.batch_episodes, vs.device()) {
                     sums = sums + self.gradient_step(agent, &batch, config);
                     steps += 1;
                 }
             }
-            if self.episodes_seen.is_multiple_of(config.target_update_episodes as u64) {
+            if self.episodes_seen.is_multiple_of(config.q.target_update_episodes as u64) {
                 self.update_targets(vs);
             }
         }
         // RODE's first phase ends: the actions are clustered into the roles' spaces once, and
         // the targets take them at once (as the authors' learner does).
         if let (Some(rode), Some(roles)) = (agent.rode(), &self.roles) {
-            if !rode.is_clustered() && self.steps_seen >= config.rode_pretrain_steps {
+            if !rode.is_clustered() && self.steps_seen >= config.rode.pretrain_steps {
                 rode.cluster(&tch::no_grad(|| roles.encoder.representations(vs.device())));
                 self.update_targets(vs);
             }
@@ -198,12 +198,12 @@ impl QLearner {
         let target = tch::no_grad(|| self.target_agent.unroll_with_roles(&inputs, &rows, taken));
         let q_tot_next = tch::no_grad(|| {
             let (online, target) = match (agent.rode(), taken) {
-                (Some(rode), Some(taken)) if config.rode_target_actions == RodeTargets::Role => {
+                (Some(rode), Some(taken)) if config.rode.target_actions == RodeTargets::Role => {
                     (rode.within_roles(&q, taken), rode.within_roles(&target.q, taken))
                 }
                 _ => (q.detach(), target.q.shallow_clone()),
             };
-            let next = next_action_values(&online.roll([-1], [0]), &target.roll([-1], [0]), config.double_q);
+            let next = next_action_values(&online.roll([-1], [0]), &target.roll([-1], [0]), config.q.double_q);
             let next_state = batch.state.roll([-1], [0]);
             self.target_mixer.mix(&next.view([l * m, n]), &next_state.view([l * m, -1])).view([l, m])
         });
@@ -235,7 +235,7 @@ impl QLearner {
         }
         self.opt.zero_grad();
         loss.backward();
-        let grad_norm = self.opt.clip_and_step(config.max_grad_norm);
+        let grad_norm = self.opt.clip_and_step(config.q.max_grad_norm);
         let masked_mean =
             |t: &Tensor| tch::no_grad(|| ((t * &batch.valid).sum(Kind::Float) / &count).double_value(&[]));
         let value = |t: Option<&Tensor>| t.map_or(0.0, |t| t.double_value(&[]));
@@ -265,7 +265,7 @@ impl QLearner {
         let loss = learning.encoder.loss(&batch.obs, &batch.actions, &batch.rewards, &next_exists);
         learning.encoder_opt.zero_grad();
         loss.backward();
-        learning.encoder_opt.clip_and_step(config.max_grad_norm);
+        learning.encoder_opt.clip_and_step(config.q.max_grad_norm);
         Some(loss.double_value(&[]))
     }
 
@@ -324,12 +324,12 @@ fn role_td_loss(
         let values = next_action_values(
             &q.detach().roll([-1], [0]),
             &target.index_select(0, &at).roll([-1], [0]),
-            config.double_q,
+            config.q.double_q,
         );
         let next_state = state.roll([-1], [0]);
         learning.target_mixer.mix(&values.view([lr * m, n]), &next_state.view([lr * m, -1])).view([lr, m]) * &next_valid
     });
-    let targets = rewards + (1.0 - &terminal) * next * config.gamma;
+    let targets = rewards + (1.0 - &terminal) * next * config.q.gamma;
     let td: Tensor = (q_tot - targets) * &counted;
     td.square().sum(Kind::Float) / counted.sum(Kind::Float).clamp_min(1.0)
 }
@@ -397,7 +397,7 @@ pub fn td_targets(
     valid: &Tensor,
     config: &TrainConfig,
 ) -> Tensor {
-    let (gamma, lambda) = (config.gamma, config.td_lambda);
+    let (gamma, lambda) = (config.q.gamma, config.q.td_lambda);
     let l = rewards.size()[0];
     let continues = (1.0 - terminated) * gamma;
     if lambda == 0.0 {
@@ -501,12 +501,12 @@ mod tests {
         let batch = Batch::of(&episodes.iter().collect::<Vec<_>>(), Device::Cpu);
         let target_mean = |targets: RodeTargets| {
             tch::manual_seed(7);
-            let config = TrainConfig {
-                variant: crate::config::Variant::Rode,
-                rode_role_clusters: 2,
-                rode_target_actions: targets,
-                double_q: false,
-                ..TrainConfig::default()
+            let config = {
+                let mut c = TrainConfig { variant: crate::config::Variant::Rode, ..TrainConfig::default() };
+                c.rode.role_clusters = 2;
+                c.rode.target_actions = targets;
+                c.q.double_q = false;
+                c
             };
             let vs = VarStore::new(Device::Cpu);
             let agent = &QAgent::for_run(vs.root() / "q" / "agent", &info(), &config).unwrap();
@@ -545,11 +545,11 @@ mod tests {
         let same = |a: &[Tensor], b: &[Tensor]| a.iter().zip(b).all(|(x, y)| x.equal(y));
         // Each pass of the rollout finishes three episodes; a batch is two, trained at each one.
         for (every, copied_after_second) in [(6, true), (5, false)] {
-            let config = TrainConfig {
-                variant: crate::config::Variant::Qmix,
-                batch_episodes: 2,
-                target_update_episodes: every,
-                ..TrainConfig::default()
+            let config = {
+                let mut c = TrainConfig { variant: crate::config::Variant::Qmix, ..TrainConfig::default() };
+                c.q.batch_episodes = 2;
+                c.q.target_update_episodes = every;
+                c
             };
             let vs = VarStore::new(Device::Cpu);
             let agent = QAgent::for_run(vs.root() / "q" / "agent", &info, &config).unwrap();
@@ -588,7 +588,12 @@ mod tests {
         let terminated = t(&[0.0, 0.0, 0.0, 0.0, 1.0, 0.0], &[3, 2]);
         let valid = t(&[1.0, 1.0, 1.0, 0.0, 1.0, 0.0], &[3, 2]);
         let next = t(&[4.0, 8.0, 6.0, 2.0, 9.0, 0.0], &[3, 2]);
-        let one_step = TrainConfig { gamma: 0.5, td_lambda: 0.0, ..TrainConfig::default() };
+        let one_step = {
+            let mut c = TrainConfig::default();
+            c.q.gamma = 0.5;
+            c.q.td_lambda = 0.0;
+            c
+        };
         let got = td_targets(&rewards, &terminated, &next, &valid, &one_step);
         // r + 0.5 * next where not terminal: [1 + 2, 0 + 4; 2 + 3, 1 + 1; 3 + 0, 0 + 0].
         let want = t(&[3.0, 4.0, 5.0, 2.0, 3.0, 0.0], &[3, 2]);
@@ -596,14 +601,22 @@ mod tests {
         // TD(0.5), episode 0 backwards: G2 = 3; G1 = 2 + 0.5 (0.5 * 6 + 0.5 * 3) = 4.25;
         // G0 = 1 + 0.5 (0.5 * 4 + 0.5 * 4.25) = 3.0625. Episode 1: step 1 has no target, so
         // G0 = 0 + 0.5 * 8 = 4, the one-step target.
-        let lambda = TrainConfig { td_lambda: 0.5, ..one_step };
+        let lambda = {
+            let mut c = one_step.clone();
+            c.q.td_lambda = 0.5;
+            c
+        };
         let got = td_targets(&rewards, &terminated, &next, &valid, &lambda);
         let (g0, g1) = (got.get(0), got.get(1));
         assert!((g0.double_value(&[0]) - 3.0625).abs() < 1e-6, "{got}");
         assert!((g1.double_value(&[0]) - 4.25).abs() < 1e-6, "{got}");
         assert!((got.double_value(&[2, 0]) - 3.0).abs() < 1e-6 && (g0.double_value(&[1]) - 4.0).abs() < 1e-6, "{got}");
         // At lambda = 1 with no cut, the Monte-Carlo return: 1 + 0.5 (2 + 0.5 * 3) = 2.75.
-        let mc = TrainConfig { td_lambda: 1.0, ..one_step };
+        let mc = {
+            let mut c = one_step.clone();
+            c.q.td_lambda = 1.0;
+            c
+        };
         assert!((td_targets(&rewards, &terminated, &next, &valid, &mc).double_value(&[0, 0]) - 2.75).abs() < 1e-6);
     }
 }

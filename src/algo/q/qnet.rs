@@ -87,7 +87,7 @@ impl QAgent {
             Variant::Rode => Roles::Rode(RodeShape::of(config)),
             _ => Roles::None,
         };
-        Ok(QAgent::new(p, info.obs_dim as i64, n as i64, info.n_agents as i64, config.q_hidden as i64, roles))
+        Ok(QAgent::new(p, info.obs_dim as i64, n as i64, info.n_agents as i64, config.q.hidden as i64, roles))
     }
 
     /// ROMA's role networks, if the agent has them.
@@ -306,9 +306,13 @@ pub fn mixer(
     config: &TrainConfig,
 ) -> anyhow::Result<Box<dyn Mixer>> {
     match variant {
-        Variant::Qmix | Variant::Roma | Variant::Rode => {
-            Ok(Box::new(QMixer::new(p, n_agents, state_dim, config.mixer_embed as i64, config.hypernet_hidden as i64)))
-        }
+        Variant::Qmix | Variant::Roma | Variant::Rode => Ok(Box::new(QMixer::new(
+            p,
+            n_agents,
+            state_dim,
+            config.mixer.embed as i64,
+            config.mixer.hypernet_hidden as i64,
+        ))),
         Variant::Vdn => Ok(Box::new(VdnMixer)),
         other => anyhow::bail!(
             "--variant {} mixes no agent values: the value-based variants are vdn, qmix, roma and rode",

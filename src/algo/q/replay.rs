@@ -92,7 +92,7 @@ impl EpisodeAssembler {
 pub fn most_bytes(info: &EnvInfo, config: &TrainConfig) -> usize {
     let n = info.n_agents;
     let per_step = 4 * (n * info.obs_dim + info.state_dim + 1) + 8 * n;
-    per_step * info.episode_limit * config.buffer_episodes
+    per_step * info.episode_limit * config.q.buffer_episodes
 }
 
 /// The line a value-based run prints at its start: what the buffer may take, and on a resumed
@@ -100,14 +100,14 @@ pub fn most_bytes(info: &EnvInfo, config: &TrainConfig) -> usize {
 pub fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> String {
     let mut line = format!(
         "replay buffer: up to {} episodes, at most {:.0} MiB (episodes of {} steps; shorter ones take less)",
-        config.buffer_episodes,
+        config.q.buffer_episodes,
         most_bytes(info, config) as f64 / (1 << 20) as f64,
         info.episode_limit
     );
     if resumed {
         line += &format!(
             "; not in the checkpoint, so this resumed run refills it, and learns again once it holds {} episodes",
-            config.batch_episodes
+            config.q.batch_episodes
         );
     }
     line

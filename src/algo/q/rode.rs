@@ -35,10 +35,10 @@ pub struct RodeShape {
 impl RodeShape {
     pub fn of(config: &TrainConfig) -> RodeShape {
         RodeShape {
-            roles: config.rode_role_clusters as i64,
-            interval: config.rode_role_interval as i64,
-            action_latent: config.rode_action_latent as i64,
-            state_latent: config.rode_state_latent as i64,
+            roles: config.rode.role_clusters as i64,
+            interval: config.rode.role_interval as i64,
+            action_latent: config.rode.action_latent as i64,
+            state_latent: config.rode.state_latent as i64,
         }
     }
 }

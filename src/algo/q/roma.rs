@@ -32,9 +32,9 @@ pub struct RomaShape {
 impl RomaShape {
     pub fn of(config: &TrainConfig) -> RomaShape {
         RomaShape {
-            latent_dim: config.roma_latent_dim as i64,
-            hidden: config.roma_hidden as i64,
-            var_floor: config.roma_var_floor,
+            latent_dim: config.roma.latent_dim as i64,
+            hidden: config.roma.hidden as i64,
+            var_floor: config.roma.var_floor,
         }
     }
 }
@@ -208,15 +208,15 @@ impl Roma {
             (x * &rows).sum_dim_intlist(-1i64, false, Kind::Float)
                 / rows.sum_dim_intlist(-1i64, false, Kind::Float).clamp_min(1.0)
         };
-        let ce = per_step_mean(&role.entropy()) * config.roma_entropy_weight
-            + per_step_mean(&role.kl(inferred)) * config.roma_kl_weight;
+        let ce = per_step_mean(&role.entropy()) * config.roma.entropy_weight
+            + per_step_mean(&role.kl(inferred)) * config.roma.kl_weight;
         let ce = ce.clamp_max(2e3).softplus();
         let stepped = valid.amax([-1], false);
         let steps = stepped.sum(Kind::Float).clamp_min(1.0);
         let ce = (ce * &stepped).sum(Kind::Float) / &steps;
-        let dis = if config.roma_dis_weight > 0.0 {
+        let dis = if config.roma.dis_weight > 0.0 {
             let (mi, d) = self.pair_terms(role, roles, n_agents);
-            specialisation_loss(&mi, &d, valid, n_agents, config.roma_soft_constraint_weight) * config.roma_dis_weight
+            specialisation_loss(&mi, &d, valid, n_agents, config.roma.soft_constraint_weight) * config.roma.dis_weight
         } else {
             Tensor::zeros([], (Kind::Float, valid.device()))
         };
