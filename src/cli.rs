@@ -72,7 +72,7 @@ pub enum Command {
         dirs: Vec<PathBuf>,
         #[arg(long, default_value = "results/report")]
         out: PathBuf,
-        /// A training option that differs between runs on purpose (e.g. codebook_size): it joins
+        /// A training option that differs between runs on purpose (a `table.key` path, e.g. vq.codebook_size, or its old flat name): it joins
         /// the cells' keys, and the final return is plotted against it.
         #[arg(long)]
         vs: Option<String>,
@@ -81,7 +81,7 @@ pub enum Command {
         #[arg(long)]
         include_unfinished: bool,
         /// Report the runs' greedy evaluations: `eval_greedy.csv` (written by runs trained with
-        /// `--set eval_both=true`), or `eval.csv` for runs trained with `eval_greedy = true`.
+        /// `--set run.eval_both=true`), or `eval.csv` for runs trained with `eval_greedy = true`.
         #[arg(long)]
         greedy: bool,
     },
@@ -177,8 +177,9 @@ pub struct Overrides {
     /// Episodes per evaluation.
     #[arg(long)]
     pub eval_episodes: Option<usize>,
-    /// Set any training option, e.g. `--set combine=product --set jump=0.5` (repeatable; the
-    /// fields of `TrainConfig`, as in a scenario's [train] table; `cos-grf config` lists them).
+    /// Set any training option, e.g. `--set ppo.epochs=15 --set cos.jump=0.5` (repeatable; a
+    /// `table.key` path as in a scenario's [train.TABLE] tables, or an old flat name;
+    /// `docs/settings.md` lists them, `cos-grf config` prints their values).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
 }

@@ -184,7 +184,7 @@ fn eval_file(dir: &Path, config: &TrainConfig, greedy: bool) -> Result<&'static 
     let name = crate::train::evaluation::eval_file(config, greedy);
     if greedy != config.eval_greedy && !dir.join(name).exists() {
         bail!(
-            "no greedy evaluations ({name}): train with `--set eval_both=true`, or evaluate \
+            "no greedy evaluations ({name}): train with `--set run.eval_both=true`, or evaluate \
              its checkpoints with `cos-grf eval --checkpoint DIR --greedy --out OUT`"
         );
     }
