@@ -115,35 +115,48 @@ fn eval_groups_replaces_them_and_says_what_it_cost() {
 
 #[test]
 fn a_vq_preset_expands_into_its_settings_and_named_keys_win() {
-    let grouped = cos_grf(&["config", "dcn-4", "--set", "vq_preset=grouped"]);
+    // The printed configuration's `[train.vq]` table, keys with their values as TOML writes them.
+    let vq_of = |said: &str| -> Vec<String> {
+        let printed: toml::Table = toml::from_str(said).unwrap_or_else(|e| panic!("{e}:\n{said}"));
+        printed["train"]["vq"].as_table().unwrap().iter().map(|(k, v)| format!("{k} = {v}")).collect()
+    };
+    let grouped = cos_grf(&["config", "dcn-4", "--set", "vq.preset=grouped"]);
     let said = text(&grouped.stdout);
     assert!(grouped.status.success(), "{}", text(&grouped.stderr));
-    for line in ["vq_space = \"sphere\"", "codebook_update = \"gradient\"", "vq_split_coef = 0.1", "vq_beta = 1.0"] {
-        assert!(said.contains(line), "{line} missing from:\n{said}");
+    let vq = vq_of(&said);
+    for line in ["space = \"sphere\"", "codebook_update = \"gradient\"", "split_coef = 0.1", "beta = 1.0"] {
+        assert!(vq.contains(&line.to_string()), "{line} missing from:\n{said}");
     }
+    // The old flat name of the preset key says the same.
+    assert_eq!(text(&cos_grf(&["config", "dcn-4", "--set", "vq_preset=grouped"]).stdout), said);
     // The default is the paper's reading.
     let default = text(&cos_grf(&["config", "dcn-4"]).stdout);
-    assert!(default.contains("vq_space = \"raw\"") && default.contains("vq_split_coef = 0.0"), "{default}");
-    // In a scenario file, the table's own keys win over its preset.
+    let vq = vq_of(&default);
+    assert!(vq.contains(&"space = \"raw\"".into()) && vq.contains(&"split_coef = 0.0".into()), "{default}");
+    // In a scenario file, the table's own keys win over its preset, in the nested form and in
+    // the flat one.
     let dir = std::env::temp_dir().join(format!("cos-grf-preset-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("dcn-4-grouped.toml");
-    let scenario = "description = \"d\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"discrete\"\n\
-                    [train]\nvq_preset = \"grouped\"\nvq_beta = 0.5\n";
-    std::fs::write(&file, scenario).unwrap();
-    let from_file = text(&cos_grf(&["config", file.to_str().unwrap()]).stdout);
-    assert!(from_file.contains("vq_space = \"sphere\"") && from_file.contains("vq_beta = 0.5"), "{from_file}");
-    std::fs::write(&file, scenario.replace("grouped", "groupy")).unwrap();
+    let head = "description = \"d\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"discrete\"\n";
+    for train in ["[train.vq]\npreset = \"grouped\"\nbeta = 0.5\n", "[train]\nvq_preset = \"grouped\"\nvq_beta = 0.5\n"]
+    {
+        std::fs::write(&file, format!("{head}{train}")).unwrap();
+        let from_file = text(&cos_grf(&["config", file.to_str().unwrap()]).stdout);
+        let vq = vq_of(&from_file);
+        assert!(vq.contains(&"space = \"sphere\"".into()) && vq.contains(&"beta = 0.5".into()), "{from_file}");
+    }
+    std::fs::write(&file, format!("{head}[train.vq]\npreset = \"groupy\"\n")).unwrap();
     let bad = cos_grf(&["config", file.to_str().unwrap()]);
     assert!(
-        text(&bad.stderr).contains("vq_preset = \"groupy\": unknown preset; valid: paper, grouped"),
+        text(&bad.stderr).contains("vq.preset = \"groupy\": unknown preset; valid: paper, grouped"),
         "{}",
         text(&bad.stderr)
     );
-    let unknown = cos_grf(&["config", "dcn-4", "--set", "vq_preset=groupy"]);
+    let unknown = cos_grf(&["config", "dcn-4", "--set", "vq.preset=groupy"]);
     assert!(text(&unknown.stderr).contains("unknown preset"), "{}", text(&unknown.stderr));
-    // vq_token = intention reads CN's landmarks: refused on GRF, before any engine starts.
-    let grf = cos_grf(&["config", "3vs1", "--set", "vq_token=intention"]);
-    assert!(text(&grf.stderr).contains("vq_token = \"intention\" reads CN's landmarks"), "{}", text(&grf.stderr));
+    // vq.token = intention reads CN's landmarks: refused on GRF, before any engine starts.
+    let grf = cos_grf(&["config", "3vs1", "--set", "vq.token=intention"]);
+    assert!(text(&grf.stderr).contains("vq.token = \"intention\" reads CN's landmarks"), "{}", text(&grf.stderr));
     std::fs::remove_dir_all(&dir).unwrap();
 }

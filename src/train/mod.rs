@@ -51,8 +51,8 @@ impl RunConfig {
         if variant.uses_vq() && self.train.vq.token == crate::config::VqToken::Intention {
             if let EnvConfig::Grf(_) = self.scenario.env {
                 bail!(
-                    "train.vq_token = \"intention\" reads CN's landmarks, and {} is a GRF scenario: use \
-                     vq_token = \"observation\" (GRF's observation already lists every player in a fixed order)",
+                    "train.vq.token = \"intention\" reads CN's landmarks, and {} is a GRF scenario: use \
+                     vq.token = \"observation\" (GRF's observation already lists every player in a fixed order)",
                     self.scenario.name
                 );
             }
