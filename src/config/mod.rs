@@ -200,13 +200,24 @@ pub fn normalise(train: &mut toml::Table) -> Result<bool> {
     Ok(*train != before)
 }
 
+/// A value in TOML syntax; a bare word is taken as a string.
+fn parse_value(text: &str) -> toml::Value {
+    toml::from_str::<toml::Table>(&format!("v = {}", text.trim()))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(text.trim().to_string()))
+}
+
+/// A configuration from a `[train]` table in the current form; errors as TOML words them.
+fn from_nested(train: toml::Table) -> Result<TrainConfig> {
+    toml::Value::Table(train).try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.to_string().trim_end()))
+}
+
 impl TrainConfig {
     /// A configuration from a `[train]` table in any form (see [`normalise`]).
     pub fn from_table(mut train: toml::Table) -> Result<TrainConfig> {
         normalise(&mut train)?;
-        toml::Value::Table(train)
-            .try_into()
-            .map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.to_string().trim_end()))
+        from_nested(train)
     }
 
     /// Environment steps per update.
@@ -228,18 +239,19 @@ impl TrainConfig {
         }
     }
 
+    /// Every setting by its `table.key` path (`[train]`'s own by their names).
+    fn settings(&self) -> Result<toml::Table> {
+        Ok(flatten(&toml::Table::try_from(self)?))
+    }
+
     /// The value at a `table.key` (or `[train]` key) path.
     pub fn value_at(&self, path: &str) -> Result<Option<toml::Value>> {
-        let table = toml::Table::try_from(self)?;
-        Ok(match path.split_once('.') {
-            Some((outer, inner)) => table.get(outer).and_then(|t| t.get(inner)).cloned(),
-            None => table.get(path).filter(|v| !v.is_table()).cloned(),
-        })
+        Ok(self.settings()?.remove(path))
     }
 
     /// Every settable key, as `table.key` paths (and `[train]`'s own keys).
     pub fn keys(&self) -> Result<Vec<String>> {
-        Ok(flatten(&toml::Table::try_from(self)?).keys().cloned().collect())
+        Ok(self.settings()?.keys().cloned().collect())
     }
 
     /// This configuration with one `key=value` applied (the value in TOML syntax; bare words are
@@ -250,43 +262,34 @@ impl TrainConfig {
             anyhow::bail!("--set {assignment:?}: expected KEY=VALUE, e.g. --set cos.combine=product");
         };
         let key = key.trim();
-        let value = vq::parse_value(value);
+        let value = parse_value(value);
         let paths = Self::paths(key);
         if paths == [format!("vq.{}", vq::PRESET_KEY)] {
             return self.with_preset(&value);
         }
+        let known = self.settings()?;
+        if let Some(unknown) = paths.iter().find(|path| !known.contains_key(path.as_str())) {
+            let mut keys: Vec<String> = known.keys().cloned().collect();
+            keys.push(format!("vq.{}", vq::PRESET_KEY));
+            keys.sort();
+            anyhow::bail!("--set {unknown}: unknown training option; valid: {}", keys.join(", "));
+        }
         let mut table = toml::Table::try_from(self)?;
         for path in &paths {
-            let slot = match path.split_once('.') {
-                Some((outer, inner)) => table
-                    .get_mut(outer)
-                    .and_then(|t| t.as_table_mut())
-                    .filter(|t| t.contains_key(inner))
-                    .map(|t| (t, inner)),
-                None => Some(&mut table)
-                    .filter(|t| t.get(path.as_str()).is_some_and(|v| !v.is_table()))
-                    .map(|t| (t, path.as_str())),
-            };
-            let Some((holder, name)) = slot else {
-                let mut keys = self.keys()?;
-                keys.push(format!("vq.{}", vq::PRESET_KEY));
-                keys.sort();
-                anyhow::bail!("--set {key}: unknown training option; valid: {}", keys.join(", "));
+            let (holder, name) = match path.split_once('.') {
+                Some((outer, inner)) => (nested_table(&mut table, outer), inner),
+                None => (&mut table, path.as_str()),
             };
             holder.insert(name.to_string(), value.clone());
         }
-        toml::Value::Table(table)
-            .try_into()
-            .map_err(|e: toml::de::Error| anyhow::anyhow!("--set {assignment}: {}", e.to_string().trim_end()))
+        from_nested(table).map_err(|e| anyhow::anyhow!("--set {assignment}: {e}"))
     }
 
     /// This configuration with a VQGC preset's bundle applied (see [`VqPreset`]).
     pub fn with_preset(&self, name: &toml::Value) -> Result<TrainConfig> {
-        let mut config = self.clone();
-        for (key, value) in vq::preset_assignments(name)? {
-            config = config.with_assignment(&format!("vq.{key}={value}"))?;
-        }
-        Ok(config)
+        let mut table = toml::Table::try_from(self)?;
+        vq::apply_preset(nested_table(&mut table, "vq"), name, false)?;
+        from_nested(table)
     }
 
     /// The settings that decide what a run learns, as `table.key` paths: `[train]`'s own and
@@ -295,15 +298,13 @@ impl TrainConfig {
     /// settings, and their defaults of other versions, say nothing about it). Runs that agree
     /// here are comparable.
     pub fn learning_settings(&self) -> Result<toml::Table> {
-        let table = toml::Table::try_from(self)?;
-        let mut settings: toml::Table =
-            table.iter().filter(|(_, v)| !v.is_table()).map(|(k, v)| (k.clone(), v.clone())).collect();
-        for (name, unread) in self.variant.tables() {
-            let Some(toml::Value::Table(inner)) = table.get(*name) else { continue };
-            for (key, value) in inner.iter().filter(|(k, _)| !unread.contains(&k.as_str())) {
-                settings.insert(format!("{name}.{key}"), value.clone());
-            }
-        }
+        let tables = self.variant.tables();
+        let read = |path: &str| match path.split_once('.') {
+            None => true,
+            Some((table, key)) => tables.iter().any(|(name, unread)| *name == table && !unread.contains(&key)),
+        };
+        let mut settings = self.settings()?;
+        settings.retain(|path, _| read(path));
         Ok(settings)
     }
 
@@ -387,6 +388,11 @@ impl TrainConfig {
         self.ddpg.validate()?;
         self.td3.validate()
     }
+}
+
+/// The table `name` inside a serialised `TrainConfig` (each of its tables is one).
+fn nested_table<'a>(train: &'a mut toml::Table, name: &str) -> &'a mut toml::Table {
+    train.get_mut(name).and_then(|t| t.as_table_mut()).expect("a table of TrainConfig")
 }
 
 /// A table of tables as one table of `table.key` paths (plain values keep their names).

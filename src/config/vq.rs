@@ -141,29 +141,21 @@ fn preset_of(name: &toml::Value) -> Result<VqPreset> {
 
 /// A `[train.vq]` table with its `preset` (if any) expanded: the bundle's keys, then the
 /// table's own, which win.
-pub fn expand_preset(table: &mut toml::Table) -> Result<()> {
+pub(super) fn expand_preset(table: &mut toml::Table) -> Result<()> {
     let Some(name) = table.remove(PRESET_KEY) else { return Ok(()) };
-    for (key, value) in preset_of(&name)?.assignments() {
-        if !table.contains_key(key) {
-            table.insert(key.to_string(), parse_value(value));
+    apply_preset(table, &name, true)
+}
+
+/// Sets a `[train.vq]` table's keys to the bundle of the preset named `name`; with `keep_own`,
+/// a key the table already holds keeps its value.
+pub(super) fn apply_preset(table: &mut toml::Table, name: &toml::Value, keep_own: bool) -> Result<()> {
+    for (key, value) in preset_of(name)?.assignments() {
+        if !(keep_own && table.contains_key(key)) {
+            table.insert(key.to_string(), super::parse_value(value));
         }
     }
     Ok(())
 }
-
-/// A value in TOML syntax; a bare word is taken as a string.
-pub(super) fn parse_value(text: &str) -> toml::Value {
-    toml::from_str::<toml::Table>(&format!("v = {}", text.trim()))
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(text.trim().to_string()))
-}
-
-/// The bundle of the preset named `name`, as assignments to `[train.vq]` keys.
-pub(super) fn preset_assignments(name: &toml::Value) -> Result<Vec<(&'static str, &'static str)>> {
-    Ok(preset_of(name)?.assignments())
-}
-
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VqSettings {

@@ -258,10 +258,9 @@ pub(crate) fn todo(dir: &Path, scenario: &Scenario, config: &TrainConfig) -> Res
     let existing = RunConfig::read(dir)?;
     let mut theirs = existing.train.clone();
     theirs.total_steps = config.total_steps;
-    let ours = config.learning_settings()?;
-    if theirs.learning_settings()? != ours || existing.scenario.env != scenario.env {
+    let (ours, theirs) = (config.learning_settings()?, theirs.learning_settings()?);
+    if theirs != ours || existing.scenario.env != scenario.env {
         let differing: Vec<String> = theirs
-            .learning_settings()?
             .iter()
             .filter(|(k, v)| ours.get(*k) != Some(v))
             .map(|(k, v)| format!("{k} = {v} there, {} here", ours.get(k).map_or("-".into(), |o| o.to_string())))
