@@ -1,7 +1,6 @@
 //! The seam between the run loop and the learner families: what every family's actor does at
 //! a step, and what every family does once an update.
 
-use std::any::Any;
 use std::collections::HashMap;
 
 use anyhow::Result;
@@ -9,9 +8,19 @@ use tch::{nn::VarStore, Device, Tensor};
 
 use super::rollout::Rollout;
 use super::stats::Metrics;
-use crate::config::{TrainConfig, VqToken};
-use crate::env::EnvInfo;
+use crate::config::TrainConfig;
+use crate::env::{ActionSpace, EnvInfo};
 use crate::nn::{dist::ActionDist, value_norm::ValueNorm};
+
+/// The width of one history token: `observed` numbers of the observation, then the previous
+/// action (one-hot when discrete) and the previous reward.
+pub fn token_width(info: &EnvInfo, observed: i64) -> i64 {
+    let action = match info.action_space {
+        ActionSpace::Discrete { n } => n,
+        ActionSpace::Continuous { dim, .. } => dim,
+    };
+    observed + action as i64 + 1
+}
 
 /// How the policy acts at a stage of training: the GCP's share in the PPO family (see
 /// [`ppo::policy::Policy::gcp_weight`]), the exploration rate of the value-based family's
@@ -113,10 +122,15 @@ pub trait Actor {
     }
     /// How the actor acts at `step` of training.
     fn acting(&self, step: u64, config: &TrainConfig) -> Acting;
-    /// What its history tokens hold of the observation, if it reads a window of them (the VQ
-    /// variants' group consensus); the runner keeps the windows only then.
-    fn history_token(&self) -> Option<VqToken> {
+    /// How many numbers of each history token come from the observation, if it reads a window
+    /// of tokens (the VQ variants' group consensus); the runner keeps the windows only then.
+    fn history_width(&self) -> Option<i64> {
         None
+    }
+    /// What a history token holds of the observations `obs [B, obs]`: `[B, history_width]`
+    /// (the observation itself unless the actor reads other features of it).
+    fn history_features(&self, obs: &Tensor) -> Tensor {
+        obs.shallow_clone()
     }
     /// The groups of the rows whose history windows are `window [B, c, token]` (VQ variants).
     fn groups(&self, _window: &Tensor) -> Option<Groups> {
@@ -151,8 +165,33 @@ pub trait Actor {
     fn codebook(&self) -> Option<Tensor> {
         None
     }
-    /// For what only one family's analyses read (the codebook's encoder, RODE's roles).
-    fn as_any(&self) -> &dyn Any;
+    /// What the picture of its groups shows of the last `window` steps of `rollout` (the VQ
+    /// variants' encoder outputs and codebook, ROMA's roles), where it has groups to show.
+    fn group_points(&self, rollout: &Rollout, window: usize) -> Result<Option<GroupPoints>> {
+        let _ = (rollout, window);
+        Ok(None)
+    }
+    /// RODE: each role's restricted action space as the clustering left it.
+    fn role_spaces(&self) -> Result<Vec<RoleSpace>> {
+        Ok(Vec::new())
+    }
+}
+
+/// The points of a run's group picture: one `z` (`dim` numbers) per agent-step of the last
+/// `window` steps of a rollout, in the rollout's `[T, B]` row order, its group, and the marked
+/// centres with how often each group was chosen.
+pub struct GroupPoints {
+    pub z: Vec<f32>,
+    pub dim: usize,
+    pub group: Vec<i64>,
+    pub centres: Vec<f32>,
+    pub window: i64,
+}
+
+/// One of RODE's roles: whether it is in use, and the actions (by index) it may take.
+pub struct RoleSpace {
+    pub in_use: bool,
+    pub actions: Vec<usize>,
 }
 
 /// A learner family: its actor, its update, and the state a resumed run needs.

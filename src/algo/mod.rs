@@ -21,7 +21,7 @@ use tch::nn::VarStore;
 
 use crate::config::TrainConfig;
 use crate::env::EnvInfo;
-pub use family::{Acted, Acting, Actor, Family, GroupChoice, Groups, StepInput};
+pub use family::{token_width, Acted, Acting, Actor, Family, GroupChoice, Groups, StepInput};
 pub use rollout::Rollout;
 pub use stats::{Metrics, Value};
 

@@ -1,10 +1,11 @@
 //! The building blocks every learner family's networks are made of, on libtorch: layers and
 //! their initialisation, the GRU cell, action distributions, the optimiser, the hypernetwork,
-//! Poincare-ball maths and k-means. Nothing here knows of a family.
+//! Poincare-ball maths, k-means and the information measures of labellings. Nothing here knows of a family.
 
 pub mod dist;
 pub mod gru;
 pub mod hyper;
+pub mod information;
 pub mod kmeans;
 pub mod layers;
 pub mod optim;

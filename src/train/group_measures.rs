@@ -7,8 +7,8 @@
 use serde::Serialize;
 
 use super::rollout::Evaluated;
-use crate::algo::ppo::group_stats::{nmi, nmi_within};
 use crate::env::scene::Scene;
+use crate::nn::information::{nmi, nmi_within};
 use crate::scenario::EnvConfig;
 
 /// From this step of a CN episode on, an agent's group is compared with its destination: the

@@ -14,76 +14,15 @@
 use std::path::Path;
 
 use anyhow::Result;
-use tch::Kind;
 
 use super::evaluation::{run_episodes, splits_of, write_evaluation, EvaluationFiles};
 use super::group_measures::group_labels;
 use super::RunConfig;
-use crate::algo::{ppo::policy::Policy, q::QActor, Actor, Rollout};
-
-/// The points of a run's group picture: one `z` per agent-step of the window, its group, and the
-/// marked centres (`entries` of them) with how often each group was chosen.
-struct Points {
-    z: Vec<f32>,
-    dim: usize,
-    group: Vec<i64>,
-    centres: Vec<f32>,
-    window: i64,
-}
-
-/// CoS: the encoder output `z_e` of the last `group_window` steps and the codebook entry each
-/// chose, the codebook as the centres.
-fn vq_points(run: &RunConfig, policy: &dyn Actor, rollout: &Rollout) -> Result<Option<Points>> {
-    let vq = policy.as_any().downcast_ref::<Policy>().and_then(|p| p.vq.as_ref());
-    let (Some(vq), Some(tokens)) = (vq, &rollout.tokens) else { return Ok(None) };
-    let window = run.train.vq.group_window.clamp(1, rollout.steps) as i64;
-    let first = rollout.steps as i64 - window;
-    let q = tch::no_grad(|| vq.forward(&tokens.narrow(0, first, window).flatten(0, 1)));
-    let codebook = tch::no_grad(|| vq.codebook.detach().flatten(0, -1));
-    Ok(Some(Points {
-        z: Vec::<f32>::try_from(q.z_e.to_kind(Kind::Float).flatten(0, -1))?,
-        dim: q.z_e.size()[1] as usize,
-        group: Vec::<i64>::try_from(&q.index)?,
-        centres: Vec::<f32>::try_from(codebook)?,
-        window,
-    }))
-}
-
-/// ROMA: each agent's role (the mean of its role distribution) over the last `group_window`
-/// steps, grouped by agent (roles are continuous: the picture shows whether the agents' roles
-/// part), each agent's mean role as its centre. The first step of the rollout is left out: its
-/// previous action, an input of the role encoder, belongs to the rollout before.
-fn role_points(run: &RunConfig, policy: &dyn Actor, rollout: &Rollout) -> Result<Option<Points>> {
-    let Some(agent) = policy.as_any().downcast_ref::<QActor>().map(|q| &q.agent) else { return Ok(None) };
-    let Some(roma) = agent.roma() else { return Ok(None) };
-    if rollout.steps < 2 {
-        return Ok(None);
-    }
-    let window = run.train.vq.group_window.clamp(1, rollout.steps - 1);
-    let (window, first) = (window as i64, (rollout.steps - window) as i64);
-    let previous = rollout.actions.narrow(0, first - 1, window);
-    let masks = rollout.masks.narrow(0, first, window);
-    let inputs = agent.inputs(&rollout.obs.narrow(0, first, window), &previous, &masks);
-    let mean = tch::no_grad(|| roma.role(&inputs).mean);
-    let (b, n) = (rollout.envs * rollout.agents, rollout.agents as i64);
-    let group: Vec<i64> = (0..window as usize * b).map(|row| row as i64 % n).collect();
-    let centres = tch::no_grad(|| mean.view([-1, n, roma.shape.latent_dim]).mean_dim(0i64, false, Kind::Float));
-    Ok(Some(Points {
-        z: Vec::<f32>::try_from(mean.flatten(0, -1))?,
-        dim: roma.shape.latent_dim as usize,
-        group,
-        centres: Vec::<f32>::try_from(centres.flatten(0, -1))?,
-        window,
-    }))
-}
+use crate::algo::{family::GroupPoints, Actor, Rollout};
 
 /// Writes the group files of a finished run into `dir`.
 pub fn save(dir: &Path, run: &RunConfig, policy: &dyn Actor, rollout: &Rollout, step: u64) -> Result<()> {
-    let points = match vq_points(run, policy, rollout)? {
-        Some(points) => Some(points),
-        None => role_points(run, policy, rollout)?,
-    };
-    match points {
+    match policy.group_points(rollout, run.train.vq.group_window)? {
         Some(points) => write_points(dir, points, rollout, step)?,
         None if policy.chooses_roles() => write_role_spaces(dir, policy)?,
         None => return Ok(()),
@@ -112,21 +51,16 @@ pub fn save(dir: &Path, run: &RunConfig, policy: &dyn Actor, rollout: &Rollout, 
 /// RODE: `role_actions.csv`, each role's actions as the clustering left them (`role, in_use,
 /// actions`, the actions by index separated by spaces; every action in every role before it).
 fn write_role_spaces(dir: &Path, policy: &dyn Actor) -> Result<()> {
-    let Some(rode) = policy.as_any().downcast_ref::<QActor>().and_then(|q| q.agent.rode()) else { return Ok(()) };
-    let spaces = tch::no_grad(|| rode.role_spaces.to_device(tch::Device::Cpu));
-    let in_use = Vec::<f32>::try_from(&rode.roles_in_use.to_device(tch::Device::Cpu))?;
     let mut text = String::from("role,in_use,actions\n");
-    for (k, used) in in_use.iter().enumerate() {
-        let row = Vec::<f32>::try_from(spaces.get(k as i64))?;
-        let actions: Vec<String> =
-            row.iter().enumerate().filter(|(_, &x)| x > 0.5).map(|(a, _)| a.to_string()).collect();
-        text += &format!("{k},{},{}\n", *used > 0.5, actions.join(" "));
+    for (k, role) in policy.role_spaces()?.iter().enumerate() {
+        let actions: Vec<String> = role.actions.iter().map(|a| a.to_string()).collect();
+        text += &format!("{k},{},{}\n", role.in_use, actions.join(" "));
     }
     crate::io::write_atomic(&dir.join("role_actions.csv"), text.as_bytes())
 }
 
-fn write_points(dir: &Path, points: Points, rollout: &Rollout, step: u64) -> Result<()> {
-    let Points { z, dim, group, centres, window } = points;
+fn write_points(dir: &Path, points: GroupPoints, rollout: &Rollout, step: u64) -> Result<()> {
+    let GroupPoints { z, dim, group, centres, window } = points;
     let (b, agents) = ((rollout.envs * rollout.agents) as i64, rollout.agents as i64);
     let mut text = String::from("step,env,agent,group");
     (0..dim).for_each(|d| text += &format!(",z{d}"));

@@ -7,9 +7,7 @@ use std::ops::Range;
 use anyhow::Result;
 use tch::{Device, Kind, Tensor};
 
-use crate::algo::ppo::policy::{observed_width, token_dim};
-use crate::algo::{Acting, Actor, GroupChoice, Groups, Rollout, StepInput};
-use crate::config::VqToken;
+use crate::algo::{token_width, Acting, Actor, GroupChoice, Groups, Rollout, StepInput};
 use crate::env::{
     scene::{Scene, SceneOf},
     Actions, EnvInfo, EpisodeStats, StepBuffers, VecEnv,
@@ -33,8 +31,6 @@ pub struct Runner<E: VecEnv> {
     env_seconds: f64,
     /// Whether the policy reads history windows (the VQ variants); without, they are not kept.
     keeps_history: bool,
-    /// What the history tokens hold of the observation (`vq_token`).
-    source: VqToken,
     /// Draws of replaced groups (`eval --groups shuffle`).
     group_rng: crate::seeding::Rng,
     /// `[B]` or `[B, A]`: the actions last sent (they enter the next history token).
@@ -58,10 +54,9 @@ impl<E: VecEnv> Runner<E> {
         let mut out = StepBuffers::new(&info, env.num_envs());
         env.reset(&mut out)?;
         let b = (env.num_envs() * info.n_agents) as i64;
-        let history = policy.history_token();
-        let source = history.unwrap_or(VqToken::Observation);
-        let token = token_dim(&info, source);
-        let observed = observed_width(&info, source);
+        let history = policy.history_width();
+        let observed = history.unwrap_or(info.obs_dim as i64);
+        let token = token_width(&info, observed);
         let device = policy.device();
         let last_actions = match info.action_space {
             crate::env::ActionSpace::Discrete { .. } => Tensor::zeros([b], (Kind::Int64, device)),
@@ -80,7 +75,6 @@ impl<E: VecEnv> Runner<E> {
             masks: Tensor::zeros([b], (Kind::Float, device)),
             window: Tensor::zeros([b, context, token], (Kind::Float, device)),
             previous: Tensor::zeros([b, token - observed], (Kind::Float, device)),
-            source,
             group_rng: crate::seeding::rng(0, crate::seeding::Stream::Groups, 0),
             device,
             info,
@@ -118,13 +112,10 @@ impl<E: VecEnv> Runner<E> {
 
     /// Every agent's window with this step's token shifted in (cleared where an episode starts),
     /// for `obs` of every row; [`policy_step`](Self::policy_step) keeps the rows that act.
-    fn advanced_window(&self, obs: &Tensor) -> Tensor {
+    fn advanced_window(&self, policy: &dyn Actor, obs: &Tensor) -> Tensor {
         let c = self.window.size()[1];
         let previous = &self.previous * self.masks.unsqueeze(-1);
-        let observed = match self.source {
-            VqToken::Observation => obs.shallow_clone(),
-            VqToken::Intention => crate::algo::ppo::intention::features(obs, self.info.n_agents),
-        };
+        let observed = policy.history_features(obs);
         let token = Tensor::cat(&[&observed, &previous], -1).unsqueeze(1);
         let old = &self.window * self.masks.view([-1, 1, 1]);
         if c == 1 {
@@ -171,7 +162,7 @@ impl<E: VecEnv> Runner<E> {
         noise: Option<&Tensor>,
         draws: Option<&Tensor>,
     ) -> Result<StepOut> {
-        let window = if self.keeps_history { self.advanced_window(obs) } else { self.window.shallow_clone() };
+        let window = if self.keeps_history { self.advanced_window(policy, obs) } else { self.window.shallow_clone() };
         // The groups the policy acts with, and (when they are replaced) the learned ones.
         let (groups, learned) = match (policy.groups(&window), policy.group_count()) {
             (Some(groups), Some(entries)) => match self.replaced_groups(acting.groups, &groups.index, entries) {
@@ -998,14 +989,18 @@ mod tests {
             };
             let vs = VarStore::new(tch::Device::Cpu);
             tch::manual_seed(5);
-            let family = crate::algo::new_family(&vs, lockstep.info(), &config).unwrap();
-            let policy = family.actor();
-            if let Some(rode) = policy.as_any().downcast_ref::<crate::algo::q::QActor>().and_then(|q| q.agent.rode()) {
+            let family: Box<dyn crate::algo::Family> = if variant == Variant::Rode {
+                let family = crate::algo::q::QFamily::new(&vs, lockstep.info(), &config).unwrap();
+                let rode = family.actor.agent.rode().unwrap();
                 // Until the clustering every action (and every role) has the same value: exact
                 // ties that rounding breaks, and differently for batches of different sizes. The
                 // order of the parts may only change what the draws do, so the draws must decide.
                 rode.cluster(&Tensor::randn(rode.action_repr.size(), (Kind::Float, tch::Device::Cpu)));
-            }
+                Box::new(family)
+            } else {
+                crate::algo::new_family(&vs, lockstep.info(), &config).unwrap()
+            };
+            let policy = family.actor();
             let mut rollouts = Vec::new();
             let mut a = Runner::new(lockstep, policy, 2).unwrap();
             let mut b = Runner::new(Starving::new(&[2, 1, 2]), policy, 2).unwrap();

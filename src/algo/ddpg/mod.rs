@@ -50,10 +50,6 @@ impl Actor for DdpgActor {
             ActionDist::Deterministic { action: self.actor.act(input.obs), noise_std: acting.noise_std, low, high };
         Ok(Acted { dist, hidden: input.hidden.shallow_clone(), roles: None })
     }
-
-    fn as_any(&self) -> &dyn std::any::Any {
-        self
-    }
 }
 
 pub struct DdpgFamily {

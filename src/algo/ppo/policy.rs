@@ -4,10 +4,11 @@
 //! calls at each step, `evaluate_chunk` what the update calls on stored sequences.
 
 use anyhow::{bail, Result};
-use tch::{nn, nn::Module, Device, Tensor};
+use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 use super::vq::{VqShape, Vqgc};
-use crate::algo::family::{Acted, Acting, Actor, Groups, StepInput};
+use crate::algo::family::{token_width, Acted, Acting, Actor, GroupPoints, Groups, StepInput};
+use crate::algo::rollout::Rollout;
 use crate::config::{Combine, TrainConfig, Variant, VqToken};
 use crate::env::{ActionSpace, EnvInfo};
 use crate::nn::{
@@ -48,17 +49,18 @@ pub struct Policy {
     pub discrete: bool,
     /// Where the parameters live; whatever the networks are given must be there too.
     pub device: Device,
+    /// What the VQGC's history tokens hold of the observation, and the agents per environment
+    /// (the intention features are per agent of an environment).
+    history: Option<VqToken>,
+    n_agents: usize,
+    obs_dim: usize,
 }
 
 /// One history token: what the encoder reads of the observation (the observation itself, or
 /// its intention features: `vq_token`), the previous action (one-hot when discrete) and the
 /// previous reward.
 pub fn token_dim(info: &EnvInfo, token: VqToken) -> i64 {
-    let action = match info.action_space {
-        ActionSpace::Discrete { n } => n,
-        ActionSpace::Continuous { dim, .. } => dim,
-    };
-    observed_width(info, token) + action as i64 + 1
+    token_width(info, observed_width(info, token))
 }
 
 /// How many numbers of a history token come from the observation.
@@ -137,6 +139,9 @@ impl Policy {
             critic,
             discrete,
             device: root.device(),
+            history: variant.uses_vq().then_some(config.vq.token),
+            n_agents: info.n_agents,
+            obs_dim: info.obs_dim,
         }
     }
 
@@ -299,8 +304,35 @@ impl Actor for Policy {
         Acting { gcp_weight: self.gcp_weight(step, config), ..Acting::default() }
     }
 
-    fn history_token(&self) -> Option<VqToken> {
-        self.vq.as_ref().map(|vq| vq.settings.token)
+    /// The encoder output `z_e` of the window's steps and the codebook entry each chose, the
+    /// codebook as the centres.
+    fn group_points(&self, rollout: &Rollout, window: usize) -> Result<Option<GroupPoints>> {
+        let (Some(vq), Some(tokens)) = (&self.vq, &rollout.tokens) else { return Ok(None) };
+        let window = window.clamp(1, rollout.steps) as i64;
+        let first = rollout.steps as i64 - window;
+        let q = tch::no_grad(|| vq.forward(&tokens.narrow(0, first, window).flatten(0, 1)));
+        let codebook = tch::no_grad(|| vq.codebook.detach().flatten(0, -1));
+        Ok(Some(GroupPoints {
+            z: Vec::<f32>::try_from(q.z_e.to_kind(Kind::Float).flatten(0, -1))?,
+            dim: q.z_e.size()[1] as usize,
+            group: Vec::<i64>::try_from(&q.index)?,
+            centres: Vec::<f32>::try_from(codebook)?,
+            window,
+        }))
+    }
+
+    fn history_width(&self) -> Option<i64> {
+        self.history.map(|token| match token {
+            VqToken::Observation => self.obs_dim as i64,
+            VqToken::Intention => super::intention::width(self.n_agents),
+        })
+    }
+
+    fn history_features(&self, obs: &Tensor) -> Tensor {
+        match self.history {
+            Some(VqToken::Intention) => super::intention::features(obs, self.n_agents),
+            _ => obs.shallow_clone(),
+        }
     }
 
     fn groups(&self, window: &Tensor) -> Option<Groups> {
@@ -329,10 +361,6 @@ impl Actor for Policy {
 
     fn codebook(&self) -> Option<Tensor> {
         self.vq.as_ref().map(|vq| vq.codebook.detach().copy())
-    }
-
-    fn as_any(&self) -> &dyn std::any::Any {
-        self
     }
 }
 

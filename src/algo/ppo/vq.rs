@@ -619,7 +619,7 @@ mod tests {
             let codes = Vec::<i64>::try_from(&index).unwrap();
             let pairs: Vec<(i64, i64)> = codes.iter().copied().zip(labels).collect();
             let (used, perplexity) = codebook_usage(&index, k);
-            (used, perplexity, crate::algo::ppo::group_stats::nmi(&pairs))
+            (used, perplexity, crate::nn::information::nmi(&pairs))
         };
         let mut halfway = 0.0;
         for u in 0..updates {
