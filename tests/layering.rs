@@ -2,6 +2,9 @@
 //! learner family and nothing above them; a family (`src/algo/NAME/`) imports no other family,
 //! neither the runner nor the run loop, and of `src/algo/` only its shared files; those shared
 //! files import no family. So the families and the blocks import each other in no circle.
+//! What is above the families sees them only through the seam. A family's settings modules
+//! import only the blocks and `config::tables`, and the configuration, which gathers them,
+//! names nothing else of a family: no circle there either.
 //! (Test modules may reach further: they drive what they test.)
 
 use std::path::{Path, PathBuf};
@@ -9,6 +12,8 @@ use std::path::{Path, PathBuf};
 const FAMILIES: [&str; 3] = ["ppo", "q", "ddpg"];
 const ABOVE_THE_FAMILIES: [&str; 6] = ["train", "report", "sweep", "cli", "bench", "python"];
 const SHARED_ALGO_FILES: [&str; 3] = ["family", "rollout", "stats"];
+/// A family's settings modules: its tables of `[train]`.
+const SETTINGS_MODULES: [&str; 2] = ["settings", "vq_settings"];
 
 fn sources(dir: &Path) -> Vec<PathBuf> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -104,4 +109,59 @@ fn the_shared_files_of_algo_import_no_family() {
             assert!(!ABOVE_THE_FAMILIES.contains(&top), "{} names crate::{path}", file.display());
         }
     }
+}
+
+#[test]
+fn what_is_above_the_families_sees_them_only_through_the_seam() {
+    for dir in ABOVE_THE_FAMILIES {
+        let path = root().join(dir);
+        let files = if path.is_dir() { sources(&path) } else { vec![root().join(format!("{dir}.rs"))] };
+        for file in files {
+            for path in crate_paths(&file) {
+                let parts: Vec<&str> = path.split("::").collect();
+                let family = parts.get(1).is_some_and(|next| FAMILIES.contains(next));
+                assert!(
+                    !(parts[0] == "algo" && family),
+                    "{} names crate::{path}: the run loop sees a family only through Actor and Family",
+                    file.display()
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn the_settings_of_a_family_and_the_configuration_make_no_circle() {
+    for family in FAMILIES {
+        for name in SETTINGS_MODULES {
+            let file = root().join("algo").join(family).join(format!("{name}.rs"));
+            if !file.exists() {
+                continue;
+            }
+            for path in crate_paths(&file) {
+                assert!(
+                    path.starts_with("nn::") || path.starts_with("config::tables"),
+                    "{} names crate::{path}: a family's settings import only the blocks and config::tables",
+                    file.display()
+                );
+            }
+        }
+    }
+    let mut gathered = 0;
+    for file in sources(&root().join("config")) {
+        for path in crate_paths(&file) {
+            let parts: Vec<&str> = path.split("::").collect();
+            if parts[0] != "algo" {
+                continue;
+            }
+            let settings = parts.len() > 2 && FAMILIES.contains(&parts[1]) && SETTINGS_MODULES.contains(&parts[2]);
+            assert!(
+                settings,
+                "{} names crate::{path}: the configuration gathers only the families' settings",
+                file.display()
+            );
+            gathered += 1;
+        }
+    }
+    assert!(gathered >= FAMILIES.len(), "the configuration gathers every family's settings");
 }

@@ -6,9 +6,13 @@
 //! - `q`: VDN, QMIX, ROMA and RODE: value decomposition over replayed episodes.
 //! - `ddpg`: MADDPG and MATD3: deterministic actors, centralised critics, replayed transitions.
 //!
+//! A family's folder holds its networks, its update and its settings tables (`settings`, each
+//! table with its defaults and its `validate`; `crate::config` gathers them under `[train]`).
 //! A family imports the building blocks (`crate::nn`), the configuration, the environment's
 //! shapes and this folder's shared files (`family`, `rollout`, `stats`), never another family,
-//! the runner or the run loop. [`new_family`] is the one place that picks a family for a variant.
+//! the runner or the run loop; its settings modules import only the building blocks and
+//! `config::tables`, so the configuration that gathers them makes no circle. [`new_family`] is
+//! the one place that picks a family for a variant.
 
 pub mod ddpg;
 pub mod family;

@@ -1,7 +1,9 @@
 //! The one training configuration: every knob of a run, its default and why, nested by what
 //! reads it: `[train]` for the run loop, `[train.run]` for how the run is carried out, and one
 //! table per learner family and per part of a family (`[train.ppo]`, `[train.vq]`, `[train.q]`,
-//! `[train.ddpg]`, ...). A scenario's tables override the defaults; a few command-line flags and
+//! `[train.ddpg]`, ...). Each family's tables live in its folder (`algo::NAME::settings`); this
+//! module gathers them, with the variants and the tables each reads. A scenario's tables
+//! override the defaults; a few command-line flags and
 //! `--set table.key=value` override both. The resolved configuration is written next to a run's
 //! results. The flat form of older files and commands still reads (`flat`).
 
@@ -9,19 +11,22 @@ use anyhow::{ensure, Result};
 use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
-mod check;
-mod ddpg;
 mod flat;
-mod ppo;
-mod q;
 mod run;
-mod vq;
+pub mod tables;
 
-pub use ddpg::{DdpgSettings, Td3Settings};
-pub use ppo::{Activation, Combine, CosSettings, GcpSettings, GgpSettings, Init, PpoSettings};
-pub use q::{MixerSettings, QSettings, RodeSettings, RodeTargets, RomaSettings};
+pub use crate::algo::ddpg::settings::{DdpgSettings, Td3Settings};
+pub use crate::algo::ppo::settings::{CosSettings, GcpSettings, GgpSettings, PpoSettings};
+pub use crate::algo::ppo::vq_settings::{CodebookUpdate, PolicyInput, VqInit, VqPreset, VqSettings, VqSpace, VqToken};
+pub use crate::algo::q::settings::{MixerSettings, QSettings, RodeSettings, RodeTargets, RomaSettings};
+pub use crate::nn::{
+    dist::Combine,
+    layers::{Activation, Init},
+    poincare::PoincareForm,
+};
 pub use run::RunSettings;
-pub use vq::{CodebookUpdate, PoincareForm, PolicyInput, VqInit, VqPreset, VqSettings, VqSpace, VqToken};
+
+use crate::algo::ppo::vq_settings as vq;
 
 /// The learners, all from one code path (`docs/method.md`, "Variants").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
@@ -200,14 +205,6 @@ pub fn normalise(train: &mut toml::Table) -> Result<bool> {
     Ok(*train != before)
 }
 
-/// A value in TOML syntax; a bare word is taken as a string.
-fn parse_value(text: &str) -> toml::Value {
-    toml::from_str::<toml::Table>(&format!("v = {}", text.trim()))
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(text.trim().to_string()))
-}
-
 /// A configuration from a `[train]` table in the current form; errors as TOML words them.
 fn from_nested(train: toml::Table) -> Result<TrainConfig> {
     toml::Value::Table(train).try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.to_string().trim_end()))
@@ -262,7 +259,7 @@ impl TrainConfig {
             anyhow::bail!("--set {assignment:?}: expected KEY=VALUE, e.g. --set cos.combine=product");
         };
         let key = key.trim();
-        let value = parse_value(value);
+        let value = tables::parse_value(value);
         let paths = Self::paths(key);
         if paths == [format!("vq.{}", vq::PRESET_KEY)] {
             return self.with_preset(&value);

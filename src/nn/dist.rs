@@ -1,9 +1,19 @@
 //! Action distributions and how the GCP's and the GGP's are combined (`docs/method.md`, "Combining
 //! the two policies").
 
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
-use crate::config::Combine;
+/// How the two policies' discrete action distributions are combined.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Combine {
+    /// `p = (p_gc + p_gg) / 2`: a valid distribution ("the sum of action distributions").
+    Mixture,
+    /// `p ∝ p_gc * p_gg` (the logits are summed).
+    Product,
+}
 
 /// A batch of action distributions.
 #[derive(Debug)]

@@ -3,9 +3,28 @@
 //! once in the configuration (`TrainConfig::{init, activation, input_norm, layer_norm}`) so
 //! that every network follows the same rule.
 
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, Kind, Tensor};
 
-use crate::config::{Activation, Init};
+/// How the policy and critic weights start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Init {
+    /// libtorch's defaults (Kaiming uniform), a small normal action head.
+    Default,
+    /// MAPPO practice: orthogonal, gain sqrt(2) (ReLU) or 5/3 (tanh) for hidden layers, 0.01
+    /// for the action head, 1 for the value head and the GRU; zero biases.
+    Orthogonal,
+}
+
+/// The hidden activation of the policy and critic networks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    Tanh,
+    Relu,
+}
 
 /// The building rule of a run's networks.
 #[derive(Clone, Copy, Debug)]

@@ -4,9 +4,19 @@
 //! `x -> (1 - eps) * tanh(|x|) * x / |x|`, which is smooth, keeps directions, and never reaches
 //! the boundary where the distance blows up.
 
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
-pub use crate::config::PoincareForm;
+/// Which form of the Poincaré regulariser (see [`regulariser`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PoincareForm {
+    /// The paper's `log sigma(D_pos) + log sigma(-D_neg)`.
+    Literal,
+    /// `softplus(D_pos) + softplus(-D_neg)`: the same directions, a bounded push.
+    Softplus,
+}
 
 /// Margin from the ball's boundary.
 pub const BALL_EPS: f64 = 1e-3;

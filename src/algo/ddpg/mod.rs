@@ -4,6 +4,7 @@
 
 pub mod learner;
 pub mod nets;
+pub mod settings;
 pub mod transitions;
 
 use std::collections::HashMap;

@@ -5,8 +5,10 @@ pub mod gae;
 pub mod group_stats;
 pub mod intention;
 pub mod policy;
+pub mod settings;
 pub mod update;
 pub mod vq;
+pub mod vq_settings;
 
 use std::collections::HashMap;
 

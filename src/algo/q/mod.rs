@@ -7,6 +7,7 @@ pub mod qnet;
 pub mod replay;
 pub mod rode;
 pub mod roma;
+pub mod settings;
 
 use std::collections::HashMap;
 

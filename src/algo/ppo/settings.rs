@@ -1,40 +1,14 @@
 //! `[train.ppo]`, `[train.gcp]`, `[train.ggp]` and `[train.cos]`: what the PPO family (CoS, its
-//! ablations and MAPPO) reads, beside the VQGC's own table (`vq.rs`).
+//! ablations and MAPPO) reads, beside the VQGC's own table (`vq_settings`).
 
 use anyhow::Result;
-use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
-use super::check;
-
-/// How the two policies' discrete action distributions are combined.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum Combine {
-    /// `p = (p_gc + p_gg) / 2`: a valid distribution ("the sum of action distributions").
-    Mixture,
-    /// `p ∝ p_gc * p_gg` (the logits are summed).
-    Product,
-}
-
-/// How the policy and critic weights start.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum Init {
-    /// libtorch's defaults (Kaiming uniform), a small normal action head.
-    Default,
-    /// MAPPO practice: orthogonal, gain sqrt(2) (ReLU) or 5/3 (tanh) for hidden layers, 0.01
-    /// for the action head, 1 for the value head and the GRU; zero biases.
-    Orthogonal,
-}
-
-/// The hidden activation of the policy and critic networks.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum Activation {
-    Tanh,
-    Relu,
-}
+use crate::config::tables as check;
+use crate::nn::{
+    dist::Combine,
+    layers::{Activation, Init},
+};
 
 /// The PPO learner (common MAPPO practice), its optimisers and the networks every PPO variant has.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

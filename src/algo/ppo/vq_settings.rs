@@ -5,17 +5,8 @@ use anyhow::Result;
 use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
-use super::check;
-
-/// Which form of the Poincaré regulariser (see `nn::poincare::regulariser`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum PoincareForm {
-    /// The paper's `log sigma(D_pos) + log sigma(-D_neg)`.
-    Literal,
-    /// `softplus(D_pos) + softplus(-D_neg)`: the same directions, a bounded push.
-    Softplus,
-}
+use crate::config::tables as check;
+use crate::nn::poincare::PoincareForm;
 
 /// Where the VQGC quantises and what the policies and `L_P` see of the entries.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
@@ -141,17 +132,17 @@ fn preset_of(name: &toml::Value) -> Result<VqPreset> {
 
 /// A `[train.vq]` table with its `preset` (if any) expanded: the bundle's keys, then the
 /// table's own, which win.
-pub(super) fn expand_preset(table: &mut toml::Table) -> Result<()> {
+pub fn expand_preset(table: &mut toml::Table) -> Result<()> {
     let Some(name) = table.remove(PRESET_KEY) else { return Ok(()) };
     apply_preset(table, &name, true)
 }
 
 /// Sets a `[train.vq]` table's keys to the bundle of the preset named `name`; with `keep_own`,
 /// a key the table already holds keeps its value.
-pub(super) fn apply_preset(table: &mut toml::Table, name: &toml::Value, keep_own: bool) -> Result<()> {
+pub fn apply_preset(table: &mut toml::Table, name: &toml::Value, keep_own: bool) -> Result<()> {
     for (key, value) in preset_of(name)?.assignments() {
         if !(keep_own && table.contains_key(key)) {
-            table.insert(key.to_string(), super::parse_value(value));
+            table.insert(key.to_string(), check::parse_value(value));
         }
     }
     Ok(())

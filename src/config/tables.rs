@@ -1,5 +1,6 @@
-//! The checks the settings tables share; every message names the field as a scenario file
-//! writes it (`train.TABLE.KEY`).
+//! What every settings table shares, its own or a family's: the range checks (every message
+//! names the field as a scenario file writes it, `train.TABLE.KEY`) and a value read in TOML
+//! syntax.
 
 use anyhow::{ensure, Result};
 
@@ -33,4 +34,12 @@ pub fn counts(table: &str, values: &[(&str, usize)]) -> Result<()> {
         ensure!(*v > 0, "train.{table}.{key} must be positive");
     }
     Ok(())
+}
+
+/// A value in TOML syntax; a bare word is taken as a string.
+pub fn parse_value(text: &str) -> toml::Value {
+    toml::from_str::<toml::Table>(&format!("v = {}", text.trim()))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(text.trim().to_string()))
 }
