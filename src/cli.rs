@@ -179,7 +179,7 @@ pub struct Overrides {
     pub eval_episodes: Option<usize>,
     /// Set any training option, e.g. `--set ppo.epochs=15 --set cos.jump=0.5` (repeatable; a
     /// `table.key` path as in a scenario's [train.TABLE] tables, or an old flat name;
-    /// `docs/settings.md` lists them, `cos-grf config` prints their values).
+    /// `docs/settings.md` and `docs/families.md` list them, `cos-grf config` prints their values).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
 }

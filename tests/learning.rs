@@ -191,12 +191,21 @@ fn a_value_based_run_checkpoints_its_targets_and_resumes() {
     let rows = train_rows(&dir);
     // 4 environments x 20 steps an update, 25-step episodes: the first episodes end in update 2,
     // the last ones in update 5.
-    assert_eq!((rows[0].gradient_steps, rows[0].buffer_episodes, rows[0].td_error), (0, 0, None));
-    assert!(rows[0].epsilon.is_some_and(|e| e > 0.9), "{:?}", rows[0]);
+    assert_eq!(
+        (rows[0].count("gradient_steps"), rows[0].count("buffer_episodes"), rows[0].value("td_error")),
+        (0, 0, None)
+    );
+    assert!(rows[0].value("epsilon").is_some_and(|e| e > 0.9), "{:?}", rows[0]);
     let last = &rows[4];
-    assert!(last.gradient_steps > 0 && last.buffer_episodes == 16, "{last:?}");
-    assert_eq!((rows[5].gradient_steps, rows[5].td_error), (0, None), "no episode ended in update 6");
-    for value in [last.td_error, last.q_taken_mean, last.target_mean, last.q_loss, last.grad_norm_q] {
+    assert!(last.count("gradient_steps") > 0 && last.count("buffer_episodes") == 16, "{last:?}");
+    assert_eq!((rows[5].count("gradient_steps"), rows[5].value("td_error")), (0, None), "no episode ended in update 6");
+    for value in [
+        last.value("td_error"),
+        last.value("q_taken_mean"),
+        last.value("target_mean"),
+        last.value("q_loss"),
+        last.value("grad_norm_q"),
+    ] {
         assert!(value.is_some_and(f64::is_finite), "{last:?}");
     }
     let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
@@ -211,8 +220,8 @@ fn a_value_based_run_checkpoints_its_targets_and_resumes() {
     assert_eq!(resumed.meta.step, 9 * per_update);
     let rows = train_rows(&dir);
     assert_eq!(rows.len(), 9);
-    assert_eq!(rows[6].buffer_episodes, 0, "the buffer is not checkpointed: {:?}", rows[6]);
-    assert!(rows[8].gradient_steps > 0, "{:?}", rows[8]);
+    assert_eq!(rows[6].count("buffer_episodes"), 0, "the buffer is not checkpointed: {:?}", rows[6]);
+    assert!(rows[8].count("gradient_steps") > 0, "{:?}", rows[8]);
     std::fs::remove_dir_all(&dir).unwrap();
 
     let continuous = Scenario::parse(
@@ -237,12 +246,17 @@ fn a_roma_run_logs_its_role_losses_checkpoints_its_roles_and_resumes() {
     let per_update = run.train.steps_per_update();
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
     let rows = train_rows(&dir);
-    assert_eq!((rows[0].role_ce_loss, rows[0].role_dis_loss), (None, None), "no gradient step yet: {:?}", rows[0]);
+    assert_eq!(
+        (rows[0].value("role_ce_loss"), rows[0].value("role_dis_loss")),
+        (None, None),
+        "no gradient step yet: {:?}",
+        rows[0]
+    );
     let last = &rows[4];
-    assert!(last.gradient_steps > 0, "{last:?}");
+    assert!(last.count("gradient_steps") > 0, "{last:?}");
     // softplus of a CE near 0 (its weights are 1e-4) is near ln 2.
-    assert!(last.role_ce_loss.is_some_and(|ce| ce.is_finite() && (ce - 2f64.ln()).abs() < 0.05), "{last:?}");
-    assert!(last.role_dis_loss.is_some_and(f64::is_finite), "{last:?}");
+    assert!(last.value("role_ce_loss").is_some_and(|ce| ce.is_finite() && (ce - 2f64.ln()).abs() < 0.05), "{last:?}");
+    assert!(last.value("role_dis_loss").is_some_and(f64::is_finite), "{last:?}");
     let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
     for key in ["target.q.agent.roma.encoder.out.weight", "target.q.agent.roma.weights.weight", "q.episodes_seen"] {
         assert!(state.contains_key(key), "{key} is saved");
@@ -278,12 +292,16 @@ fn a_rode_run_clusters_its_actions_checkpoints_its_roles_and_resumes() {
     run.train.rode.pretrain_steps = 3 * per_update;
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
     let rows = train_rows(&dir);
-    let model: Vec<bool> = rows.iter().map(|r| r.action_model_loss.is_some()).collect();
+    let model: Vec<bool> = rows.iter().map(|r| r.value("action_model_loss").is_some()).collect();
     // Episodes (25 steps) first end in update 2; the model learns until the clustering.
     assert_eq!(model, vec![false, true, true, false, false], "{rows:?}");
-    assert!(rows[4].role_td_loss.is_some_and(f64::is_finite) && rows[4].td_error.is_some(), "{:?}", rows[4]);
+    assert!(
+        rows[4].value("role_td_loss").is_some_and(f64::is_finite) && rows[4].value("td_error").is_some(),
+        "{:?}",
+        rows[4]
+    );
     // Exploration starts again with the second phase.
-    assert!(rows[3].epsilon.unwrap() > rows[2].epsilon.unwrap(), "{rows:?}");
+    assert!(rows[3].value("epsilon").unwrap() > rows[2].value("epsilon").unwrap(), "{rows:?}");
     let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
     for key in
         ["optim.rode.steps", "q.steps_seen", "target.q.role_mixer.hyper_b1.weight", "target.q.agent.rode.role_spaces"]
@@ -310,7 +328,7 @@ fn a_rode_run_clusters_its_actions_checkpoints_its_roles_and_resumes() {
             .unwrap();
     assert_eq!(resumed.meta.step, 7 * per_update);
     let rows = train_rows(&dir);
-    assert!(rows[5..].iter().all(|r| r.action_model_loss.is_none()), "the clustering is not redone");
+    assert!(rows[5..].iter().all(|r| r.value("action_model_loss").is_none()), "the clustering is not redone");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -332,13 +350,17 @@ fn a_deterministic_actor_critic_run_checkpoints_its_targets_and_resumes() {
     let first = train::train(Start::Fresh { dir: dir.clone(), run: Box::new(run.clone()) }, true).unwrap();
     let rows = train_rows(&dir);
     // 4 environments x 20 steps an update; the last step of each rollout waits for the next.
-    let buffered: Vec<u64> = rows.iter().map(|r| r.buffer_steps).collect();
+    let buffered: Vec<u64> = rows.iter().map(|r| r.count("buffer_steps")).collect();
     assert_eq!(buffered, vec![76, 156, 236, 316]);
     // Short of the warm-up (150) in update 1; then one step per 10 transitions crossed.
-    let steps: Vec<u64> = rows.iter().map(|r| r.gradient_steps).collect();
+    let steps: Vec<u64> = rows.iter().map(|r| r.count("gradient_steps")).collect();
     assert_eq!(steps, vec![0, 8, 8, 8]);
-    assert_eq!((rows[0].critic_loss, rows[0].actor_loss), (None, None));
-    assert!(rows[0].noise_std.is_some_and(|n| (n - run.train.ddpg.noise_std(0)).abs() < 1e-12), "{:?}", rows[0]);
+    assert_eq!((rows[0].value("critic_loss"), rows[0].value("actor_loss")), (None, None));
+    assert!(
+        rows[0].value("noise_std").is_some_and(|n| (n - run.train.ddpg.noise_std(0)).abs() < 1e-12),
+        "{:?}",
+        rows[0]
+    );
     let state = checkpoint_round_trips(&dir, &first.meta.env_info, &run.train);
     for key in [
         "optim.ddpg.actor.steps",
@@ -356,7 +378,8 @@ fn a_deterministic_actor_critic_run_checkpoints_its_targets_and_resumes() {
             .unwrap();
     assert_eq!(resumed.meta.step, 7 * per_update);
     let rows = train_rows(&dir);
-    let after: Vec<(u64, u64)> = rows[4..].iter().map(|r| (r.buffer_steps, r.gradient_steps)).collect();
+    let after: Vec<(u64, u64)> =
+        rows[4..].iter().map(|r| (r.count("buffer_steps"), r.count("gradient_steps"))).collect();
     // The buffer starts empty again (76 transitions, then 156: past the warm-up), while the
     // schedule goes on counting from 316.
     assert_eq!(after, vec![(76, 0), (156, 8), (236, 8)]);
@@ -412,7 +435,7 @@ fn checkpoint_round_trips(
 }
 
 fn train_rows(dir: &Path) -> Vec<train::TrainRow> {
-    csv::Reader::from_path(dir.join("train.csv")).unwrap().deserialize().map(|r| r.unwrap()).collect()
+    train::TrainRow::read_all(&dir.join("train.csv")).unwrap()
 }
 
 fn read_rows(path: &Path) -> Vec<Vec<String>> {
@@ -677,37 +700,71 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
     let mut cases: Vec<(String, RunConfig)> = Vec::new();
     // What each variant's training log must show: its networks took part.
     let check_log = |name: &str, variant: Variant, dir: &Path| {
-        let mut reader = csv::Reader::from_path(dir.join("train.csv")).unwrap();
-        let rows: Vec<train::TrainRow> = reader.deserialize().map(|r| r.unwrap()).collect();
+        let rows = train_rows(dir);
         let last = rows.last().expect("rows");
         if variant.is_value_based() {
-            assert!(last.gradient_steps > 0 && last.td_error.is_some_and(f64::is_finite), "{name}: {last:?}");
-            assert!(last.entropy == 0.0 && last.vq_loss == 0.0, "{name}: no PPO or VQ losses: {last:?}");
-            assert!(last.critic_loss.is_none() && last.noise_std.is_none(), "{name}: no DDPG columns: {last:?}");
+            assert!(
+                last.count("gradient_steps") > 0 && last.value("td_error").is_some_and(f64::is_finite),
+                "{name}: {last:?}"
+            );
+            assert!(
+                last.number("entropy") == 0.0 && last.number("vq_loss") == 0.0,
+                "{name}: no PPO or VQ losses: {last:?}"
+            );
+            assert!(
+                last.value("critic_loss").is_none() && last.value("noise_std").is_none(),
+                "{name}: no DDPG columns: {last:?}"
+            );
             return;
         }
         if variant.is_deterministic_actor_critic() {
-            assert!(last.gradient_steps > 0 && last.critic_loss.is_some_and(f64::is_finite), "{name}: {last:?}");
-            assert!(last.actor_loss.is_some_and(f64::is_finite) && last.q_mean.is_some(), "{name}: {last:?}");
-            assert!(last.noise_std.is_some_and(|n| n > 0.0) && last.buffer_steps > 0, "{name}: {last:?}");
-            assert!(last.grad_norm_critic > 0.0 && last.grad_norm_actor > 0.0, "{name}: {last:?}");
-            assert!(last.entropy == 0.0 && last.td_error.is_none(), "{name}: no PPO or Q columns: {last:?}");
+            assert!(
+                last.count("gradient_steps") > 0 && last.value("critic_loss").is_some_and(f64::is_finite),
+                "{name}: {last:?}"
+            );
+            assert!(
+                last.value("actor_loss").is_some_and(f64::is_finite) && last.value("q_mean").is_some(),
+                "{name}: {last:?}"
+            );
+            assert!(
+                last.value("noise_std").is_some_and(|n| n > 0.0) && last.count("buffer_steps") > 0,
+                "{name}: {last:?}"
+            );
+            assert!(last.number("grad_norm_critic") > 0.0 && last.number("grad_norm_actor") > 0.0, "{name}: {last:?}");
+            assert!(
+                last.number("entropy") == 0.0 && last.value("td_error").is_none(),
+                "{name}: no PPO or Q columns: {last:?}"
+            );
             return;
         }
-        assert!(last.td_error.is_none() && last.epsilon.is_none(), "{name}: no Q columns: {last:?}");
-        assert!(last.critic_loss.is_none() && last.noise_std.is_none(), "{name}: no DDPG columns: {last:?}");
+        assert!(last.value("td_error").is_none() && last.value("epsilon").is_none(), "{name}: no Q columns: {last:?}");
+        assert!(
+            last.value("critic_loss").is_none() && last.value("noise_std").is_none(),
+            "{name}: no DDPG columns: {last:?}"
+        );
         let gcp = variant.uses_gcp();
         assert_eq!(
-            last.gcp_weight,
+            last.number("gcp_weight"),
             if gcp { 1.0 } else { 0.0 },
             "{name}: the GCP acts exactly when it exists (jump 0)"
         );
         if variant.uses_vq() {
-            assert!(last.vq_loss > 0.0 && last.recon_loss > 0.0 && last.codebook_usage > 0.0, "{name}: {last:?}");
+            assert!(
+                last.number("vq_loss") > 0.0 && last.number("recon_loss") > 0.0 && last.number("codebook_usage") > 0.0,
+                "{name}: {last:?}"
+            );
         } else {
-            assert!(last.vq_loss == 0.0 && last.codebook_usage == 0.0, "{name}: MAPPO has no VQ module: {last:?}");
+            assert!(
+                last.number("vq_loss") == 0.0 && last.number("codebook_usage") == 0.0,
+                "{name}: MAPPO has no VQ module: {last:?}"
+            );
         }
-        assert!(last.entropy > 0.0 && last.grad_norm_actor > 0.0 && last.grad_norm_critic > 0.0, "{name}: {last:?}");
+        assert!(
+            last.number("entropy") > 0.0
+                && last.number("grad_norm_actor") > 0.0
+                && last.number("grad_norm_critic") > 0.0,
+            "{name}: {last:?}"
+        );
     };
     for variant in variants {
         for scenario in [Scenario::load("dcn-2").unwrap(), continuous.clone()] {

@@ -1,17 +1,19 @@
-//! `docs/outputs.md` against what runs write: every variant's `train.csv` holds the run loop's
-//! columns first and last and its family's between them, each documented on the page in its
-//! family's section and in the page's order, and every column the page documents is written by
-//! some variant of its family.
+//! `docs/outputs.md` and `docs/families.md` against what runs write: every variant's `train.csv`
+//! holds the run loop's columns first and last (`docs/outputs.md`) and its family's between
+//! them, each documented in its family's section of `docs/families.md` and in the page's order,
+//! and every column the pages document is written by some variant of its family.
 
 use std::path::PathBuf;
 use std::process::Command;
 
-/// The page's sections (by their `## ` headings) and, in each, the columns its list items name
-/// before their colon.
-fn documented() -> Vec<(String, Vec<String>)> {
-    let page = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/outputs.md")).unwrap();
+/// A page's sections (by their `## ` headings) and, in each, the columns its list items name
+/// before their colon; with `columns`, only the items under the `### ` heading that starts so
+/// (a family's section lists its settings too).
+fn documented(name: &str, columns: Option<&str>) -> Vec<(String, Vec<String>)> {
+    let page = std::fs::read_to_string(format!("{}/docs/{name}", env!("CARGO_MANIFEST_DIR"))).unwrap();
     let mut sections: Vec<(String, Vec<String>)> = Vec::new();
     let mut item = String::new();
+    let mut listing = columns.is_none();
     let flush = |item: &mut String, sections: &mut Vec<(String, Vec<String>)>| {
         if let (Some(head), Some(section)) = (item.split(':').next(), sections.last_mut()) {
             section.1.extend(head.split('`').skip(1).step_by(2).map(String::from));
@@ -22,6 +24,12 @@ fn documented() -> Vec<(String, Vec<String>)> {
         if let Some(title) = line.strip_prefix("## ") {
             flush(&mut item, &mut sections);
             sections.push((title.to_string(), Vec::new()));
+            listing = columns.is_none();
+        } else if let (Some(title), Some(want)) = (line.strip_prefix("### "), columns) {
+            flush(&mut item, &mut sections);
+            listing = title.starts_with(want);
+        } else if !listing {
+            continue;
         } else if let Some(rest) = line.strip_prefix("- ") {
             flush(&mut item, &mut sections);
             item = rest.to_string();
@@ -63,9 +71,10 @@ fn header_of(scenario: &str, variant: &str) -> Vec<String> {
 
 #[test]
 fn every_variants_train_csv_is_the_documented_columns_of_its_family() {
-    let sections = documented();
+    let sections = documented("outputs.md", None);
     let (first, last) =
         (section(&sections, "The run loop's columns, first"), section(&sections, "The run loop's columns, last"));
+    let family_sections = documented("families.md", Some("Its columns"));
     assert!(first.contains(&"step".to_string()) && last.contains(&"wall_s".to_string()), "{first:?} {last:?}");
     let families = [
         ("The PPO family", "dcn-2", vec!["cos", "mappo", "cos-no-gcp", "cos-no-ggp"]),
@@ -73,7 +82,7 @@ fn every_variants_train_csv_is_the_documented_columns_of_its_family() {
         ("The deterministic actor-critic family", "ccn-2", vec!["maddpg", "matd3"]),
     ];
     for (title, scenario, variants) in families {
-        let documented = section(&sections, title);
+        let documented = section(&family_sections, title);
         let mut written: Vec<String> = Vec::new();
         for variant in variants {
             let header = header_of(scenario, variant);

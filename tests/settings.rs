@@ -1,7 +1,7 @@
 //! The nested training settings against what the project has written before and what it tells
 //! its users: every committed run folder (the flat form) still loads with each value in its new
-//! place, and `docs/settings.md` lists every table's keys and every variant's tables as the code
-//! has them.
+//! place, and `docs/settings.md` with `docs/families.md` list every table's keys and every
+//! variant's tables as the code has them.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -55,10 +55,13 @@ fn documented_tables(page: &str) -> BTreeMap<String, Vec<String>> {
     let mut current: Option<String> = None;
     for line in page.lines() {
         if let Some(head) = line.strip_prefix("### ") {
-            let name = head.split('`').nth(1).expect("a `[train...]` heading");
-            let name = name.trim_matches(['[', ']']).trim_start_matches("train").trim_start_matches('.');
-            current = Some(name.to_string());
-            tables.insert(name.to_string(), Vec::new());
+            // A table's heading names it first, `[train...]`; other headings end the table.
+            current = head.split('`').nth(1).filter(|name| name.starts_with("[train")).map(|name| {
+                name.trim_matches(['[', ']']).trim_start_matches("train").trim_start_matches('.').to_string()
+            });
+            if let Some(name) = &current {
+                tables.insert(name.clone(), Vec::new());
+            }
         } else if line.starts_with("## ") {
             current = None;
         } else if let Some(name) = &current {
@@ -75,7 +78,8 @@ fn documented_tables(page: &str) -> BTreeMap<String, Vec<String>> {
 
 #[test]
 fn the_settings_page_lists_every_key_and_every_variants_tables() {
-    let page = std::fs::read_to_string(root().join("docs/settings.md")).unwrap();
+    let read = |name: &str| std::fs::read_to_string(root().join("docs").join(name)).unwrap();
+    let page = read("settings.md") + "\n" + &read("families.md");
     let mut code: BTreeMap<String, Vec<String>> = BTreeMap::new();
     for key in TrainConfig::default().keys().unwrap() {
         let (table, name) = key.split_once('.').unwrap_or(("", &key));
@@ -85,16 +89,16 @@ fn the_settings_page_lists_every_key_and_every_variants_tables() {
     for keys in code.values_mut().chain(documented.values_mut()) {
         keys.sort();
     }
-    assert_eq!(documented, code, "docs/settings.md's tables and keys against TrainConfig's");
+    assert_eq!(documented, code, "the tables and keys of docs/settings.md and docs/families.md against TrainConfig's");
     for variant in Variant::value_variants() {
         let line = page
             .lines()
             .find(|l| l.starts_with(&format!("- `{}`:", variant.name())))
-            .unwrap_or_else(|| panic!("docs/settings.md names no tables for {}", variant.name()));
+            .unwrap_or_else(|| panic!("docs/families.md names no tables for {}", variant.name()));
         // The tables are the names before any parenthesis.
         let names = line.split_once(':').unwrap().1.split('(').next().unwrap();
         let listed: Vec<&str> = names.split('`').skip(1).step_by(2).collect();
         let want: Vec<&str> = variant.tables().iter().map(|(t, _)| *t).collect();
-        assert_eq!(listed, want, "docs/settings.md's line for {}", variant.name());
+        assert_eq!(listed, want, "docs/families.md's line for {}", variant.name());
     }
 }

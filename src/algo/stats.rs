@@ -1,5 +1,5 @@
 //! What an update measured, as named values: each family returns its own, and `train.csv`
-//! holds the run loop's common columns around them (`docs/outputs.md`).
+//! holds the run loop's common columns around them (`docs/outputs.md`, `docs/families.md`).
 
 use serde::{Serialize, Serializer};
 

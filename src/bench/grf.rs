@@ -233,12 +233,12 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
                 num_envs: None,
             };
             let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, setting)?;
-            let mut rates: Vec<f64> = rows.iter().map(|r| r.steps_per_s).collect();
+            let mut rates: Vec<f64> = rows.iter().map(|r| r.number("steps_per_s")).collect();
             let whole = median(&mut rates);
             costs.push(1.0 - whole / alone.steps_per_s);
             // Within the same updates: the time outside the engines' `step`.
-            let env: f64 = rows.iter().map(|r| r.env_s).sum();
-            let total: f64 = rows.iter().map(|r| r.collect_s + r.update_s).sum();
+            let env: f64 = rows.iter().map(|r| r.number("env_s")).sum();
+            let total: f64 = rows.iter().map(|r| r.number("collect_s") + r.number("update_s")).sum();
             shares.push(1.0 - env / total);
             of_plain.push(whole / plain_w.steps_per_s);
             println!(

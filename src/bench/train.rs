@@ -34,7 +34,7 @@ pub struct LoopSetting {
 /// outlast the measurement).
 pub fn measure(scenario: &str, variant: Variant, updates: u64, setting: LoopSetting) -> Result<f64> {
     let rows = measured_rows(scenario, variant, updates, setting)?;
-    let mut rates: Vec<f64> = rows.iter().map(|r| r.steps_per_s).collect();
+    let mut rates: Vec<f64> = rows.iter().map(|r| r.number("steps_per_s")).collect();
     rates.sort_by(f64::total_cmp);
     Ok(rates[rates.len() / 2])
 }
@@ -58,8 +58,7 @@ pub fn measured_rows(scenario: &str, variant: Variant, updates: u64, setting: Lo
     let dir = std::env::temp_dir().join(format!("cos-grf-bench-train-{}-{}", std::process::id(), variant.name()));
     let _ = std::fs::remove_dir_all(&dir);
     train::train(Start::Fresh { dir: dir.clone(), run: Box::new(RunConfig::new(scenario, config)) }, true)?;
-    let mut reader = csv::Reader::from_path(dir.join("train.csv"))?;
-    let rows: Vec<TrainRow> = reader.deserialize().collect::<std::result::Result<_, _>>()?;
+    let rows = TrainRow::read_all(&dir.join("train.csv"))?;
     std::fs::remove_dir_all(&dir)?;
     Ok(rows.into_iter().skip(1).collect())
 }
@@ -133,7 +132,7 @@ impl Beside {
     fn finish(mut self) -> Option<f64> {
         let mut rates: Vec<f64> = Vec::new();
         for ((_, dir), &from) in self.runs.iter().zip(&self.rows_at_start) {
-            rates.extend(read_rows(dir).unwrap_or_default().iter().skip(from).map(|r| r.steps_per_s));
+            rates.extend(read_rows(dir).unwrap_or_default().iter().skip(from).map(|r| r.number("steps_per_s")));
         }
         self.stop();
         rates.sort_by(f64::total_cmp);
@@ -158,8 +157,7 @@ impl Drop for Beside {
 }
 
 fn read_rows(dir: &Path) -> Result<Vec<TrainRow>> {
-    let mut reader = csv::Reader::from_path(dir.join("train.csv"))?;
-    Ok(reader.deserialize().collect::<std::result::Result<_, _>>()?)
+    TrainRow::read_all(&dir.join("train.csv"))
 }
 
 impl TrainBench {

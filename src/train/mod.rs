@@ -91,105 +91,50 @@ impl RunConfig {
     }
 }
 
-/// A row of `train.csv` as tools and tests read it: every column any family writes (the field
-/// names are the column names), each one a row lacks read as its default. What a run writes is
-/// the run loop's columns and its family's own (`train_log`, `docs/outputs.md`).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+/// A row of `train.csv` as tools and tests read it: its values by column name. What a run
+/// writes is the run loop's columns and its family's own (`train_log`; `docs/outputs.md` and
+/// `docs/families.md` list them), so a reader asks for a column by name, and a column the row
+/// lacks or leaves empty reads as absent, or as 0 where it asks for a number outright.
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
+#[serde(transparent)]
 pub struct TrainRow {
-    pub step: u64,
-    pub update: u64,
-    pub episodes: u64,
-    /// Mean return of the training episodes that ended in this rollout (empty if none did).
-    pub return_mean: Option<f64>,
-    pub end_step_mean: Option<f64>,
-    /// CN: solved; GRF: won.
-    pub success_rate: Option<f64>,
-    /// GRF only: goals scored minus goals conceded, per episode.
-    pub goal_diff_mean: Option<f64>,
-    pub policy_loss: f64,
-    pub value_loss: f64,
-    pub entropy: f64,
-    pub approx_kl: f64,
-    pub clip_fraction: f64,
-    pub explained_variance: f64,
-    pub grad_norm_actor: f64,
-    pub grad_norm_critic: f64,
-    pub vq_loss: f64,
-    pub recon_loss: f64,
-    pub commit_loss: f64,
-    pub poincare_loss: f64,
-    pub codebook_usage: f64,
-    pub codebook_perplexity: f64,
-    /// The VQ module's assignment terms, unweighted (0 when off), and the entries restarted in
-    /// this update (dead EMA entries, or unused ones with `vq_restart_unused`).
-    pub usage_loss: f64,
-    pub split_loss: f64,
-    pub consistency_loss: f64,
-    pub vq_restarts: u64,
-    /// The groups of the rollout and the codebook (VQ variants; empty otherwise): each entry's
-    /// share of the agent-steps and how far each entry moved in the update (space-separated,
-    /// entry by entry), the spread of the encoder outputs, the smallest gap between two entries,
-    /// the share of env-steps whose agents all share one group, and the share of an agent's
-    /// consecutive steps that keep their group (`docs/outputs.md`).
-    pub group_shares: Option<String>,
-    pub entry_shift: Option<String>,
-    pub z_spread: Option<f64>,
-    pub entry_gap_min: Option<f64>,
-    pub one_group_share: Option<f64>,
-    pub group_keep_rate: Option<f64>,
-    pub gcp_active: bool,
-    /// The GCP's share in the acting policy (0 before the jump, rising to 1 over the ramp).
-    pub gcp_weight: f64,
-    /// The value-based family's (empty in the PPO family's rows; the TD columns also while its
-    /// replay buffer holds less than a batch): the exploration rate it acted with, mean
-    /// |Q_tot - target|, mean Q_tot of the actions taken, mean target, the squared-TD loss, the
-    /// gradient norm before clipping, the gradient steps of this update and the buffer's
-    /// episodes. The PPO family's loss columns read 0 in its rows.
-    pub epsilon: Option<f64>,
-    pub td_error: Option<f64>,
-    pub q_taken_mean: Option<f64>,
-    pub target_mean: Option<f64>,
-    pub q_loss: Option<f64>,
-    pub grad_norm_q: Option<f64>,
-    pub gradient_steps: u64,
-    pub buffer_episodes: u64,
-    /// ROMA's (empty in every other variant's rows, and while the buffer holds less than a
-    /// batch): the role identifiability loss `softplus(CE)` and the specialisation loss, both
-    /// weighted as they enter the loss (`q_loss` is the TD loss alone).
-    pub role_ce_loss: Option<f64>,
-    pub role_dis_loss: Option<f64>,
-    /// RODE's (empty otherwise): the role selector's TD loss, and the forward model's loss in
-    /// its first phase (empty once the actions are clustered).
-    pub role_td_loss: Option<f64>,
-    pub action_model_loss: Option<f64>,
-    /// The deterministic actor-critic family's (empty in the other families' rows, and while
-    /// the buffer holds less than its warm-up): the critics' squared-TD loss (summed over
-    /// MATD3's twins), the actors' loss (`-Q` plus the pre-activation penalty; empty in an
-    /// update without an actor step), the mean critic value of the actions taken, the
-    /// exploration noise it acted with and the buffer's transitions. `gradient_steps`,
-    /// `grad_norm_actor` and `grad_norm_critic` count and measure its steps too.
-    pub critic_loss: Option<f64>,
-    pub actor_loss: Option<f64>,
-    pub q_mean: Option<f64>,
-    pub noise_std: Option<f64>,
-    pub buffer_steps: u64,
-    pub steps_per_s: f64,
-    /// Seconds of this update spent collecting the rollout, of them inside the environments'
-    /// `step` (the engines; the rest of the update is the learner's), and in the PPO and VQ
-    /// epochs.
-    pub collect_s: f64,
-    pub env_s: f64,
-    pub update_s: f64,
-    /// The part of `update_s` spent in the VQ module's own epochs.
-    pub vq_update_s: f64,
-    pub wall_s: f64,
-    /// GRF: engine workers replaced so far, and the episodes they held (dropped, not counted).
-    pub worker_restarts: u64,
-    pub dropped_episodes: u64,
+    values: std::collections::BTreeMap<String, String>,
 }
 
-/// One row of `eval.csv` (missing columns read as defaults, as in `TrainRow`).
+impl TrainRow {
+    /// Every row of the `train.csv` at `path`.
+    pub fn read_all(path: &Path) -> Result<Vec<TrainRow>> {
+        let mut reader = csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
+        Ok(reader.deserialize().collect::<std::result::Result<_, _>>()?)
+    }
+
+    /// The column's text; none where the row lacks it or leaves it empty.
+    pub fn text(&self, column: &str) -> Option<&str> {
+        self.values.get(column).map(String::as_str).filter(|text| !text.is_empty())
+    }
+
+    /// The column's number; none where the row lacks it or leaves it empty (or it is no number).
+    pub fn value(&self, column: &str) -> Option<f64> {
+        self.text(column).and_then(|text| text.parse().ok())
+    }
+
+    /// The column's number, 0 where there is none.
+    pub fn number(&self, column: &str) -> f64 {
+        self.value(column).unwrap_or(0.0)
+    }
+
+    /// The column's count, 0 where there is none.
+    pub fn count(&self, column: &str) -> u64 {
+        self.text(column).and_then(|text| text.parse().ok()).unwrap_or(0)
+    }
+
+    /// Whether the column reads `true`.
+    pub fn flag(&self, column: &str) -> bool {
+        self.text(column) == Some("true")
+    }
+}
+
+/// One row of `eval.csv` (missing columns read as defaults).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct EvalRow {
@@ -750,20 +695,14 @@ mod tests {
     /// A run begun by an earlier version resumes: its `train.csv` lacks the columns added since.
     #[test]
     fn rows_written_before_a_column_existed_still_read() {
-        let mut text = String::new();
-        let mut writer = csv::Writer::from_writer(Vec::new());
-        writer.serialize(TrainRow { step: 6400, update: 1, vq_update_s: 2.5, ..TrainRow::default() }).unwrap();
-        let full = String::from_utf8(writer.into_inner().unwrap()).unwrap();
-        // Drop the vq_update_s column, as the version before it wrote the file.
-        let column = full.lines().next().unwrap().split(',').position(|c| c == "vq_update_s").unwrap();
-        for line in full.lines() {
-            let fields: Vec<&str> = line.split(',').enumerate().filter(|(k, _)| *k != column).map(|(_, f)| f).collect();
-            text += &(fields.join(",") + "\n");
-        }
         let path = std::env::temp_dir().join(format!("cos-grf-old-train-{}.csv", std::process::id()));
-        std::fs::write(&path, text).unwrap();
+        // The version before vq_update_s wrote no such column; a family's empty cell reads absent.
+        std::fs::write(&path, "step,update,td_error,update_s\n6400,1,,2.5\n").unwrap();
         let rows = read_csv::<TrainRow>(&path).unwrap();
         std::fs::remove_file(&path).unwrap();
-        assert_eq!(rows, vec![TrainRow { step: 6400, update: 1, ..TrainRow::default() }]);
+        let row = &rows[0];
+        assert_eq!((rows.len(), row.count("step"), row.count("update"), row.number("update_s")), (1, 6400, 1, 2.5));
+        assert_eq!((row.value("vq_update_s"), row.number("vq_update_s")), (None, 0.0));
+        assert_eq!((row.value("td_error"), row.text("td_error"), row.flag("td_error")), (None, None, false));
     }
 }

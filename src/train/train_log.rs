@@ -1,5 +1,6 @@
 //! `train.csv`: one row per update, the run loop's columns around the family's own (its
-//! `Metrics`, named by the family). The columns are documented in `docs/outputs.md`.
+//! `Metrics`, named by the family). The columns are documented in `docs/outputs.md` and
+//! `docs/families.md`.
 
 use std::path::{Path, PathBuf};
 

@@ -178,7 +178,144 @@ fn shuffled(n: i64, minibatches: usize, device: tch::Device) -> Option<Tensor> {
     (minibatches > 1).then(|| Tensor::randperm(n, (Kind::Int64, device)))
 }
 
+/// What the PPO epochs read of a rollout: the agents' series cut into chunks of `chunk_length`
+/// steps (`[L, chunks, ...]`, see [`chunks`]) and the critic's data, one row per env step
+/// (`[T * E, ...]`), with the minibatch sizes of each.
+struct Batches {
+    obs: Tensor,
+    group: Option<Tensor>,
+    group_index: Option<Tensor>,
+    tokens: Option<Tensor>,
+    /// The recurrent state at each chunk's first step.
+    hidden: Tensor,
+    masks: Tensor,
+    actions: Tensor,
+    log_probs: Tensor,
+    advantages: Tensor,
+    state: Tensor,
+    targets: Tensor,
+    old_values: Tensor,
+    chunks: i64,
+    env_rows: i64,
+    per_minibatch: i64,
+    per_env_minibatch: i64,
+}
+
+impl Batches {
+    /// The batches of `rollout` with its GAE `advantages` (per env step, normalised here over
+    /// the agent rows) and the critic's `targets`.
+    fn of(rollout: &Rollout, advantages: &[f32], targets: &[f32], config: &TrainConfig) -> Batches {
+        let (t, e, n) = (rollout.steps as i64, rollout.envs as i64, rollout.agents as i64);
+        // The rollout lies on the policy's device; what GAE computed on the host goes there once.
+        let device = rollout.obs.device();
+        let tensor = |v: &[f32]| Tensor::from_slice(v).to_device(device);
+        // Per-env series broadcast to the env's agents: [T, E] -> [T, E * N].
+        let adv = tensor(advantages).view([t, e]).repeat_interleave_self_int(n, 1, None);
+        let adv = (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8);
+        let minibatches = config.ppo.minibatches as i64;
+        let l = config.ppo.chunk_length as i64;
+        let obs = chunks(&rollout.obs, l);
+        let total_chunks = obs.size()[1];
+        Batches {
+            group: rollout.group.as_ref().map(|g| chunks(g, l)),
+            group_index: rollout.group_index.as_ref().map(|g| chunks(g, l)),
+            tokens: rollout.tokens.as_ref().map(|g| chunks(g, l)),
+            hidden: chunks(&rollout.hidden, l).select(0, 0),
+            masks: chunks(&rollout.masks, l),
+            actions: chunks(&rollout.actions, l),
+            log_probs: chunks(&rollout.log_probs, l),
+            advantages: chunks(&adv, l),
+            obs,
+            state: rollout.state.flatten(0, 1),
+            targets: tensor(targets),
+            old_values: tensor(&rollout.values_raw),
+            chunks: total_chunks,
+            env_rows: t * e,
+            per_minibatch: total_chunks / minibatches,
+            per_env_minibatch: t * e / minibatches,
+        }
+    }
+}
+
+/// One minibatch step of the PPO loss: the chunks `ids` (all when none) for the actor, the env
+/// rows `env_ids` for the critic. With `joint_vq` the VQ module's losses join the loss and the
+/// groups come from its current codebook; otherwise the groups are the ones the rollout recorded.
+#[allow(clippy::too_many_arguments)]
+fn minibatch_step(
+    policy: &Policy,
+    opt: &mut Optimisers,
+    stats: &mut PpoStats,
+    batches: &Batches,
+    ids: Option<&Tensor>,
+    env_ids: Option<&Tensor>,
+    joint_vq: bool,
+    gcp_weight: f64,
+    config: &TrainConfig,
+) -> anyhow::Result<()> {
+    let rows = |t: &Tensor| pick(t, 0, env_ids);
+    let mut vq_total = None;
+    let group = match (&policy.vq, joint_vq) {
+        (Some(vq), true) => {
+            let tokens = take(batches.tokens.as_ref().expect("VQ variants record tokens"), ids);
+            let (steps, rows) = (tokens.size()[0], tokens.size()[1]);
+            let flat = tokens.flatten(0, 1);
+            let losses = vq.losses(&flat, None);
+            stats.vq_restarts += vq.ema_step(&losses) as u64;
+            record_vq(stats, &losses);
+            vq_total = Some(losses.total);
+            Some(vq.policy_embedding(&vq.forward(&flat), true).view([steps, rows, -1]))
+        }
+        _ => batches.group.as_ref().map(|g| take(g, ids)),
+    };
+    let group_index = batches.group_index.as_ref().map(|g| take(g, ids));
+    let (log_probs, entropy) = policy.evaluate_chunk(
+        &take(&batches.obs, ids),
+        group.as_ref(),
+        group_index.as_ref(),
+        &pick(&batches.hidden, 0, ids),
+        &take(&batches.masks, ids),
+        &take(&batches.actions, ids),
+        gcp_weight,
+    )?;
+    let (policy_loss, approx_kl, clip_fraction) =
+        clipped_surrogate(&log_probs, &take(&batches.log_probs, ids), &take(&batches.advantages, ids), config.ppo.clip);
+    // The critic sees one state per environment: its minibatch is its own shuffled share of
+    // the rollout's env steps (no row repeated per agent).
+    let values = policy.value(&rows(&batches.state));
+    let value_loss = clipped_value_loss(
+        &values,
+        &rows(&batches.old_values),
+        &rows(&batches.targets),
+        config.ppo.value_clip,
+        config.ppo.huber_delta,
+    );
+    let entropy = entropy.mean(Kind::Float);
+    let mut loss = &policy_loss - &entropy * config.ppo.entropy_coef + &value_loss * config.ppo.value_coef;
+    if let Some(vq_total) = vq_total {
+        loss += vq_total;
+    }
+    opt.actor.zero_grad();
+    opt.critic.zero_grad();
+    if let Some(vq_opt) = opt.vq.as_mut() {
+        vq_opt.zero_grad();
+    }
+    loss.backward();
+    stats.grad_norm_actor += opt.actor.clip_and_step(config.ppo.max_grad_norm);
+    stats.grad_norm_critic += opt.critic.clip_and_step(config.ppo.max_grad_norm);
+    if joint_vq {
+        opt.vq.as_mut().expect("a VQ optimiser").clip_and_step(config.ppo.max_grad_norm);
+    }
+    stats.policy_loss += policy_loss.double_value(&[]);
+    stats.value_loss += value_loss.double_value(&[]);
+    stats.entropy += entropy.double_value(&[]);
+    stats.approx_kl += approx_kl;
+    stats.clip_fraction += clip_fraction;
+    Ok(())
+}
+
 /// One PPO update (and the VQGC update) on a rollout. `value_norm` is updated with the returns.
+/// In order: GAE and the critic's targets, the batches, every shuffle drawn, the PPO epochs
+/// (with the VQ module's own epochs after them or beside them), the means, the group measures.
 pub fn update(
     policy: &mut Policy,
     opt: &mut Optimisers,
@@ -186,7 +323,6 @@ pub fn update(
     value_norm: Option<&mut ValueNorm>,
     config: &TrainConfig,
 ) -> anyhow::Result<PpoStats> {
-    let (t, e, n) = (rollout.steps as i64, rollout.envs as i64, rollout.agents as i64);
     let (advantages, returns) = gae::gae(
         &rollout.rewards,
         &rollout.values,
@@ -197,9 +333,6 @@ pub fn update(
         config.ppo.gae_lambda as f32,
     );
     let explained_variance = explained_variance(&rollout.values, &returns);
-    // The rollout lies on the policy's device; what GAE computed on the host goes there once.
-    let device = rollout.obs.device();
-    let tensor = |v: &[f32]| Tensor::from_slice(v).to_device(device);
     let targets: Vec<f32> = match value_norm {
         Some(norm) => {
             norm.update(&returns);
@@ -207,33 +340,13 @@ pub fn update(
         }
         None => returns.clone(),
     };
-    // Per-env series broadcast to the env's agents: [T, E] -> [T, E * N].
-    let per_agent = |v: &[f32]| tensor(v).view([t, e]).repeat_interleave_self_int(n, 1, None);
-    let adv = per_agent(&advantages);
-    let adv = (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8);
-    // The critic's data, one row per env step: [T * E, ...].
-    let flat_state = rollout.state.flatten(0, 1);
-    let flat_targets = tensor(&targets);
-    let flat_old_values = tensor(&rollout.values_raw);
-    let env_rows = t * e;
-    let per_env_minibatch = env_rows / config.ppo.minibatches as i64;
-
-    let l = config.ppo.chunk_length as i64;
-    let c_obs = chunks(&rollout.obs, l);
-    let c_group = rollout.group.as_ref().map(|g| chunks(g, l));
-    let c_group_index = rollout.group_index.as_ref().map(|g| chunks(g, l));
-    let c_tokens = rollout.tokens.as_ref().map(|g| chunks(g, l));
-    let c_hidden = chunks(&rollout.hidden, l).select(0, 0);
-    let c_masks = chunks(&rollout.masks, l);
-    let c_actions = chunks(&rollout.actions, l);
-    let c_logp = chunks(&rollout.log_probs, l);
-    let c_adv = chunks(&adv, l);
-    let total_chunks = c_obs.size()[1];
-    let per_minibatch = total_chunks / config.ppo.minibatches as i64;
+    let batches = Batches::of(rollout, &advantages, &targets, config);
+    let device = rollout.obs.device();
+    let minibatches = config.ppo.minibatches;
 
     if let Some(vq) = policy.vq.as_mut() {
         let tokens = rollout.tokens.as_ref().expect("VQ variants record tokens").flatten(0, 1);
-        let rows_per_step = tokens.size()[0] / config.ppo.minibatches as i64;
+        let rows_per_step = tokens.size()[0] / minibatches as i64;
         vq.initialise_from(&tokens, rows_per_step);
     }
     let entries_before = policy.vq.as_ref().map(|vq| tch::no_grad(|| vq.entries().detach().copy()));
@@ -242,95 +355,45 @@ pub fn update(
     // two loops would draw them one after the other: the generator is process-wide, so this
     // keeps the draws the same whether the VQ epochs run after the PPO epochs or beside them.
     let ppo_orders: Vec<(Option<Tensor>, Option<Tensor>)> = (0..config.ppo.epochs)
-        .map(|_| {
-            (shuffled(total_chunks, config.ppo.minibatches, device), shuffled(env_rows, config.ppo.minibatches, device))
-        })
+        .map(|_| (shuffled(batches.chunks, minibatches, device), shuffled(batches.env_rows, minibatches, device)))
         .collect();
-    let vq_data = policy
-        .vq
-        .as_ref()
-        .filter(|_| !joint_vq)
-        .zip(rollout.tokens.as_ref())
-        .map(|(vq, tokens)| VqData::of(tokens, &rollout.masks, vq.settings.assignment_terms(), l, n));
+    let vq_data = policy.vq.as_ref().filter(|_| !joint_vq).zip(rollout.tokens.as_ref()).map(|(vq, tokens)| {
+        let (chunk, agents) = (config.ppo.chunk_length as i64, rollout.agents as i64);
+        VqData::of(tokens, &rollout.masks, vq.settings.assignment_terms(), chunk, agents)
+    });
     let vq_orders: Vec<Option<Tensor>> = match &vq_data {
-        Some(data) => (0..config.ppo.epochs).map(|_| shuffled(data.units(), config.ppo.minibatches, device)).collect(),
+        Some(data) => (0..config.ppo.epochs).map(|_| shuffled(data.units(), minibatches, device)).collect(),
         None => Vec::new(),
     };
 
+    // The PPO epochs; `before_step` is told each minibatch step's number before it is taken.
+    // Returns the steps taken.
     let ppo_epochs =
         |policy: &Policy, opt: &mut Optimisers, stats: &mut PpoStats, before_step: &mut dyn FnMut(usize)| {
-            let mut count = 0.0;
             let mut step = 0;
             for (order, env_order) in &ppo_orders {
-                for m in 0..config.ppo.minibatches as i64 {
+                for m in 0..minibatches as i64 {
                     before_step(step);
                     step += 1;
-                    let ids = order.as_ref().map(|o| o.narrow(0, m * per_minibatch, per_minibatch));
-                    let ids = ids.as_ref();
-                    let env_ids = env_order.as_ref().map(|o| o.narrow(0, m * per_env_minibatch, per_env_minibatch));
-                    let rows = |t: &Tensor| pick(t, 0, env_ids.as_ref());
-                    let mut vq_total = None;
-                    let group = match (&policy.vq, joint_vq) {
-                        (Some(vq), true) => {
-                            let tokens = take(c_tokens.as_ref().unwrap(), ids);
-                            let (steps, rows) = (tokens.size()[0], tokens.size()[1]);
-                            let flat = tokens.flatten(0, 1);
-                            let losses = vq.losses(&flat, None);
-                            stats.vq_restarts += vq.ema_step(&losses) as u64;
-                            record_vq(stats, &losses);
-                            vq_total = Some(losses.total);
-                            Some(vq.policy_embedding(&vq.forward(&flat), true).view([steps, rows, -1]))
-                        }
-                        _ => c_group.as_ref().map(|g| take(g, ids)),
-                    };
-                    let group_index = c_group_index.as_ref().map(|g| take(g, ids));
-                    let (log_probs, entropy) = policy.evaluate_chunk(
-                        &take(&c_obs, ids),
-                        group.as_ref(),
-                        group_index.as_ref(),
-                        &pick(&c_hidden, 0, ids),
-                        &take(&c_masks, ids),
-                        &take(&c_actions, ids),
-                        rollout.gcp_weight,
+                    let ids = order.as_ref().map(|o| o.narrow(0, m * batches.per_minibatch, batches.per_minibatch));
+                    let env_ids = env_order
+                        .as_ref()
+                        .map(|o| o.narrow(0, m * batches.per_env_minibatch, batches.per_env_minibatch));
+                    let gcp_weight = rollout.gcp_weight;
+                    minibatch_step(
+                        policy,
+                        opt,
+                        stats,
+                        &batches,
+                        ids.as_ref(),
+                        env_ids.as_ref(),
+                        joint_vq,
+                        gcp_weight,
+                        config,
                     )?;
-                    let (policy_loss, approx_kl, clip_fraction) =
-                        clipped_surrogate(&log_probs, &take(&c_logp, ids), &take(&c_adv, ids), config.ppo.clip);
-                    // The critic sees one state per environment: its minibatch is its own shuffled
-                    // share of the rollout's env steps (no row repeated per agent).
-                    let values = policy.value(&rows(&flat_state));
-                    let value_loss = clipped_value_loss(
-                        &values,
-                        &rows(&flat_old_values),
-                        &rows(&flat_targets),
-                        config.ppo.value_clip,
-                        config.ppo.huber_delta,
-                    );
-                    let entropy = entropy.mean(Kind::Float);
-                    let mut loss =
-                        &policy_loss - &entropy * config.ppo.entropy_coef + &value_loss * config.ppo.value_coef;
-                    if let Some(vq_total) = vq_total {
-                        loss += vq_total;
-                    }
-                    opt.actor.zero_grad();
-                    opt.critic.zero_grad();
-                    if let Some(vq_opt) = opt.vq.as_mut() {
-                        vq_opt.zero_grad();
-                    }
-                    loss.backward();
-                    stats.grad_norm_actor += opt.actor.clip_and_step(config.ppo.max_grad_norm);
-                    stats.grad_norm_critic += opt.critic.clip_and_step(config.ppo.max_grad_norm);
-                    if joint_vq {
-                        opt.vq.as_mut().unwrap().clip_and_step(config.ppo.max_grad_norm);
-                    }
-                    stats.policy_loss += policy_loss.double_value(&[]);
-                    stats.value_loss += value_loss.double_value(&[]);
-                    stats.entropy += entropy.double_value(&[]);
-                    stats.approx_kl += approx_kl;
-                    stats.clip_fraction += clip_fraction;
-                    count += 1.0;
                 }
             }
-            anyhow::Ok(count)
+            anyhow::Ok(step as f64)
         };
 
     let mut stats = PpoStats { explained_variance, ..Default::default() };
@@ -346,7 +409,7 @@ pub fn update(
         Some(tokens) if threads > 1 => {
             let vq = policy.vq.take().expect("VQ tokens come with a VQ module");
             let mut vq_opt = opt.vq.take().expect("a VQ optimiser");
-            let split = config.ppo.epochs * config.ppo.minibatches / 2;
+            let split = config.ppo.epochs * minibatches / 2;
             let (count, (vq_back, vq_opt_back, vq_stats)) = std::thread::scope(|scope| {
                 let mut beside = Some(scope.spawn(move || {
                     tch::set_num_threads(1);
@@ -380,6 +443,16 @@ pub fn update(
         }
         None => (ppo_epochs(policy, opt, &mut stats, &mut |_| {})?, None),
     };
+    average(&mut stats, count, vq_stats, joint_vq);
+    if let Some(before) = &entries_before {
+        measure_groups(policy, rollout, before, &mut stats, config);
+    }
+    Ok(stats)
+}
+
+/// The update's means: the PPO losses over its `count` minibatch steps, and the VQ module's
+/// from its own epochs (`vq_stats`) or, with `joint_vq`, over the PPO steps that summed them.
+fn average(stats: &mut PpoStats, count: f64, vq_stats: Option<PpoStats>, joint_vq: bool) {
     match vq_stats {
         Some(vq) => {
             stats.vq_loss = vq.vq_loss;
@@ -392,9 +465,8 @@ pub fn update(
             stats.vq_restarts = vq.vq_restarts;
             stats.vq_update_s = vq.vq_update_s;
         }
-        // With the VQ losses in the PPO loss, the PPO steps summed them.
         None if joint_vq => {
-            for v in vq_means(&mut stats) {
+            for v in vq_means(stats) {
                 *v /= count;
             }
         }
@@ -411,17 +483,27 @@ pub fn update(
     ] {
         *v /= count;
     }
-    if let (Some(vq), Some(tokens)) = (policy.vq.as_mut(), rollout.tokens.as_ref()) {
-        let index = rollout.group_index.as_ref().expect("VQ variants record indices");
-        if config.vq.restart_unused {
-            stats.vq_restarts += vq.restart_unused(index, &tokens.flatten(0, 1)) as u64;
-        }
-        vq.push_snapshot();
-        (stats.codebook_usage, stats.codebook_perplexity) = codebook_usage(index, vq.shape.entries);
-        let before = entries_before.as_ref().expect("taken with the VQ module");
-        stats.groups = Some(super::group_stats::of_update(vq, tokens, index, &rollout.masks, n, before));
+}
+
+/// After the epochs (VQ variants): unused entries restarted where asked, the codebook's
+/// snapshot kept for `L_P`, and what the rollout's groups and the codebook's move were
+/// (`entries_before`: the entries as the update found them).
+fn measure_groups(
+    policy: &mut Policy,
+    rollout: &Rollout,
+    entries_before: &Tensor,
+    stats: &mut PpoStats,
+    config: &TrainConfig,
+) {
+    let (Some(vq), Some(tokens)) = (policy.vq.as_mut(), rollout.tokens.as_ref()) else { return };
+    let index = rollout.group_index.as_ref().expect("VQ variants record indices");
+    if config.vq.restart_unused {
+        stats.vq_restarts += vq.restart_unused(index, &tokens.flatten(0, 1)) as u64;
     }
-    Ok(stats)
+    vq.push_snapshot();
+    (stats.codebook_usage, stats.codebook_perplexity) = codebook_usage(index, vq.shape.entries);
+    let agents = rollout.agents as i64;
+    stats.groups = Some(super::group_stats::of_update(vq, tokens, index, &rollout.masks, agents, entries_before));
 }
 
 /// The VQ losses an update averages over its steps.
