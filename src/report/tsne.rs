@@ -1,6 +1,9 @@
 //! The t-SNE map of group embeddings (the paper's figure), through the `bhtsne` crate's
 //! Barnes-Hut t-SNE. It starts from the PCA projection, scaled small as t-SNE's own
-//! initialisations are, so that a run's picture is the same every time it is drawn.
+//! initialisations are, so that a run's picture has the same layout every time it is drawn
+//! (not the same bytes: the crate's neighbour tree picks its vantage points from the system's
+//! entropy, and its parallel sums take their order from the threads, so the last digits of the
+//! coordinates differ between draws).
 
 use super::pca;
 
