@@ -129,7 +129,7 @@ fn vdn_learns_to_reach_the_landmark() {
 const Q_FAMILY_SETS: [&str; 4] = ["td_lambda=0.6", "rollout_length=25", "chunk_length=5", "update_threads=1"];
 
 /// With [`Q_FAMILY_SETS`] (measured at 200k steps, seeds 0-2: 99%, 100%, 100% solved, end steps
-/// 12.95, 12.03, 11.96; with one-step targets it had not learned by 175k: README, "VDN and
+/// 12.95, 12.03, 11.96; with one-step targets it had not learned by 175k: docs/results.md, "VDN and
 /// QMIX"). Its budget: this run's checkpoints, evaluated afterwards (100 sampled episodes),
 /// solved 11% at 90k, 35% at 100k, 62% at 120k, 99% at 140k and 100% at 150k (end step 13.24).
 /// Each later step costs more than an earlier one (shorter episodes, so more gradient steps): at

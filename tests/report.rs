@@ -1,5 +1,5 @@
 //! The evaluation harness: aggregation of hand-made run folders, what is left out and why,
-//! sweeps that complete an interrupted grid, real PNG files, and CSV columns as the README
+//! sweeps that complete an interrupted grid, real PNG files, and CSV columns as docs/outputs.md
 //! documents them.
 
 use std::os::unix::process::CommandExt;
@@ -387,13 +387,13 @@ fn a_signalled_sweep_stops_its_runs_at_their_last_update_and_resumes_them() {
     }
 }
 
-/// The column lists the README documents, by file name: the backticked list after the list item
-/// "- `FILE`" that defines the file.
+/// The column lists `docs/outputs.md` documents, by file name: the backticked list after the
+/// list item "- `FILE`" that defines the file.
 fn documented_columns(file: &str) -> Vec<String> {
-    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/outputs.md")).unwrap();
     let flat = readme.split_whitespace().collect::<Vec<_>>().join(" ");
     let item = format!("- `{file}`");
-    let at = flat.find(&item).unwrap_or_else(|| panic!("README does not document {file}"));
+    let at = flat.find(&item).unwrap_or_else(|| panic!("docs/outputs.md does not document {file}"));
     let rest = &flat[at + item.len()..];
     let start = rest.find('`').unwrap() + 1;
     let end = start + rest[start..].find('`').unwrap();
@@ -410,7 +410,7 @@ fn header(path: &Path) -> Vec<String> {
 }
 
 #[test]
-fn every_csv_has_the_columns_the_readme_documents() {
+fn every_csv_has_the_columns_the_docs_document() {
     let root = temp_dir("columns");
     let run = root.join("runs/dcn-2/cos/seed0");
     let (ok, text) = cos_grf(&[
@@ -464,7 +464,7 @@ fn every_csv_has_the_columns_the_readme_documents() {
             assert_eq!(documented[..2], actual[..], "{name}");
             continue;
         }
-        assert_eq!(documented, actual, "{name}: README and file disagree");
+        assert_eq!(documented, actual, "{name}: docs/outputs.md and file disagree");
     }
     let embeddings = header(&run.join("embeddings.csv"));
     assert_eq!(embeddings[..4], ["step", "env", "agent", "group"]);

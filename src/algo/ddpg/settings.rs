@@ -10,7 +10,7 @@ use crate::config::tables as check;
 #[serde(deny_unknown_fields, default)]
 pub struct DdpgSettings {
     /// Adam's learning rate for the actors and the critics: the reimplementations' 1e-3, not the
-    /// paper's 1e-2, which learned worse on ccn-2 (README, "MADDPG and MATD3").
+    /// paper's 1e-2, which learned worse on ccn-2 (`docs/results.md`, "MADDPG and MATD3").
     pub lr: f64,
     /// The particle-world papers' discount.
     pub gamma: f64,

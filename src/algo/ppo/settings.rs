@@ -53,7 +53,7 @@ pub struct PpoSettings {
     pub input_norm: bool,
     /// LayerNorm after every hidden layer of the GGP and the critic and on the GGP's GRU
     /// output, as marlbenchmark/on-policy's networks have. Off here; the `dcn-4` and 3vs1
-    /// scenarios turn it on, where both methods learned faster with it (README, "Learning results").
+    /// scenarios turn it on, where both methods learned faster with it (`docs/results.md`).
     pub layer_norm: bool,
 }
 
@@ -155,7 +155,7 @@ impl GgpSettings {
 #[serde(deny_unknown_fields, default)]
 pub struct CosSettings {
     /// `product` by default: measured on dcn-4, the mixture's group-only half made CoS worse
-    /// once the GCP joined (README, "Learning results").
+    /// once the GCP joined (`docs/results.md`).
     pub combine: Combine,
     /// Fraction of `total_steps` during which only the GGP acts (jump-start).
     pub jump: f64,
