@@ -126,3 +126,31 @@ fn every_reproduce_script_names_only_settings_that_exist() {
         assert!(stdout.lines().any(|l| l.starts_with("ok report")), "{name} reports nothing: {stdout}");
     }
 }
+
+/// Every file below `dir` whose name is `name`.
+fn files_named(dir: &Path, name: &str, found: &mut Vec<PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap().flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            files_named(&path, name, found);
+        } else if path.file_name().is_some_and(|n| n == name) {
+            found.push(path);
+        }
+    }
+}
+
+#[test]
+fn every_shipped_checkpoint_has_its_sha256_in_its_readme() {
+    use sha2::{Digest, Sha256};
+    let mut checkpoints = Vec::new();
+    files_named(&root().join("results/summaries"), "latest.safetensors", &mut checkpoints);
+    assert!(!checkpoints.is_empty(), "no shipped checkpoint: the README's evaluation needs one");
+    for tensors in checkpoints {
+        let run = tensors.parent().unwrap().parent().unwrap();
+        let digest: String =
+            Sha256::digest(std::fs::read(&tensors).unwrap()).iter().map(|b| format!("{b:02x}")).collect();
+        let readme = std::fs::read_to_string(run.join("README.md"))
+            .unwrap_or_else(|_| panic!("{}: a shipped checkpoint needs a README", run.display()));
+        assert!(readme.contains(&digest), "{}: its README does not give the SHA-256 {digest}", run.display());
+    }
+}
