@@ -163,7 +163,7 @@ fn rode_learns_to_reach_the_landmark() {
 /// evaluation only at the end) measured 78% solved, end step 13.31. The sweep of seeds 0-2 with
 /// evaluations every 100k (which draw from the same generator, so their runs differ from this
 /// one): 100% solved each at 300k, end steps 9.54, 10.22, 9.66
-/// (`results/summaries/ddpg-baselines/ccn-2-lr/`).
+/// (`results/cn/all/ddpg-baselines/ccn-2-lr/`).
 #[test]
 fn maddpg_learns_to_reach_the_landmark() {
     learns_on("ccn-2", Variant::Maddpg, 300_000, &["update_threads=1"]);

@@ -143,7 +143,9 @@ fn files_named(dir: &Path, name: &str, found: &mut Vec<PathBuf>) {
 fn every_shipped_checkpoint_has_its_sha256_in_its_readme() {
     use sha2::{Digest, Sha256};
     let mut checkpoints = Vec::new();
-    files_named(&root().join("results/summaries"), "latest.safetensors", &mut checkpoints);
+    for kind in ["cn", "grf"] {
+        files_named(&root().join("results").join(kind), "latest.safetensors", &mut checkpoints);
+    }
     assert!(!checkpoints.is_empty(), "no shipped checkpoint: the README's evaluation needs one");
     for tensors in checkpoints {
         let run = tensors.parent().unwrap().parent().unwrap();

@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
-# One part of the CN learning summary committed under results/summaries/cn-learning/NAME: the
+# One CN study committed under results/NAME (NAME = cn/SCENARIO/STUDY, or cn/all/STUDY): the
 # report of the run folders under DIRS (runs stopped early count, at their last evaluation): the
 # end-step tables with CoS against MAPPO, the curves, and the seed-0 CoS group pictures.
 #   scripts/bench/cn_summary.sh NAME DIR [DIR ...]
-#   e.g. scripts/bench/cn_summary.sh mixture results/grid/runs/dcn-4 results/grid/runs/ccn-4
+#   e.g. scripts/bench/cn_summary.sh cn/dcn-6/layer-norm-2m results/runs/dcn-6
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 name=$1; shift
 bin=target/release/cos-grf
-out=results/summaries/cn-learning/$name
+out=results/$name
 tmp=$(mktemp -d)
 "$bin" report "$@" --out "$tmp" --include-unfinished >/dev/null
 rm -rf "$out"

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Per-evaluation table of a scenario's runs: the mean end step and the solved share of every
 evaluation of every run, one row per evaluation step and one column per run, as Markdown (the
-tables in results/summaries/cn-learning/*/README.md).
+tables in results/cn/*/*/README.md).
 
     python3 scripts/bench/eval_table.py RUNS/SCENARIO [--variants cos,mappo] [--greedy]
 

@@ -174,7 +174,7 @@ pub struct VqSettings {
     /// encoder output of a randomly drawn history window (and its snapshots with it), so that
     /// the codebook cannot collapse onto one group for good. Off by default: on `dcn-4` it keeps
     /// 3-4 entries in use where CoS otherwise ends on one, but the end step at 1M did not move
-    /// measurably (`results/summaries/cn-learning/study-codebook-restart/`).
+    /// measurably (`results/cn/dcn-4/codebook-restart-1m/`).
     pub restart_unused: bool,
     /// Where quantisation happens (`raw`: the paper's; `sphere`: normalised, see [`VqSpace`]).
     pub space: VqSpace,
