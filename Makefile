@@ -1,5 +1,5 @@
 # cos-grf: `make train` trains 3vs1 on the defaults, `make test` runs every check.
-# Both install what is missing first (scripts/setup.sh) and are quick when nothing is.
+# Both install what is missing first (scripts/setup/setup.sh) and are quick when nothing is.
 SHELL := /bin/bash
 # .cargo/config.toml points every cargo command at the venv's libtorch and Python.
 unexport LIBTORCH_USE_PYTORCH
@@ -9,7 +9,7 @@ BIN := target/release/cos-grf
 .PHONY: setup build test train bench-venv bench-cn ray-venv
 
 setup:
-	@bash scripts/setup.sh
+	@bash scripts/setup/setup.sh
 
 build: setup
 	$(CARGO) build --release --locked
@@ -27,11 +27,11 @@ train: build
 
 # Ray, for `sweep --ray` and its test, in a venv of its own (a cluster's nodes need it; cos-grf does not).
 ray-venv:
-	@bash scripts/setup-ray.sh
+	@bash scripts/setup/ray.sh
 
 # The benchmark peers live in their own venv (several GB: a full PyTorch for VMAS).
 bench-venv:
-	@bash scripts/setup-bench.sh
+	@bash scripts/setup/bench.sh
 
 bench-cn: build bench-venv
 	$(BIN) bench cn --peers .venv-bench/bin/python --csv results/bench/cn-throughput.csv

@@ -2,7 +2,7 @@
 //!
 //! libtorch keeps its CUDA backend in `libtorch_cuda.so`. Nothing in this binary refers to that
 //! library by symbol, so the linker leaves it out, and in the lean CPU install
-//! (`scripts/setup.sh`) it could not load anyway: cuBLAS, cuDNN and the rest are not there. So
+//! (`scripts/setup/setup.sh`) it could not load anyway: cuBLAS, cuDNN and the rest are not there. So
 //! the binary links the CPU library alone and loads the CUDA one here, at run time, the first
 //! time a device other than `cpu` is asked for. libtorch decides once per process whether it
 //! has a CUDA backend, the first time anything asks (seeding does), so a command resolves its

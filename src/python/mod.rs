@@ -18,7 +18,7 @@ use pyo3::{ffi, prelude::*, types::PyModule};
 pub mod engine;
 
 /// The set-up command named whenever the venv is missing or broken.
-pub const SETUP_HINT: &str = "run `make setup` (scripts/setup.sh) in the cos-grf checkout";
+pub const SETUP_HINT: &str = "run `make setup` (scripts/setup/setup.sh) in the cos-grf checkout";
 
 /// The bridge module, embedded so that the binary runs from anywhere.
 const BRIDGE_SOURCE: &CStr =

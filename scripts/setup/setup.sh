@@ -7,7 +7,7 @@
 # well under a second. Delete .venv (or change the pins) to reinstall.
 set -euo pipefail
 
-root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 venv="$root/.venv"
 constraints="$root/python_bridge/constraints.txt"
 requirements="$root/python_bridge/requirements.txt"

@@ -11,7 +11,7 @@ of its agents are in a crowd: three or more agents within twice the radius of th
 jostling at its edge (an "empty" landmark with three agents at 0.11-0.13 around it is a crowd
 that pushes itself out, not an agent that stops short).
 
-usage: python3 scripts/bench/idle_agents.py TRACE_DIR [TRACE_DIR ...]
+usage: python3 scripts/analysis/idle_agents.py TRACE_DIR [TRACE_DIR ...]
 """
 import collections
 import csv

@@ -1,5 +1,5 @@
 """Per update of each CoS run: codebook usage and perplexity, and entropy, from its train.csv.
-Usage: python3 scripts/bench/codebook_trace.py NAME=RUN_DIR ... > codebook_per_update.csv"""
+Usage: python3 scripts/analysis/codebook_trace.py NAME=RUN_DIR ... > codebook_per_update.csv"""
 import csv, sys
 out = csv.writer(sys.stdout)
 out.writerow(["run", "step", "codebook_usage", "codebook_perplexity", "entropy"])

@@ -2,7 +2,7 @@
 for comparisons `cos-grf report` does not make itself (one method with and without an option).
 Since f8641b0 the report's own CoS-against-MAPPO interval is the same computation.
 
-Usage: .venv/bin/python scripts/bench/welch.py LABEL_A SIDE_A LABEL_B SIDE_B [STEP]
+Usage: .venv/bin/python scripts/analysis/welch.py LABEL_A SIDE_A LABEL_B SIDE_B [STEP]
 SIDE: a glob of runs' eval.csv files ('DIR/cos/seed*/eval.csv'), or stats:MEAN,STD,N for a cell
 known only by a report's summary (end_steps.csv: the mean and the population std of N seeds).
 STEP: the evaluation row to take (default: each run's last row)."""

@@ -3,7 +3,7 @@
 evaluation of every run, one row per evaluation step and one column per run, as Markdown (the
 tables in results/cn/*/*/README.md).
 
-    python3 scripts/bench/eval_table.py RUNS/SCENARIO [--variants cos,mappo] [--greedy]
+    python3 scripts/analysis/eval_table.py RUNS/SCENARIO [--variants cos,mappo] [--greedy]
 
 RUNS/SCENARIO holds VARIANT/seedS/eval.csv (what `cos-grf sweep` and `train` write). Steps are
 rounded to the nearest 100k (an evaluation falls on the first update past its interval). Sampled

@@ -2,8 +2,8 @@
 # One CN study committed under results/NAME (NAME = cn/SCENARIO/STUDY, or cn/all/STUDY): the
 # report of the run folders under DIRS (runs stopped early count, at their last evaluation): the
 # end-step tables with CoS against MAPPO, the curves, and the seed-0 CoS group pictures.
-#   scripts/bench/cn_summary.sh NAME DIR [DIR ...]
-#   e.g. scripts/bench/cn_summary.sh cn/dcn-6/layer-norm-2m results/runs/dcn-6
+#   scripts/analysis/cn_summary.sh NAME DIR [DIR ...]
+#   e.g. scripts/analysis/cn_summary.sh cn/dcn-6/layer-norm-2m results/runs/dcn-6
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 name=$1; shift

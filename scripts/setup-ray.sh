@@ -1,8 +1,0 @@
-#!/usr/bin/env bash
-# Creates .venv-ray with Ray (scripts/ray-requirements.txt), if missing: what a cluster node needs
-# to run `ray start`, and what the `sweep --ray` test starts its local cluster with. cos-grf itself
-# never imports it (the sweep talks to Ray's REST API).
-set -euo pipefail
-root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
-exec bash "$root/scripts/optional-venv.sh" "$root/.venv-ray" "$root/scripts/ray-requirements.txt" \
-  "Ray (about 400 MB, a few minutes the first time)" ray --version
