@@ -156,3 +156,33 @@ fn every_shipped_checkpoint_has_its_sha256_in_its_readme() {
         assert!(readme.contains(&digest), "{}: its README does not give the SHA-256 {digest}", run.display());
     }
 }
+
+#[test]
+fn every_result_links_to_a_folder_whose_readme_has_its_commands() {
+    let page = std::fs::read_to_string(root().join("docs/results.md")).unwrap();
+    let mut linked = 0;
+    for link in page.split("](../results/").skip(1) {
+        let target = link.split([')', '#']).next().unwrap();
+        let path = root().join("results").join(target);
+        let readme = if path.is_dir() { path.join("README.md") } else { path.clone() };
+        let text = std::fs::read_to_string(&readme)
+            .unwrap_or_else(|_| panic!("docs/results.md links to results/{target}, which has no README"));
+        assert!(
+            text.contains("cos-grf ") || text.contains("scripts/"),
+            "results/{target}: its README gives no command"
+        );
+        linked += 1;
+    }
+    assert!(linked >= 20, "docs/results.md links to {linked} folders");
+    // The commands there run from a checkout anywhere: no path of the machine they were made on.
+    let mut readmes = Vec::new();
+    for kind in ["cn", "grf"] {
+        files_named(&root().join("results").join(kind), "README.md", &mut readmes);
+    }
+    for readme in readmes {
+        let text = std::fs::read_to_string(&readme).unwrap();
+        for local in ["/work/", "/tmp/", "/root/", "/home/"] {
+            assert!(!text.contains(local), "{}: names {local}, a path of one machine", readme.display());
+        }
+    }
+}

@@ -40,7 +40,7 @@ impl GruCell {
     ///
     /// The steps come out of `x` by one `unbind`, not one `select` a step: a select's gradient
     /// is a zero tensor of the size of all of `x`, so a select per step makes the backward pass
-    /// quadratic in `L` (a 400-step GRF episode took 1.6 s of backward that way).
+    /// quadratic in `L`.
     pub fn unroll(&self, x: &Tensor, h0: &Tensor, masks: Option<&Tensor>) -> (Tensor, Vec<Tensor>) {
         let masks = masks.map(|m| m.unsqueeze(-1).unbind(0));
         let mut h = h0.shallow_clone();

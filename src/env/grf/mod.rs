@@ -73,8 +73,7 @@ impl Placement {
     /// The default: four workers per core (at most one per environment). A worker steps its
     /// environments one after another and an engine reset costs 5 to 10 steps; with several
     /// workers per core some are always ready to run while others wait for their next actions
-    /// (the runner acts on the ones that have answered). Measured on 3vs1 with 32 environments
-    /// on 2 cores, driven asynchronously: 8 workers of 4 at 0.85 of 2 free-running plain loops.
+    /// (the runner acts on the ones that have answered); `docs/benchmarks.md` has the figures.
     pub fn oversubscribed(options: PoolOptions) -> Placement {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         Placement::Workers { workers: 4 * cores, options }
