@@ -129,13 +129,14 @@ fn aggregation_gives_exact_statistics_and_reports_what_it_leaves_out() {
     // CoS against MAPPO: end steps 20, 22, 24 against 21, 23. Welch: se^2 = 4/3 + 2/2 = 7/3,
     // df = (7/3)^2 / ((4/3)^2 / 2 + 1) = 2.88, so t(2.88) = 3.2572 (scipy.stats.t.ppf(0.975,
     // 2.8823529411764715) = 3.257208125478903; a table's row t(2) = 4.303 would be wider); the difference is 0.
-    let comparisons = report::compare::cos_against_mappo(&aggregate, None);
+    let comparisons = report::compare::comparisons(&aggregate, None);
     let end = comparisons.iter().find(|c| c.metric == "end step").expect("an end-step comparison");
+    assert_eq!((end.a.as_str(), end.b.as_str()), ("cos", "mappo"));
     let df = (7.0f64 / 3.0).powi(2) / ((4.0f64 / 3.0).powi(2) / 2.0 + 1.0);
     assert!(end.difference.abs() < 1e-12 && (end.df.unwrap() - df).abs() < 1e-9, "{end:?}");
     assert!((end.high - 3.257_208_125_478_903 * (7.0f64 / 3.0).sqrt()).abs() < 1e-9, "{end:?}");
     assert!(
-        md.contains("| dcn-4 | end step | 22.000 (n=3) | 22.000 (n=2) | +0.000 |")
+        md.contains("| dcn-4 | cos | mappo | end step | 22.000 (n=3) | 22.000 (n=2) | +0.000 |")
             && md.contains("no difference shown"),
         "{md}"
     );
@@ -223,8 +224,18 @@ fn with_vs_every_table_names_the_cells_value_of_the_key() {
     let md = std::fs::read_to_string(out.join("end_steps.md")).unwrap();
     for lr in ["0.0007", "0.001"] {
         let cell = format!("dcn-4 (actor_lr = {lr})");
-        assert!(md.contains(&format!("| {cell} | end step | 20.500 (n=2) | 22.500 (n=2) | -2.000 |")), "{md}");
+        assert!(
+            md.contains(&format!("| {cell} | cos | mappo | end step | 20.500 (n=2) | 22.500 (n=2) | -2.000 |")),
+            "{md}"
+        );
         assert!(md.contains(&format!("| {cell} | cos | 19.8 |")), "{md}");
+    }
+    // Within each variant, every value of the key against the smallest (an option's effect).
+    for variant in ["cos", "mappo"] {
+        let (high, low) = (format!("{variant} (actor_lr = 0.001)"), format!("{variant} (actor_lr = 0.0007)"));
+        let mean = if variant == "cos" { "20.500" } else { "22.500" };
+        let row = format!("| dcn-4 | {high} | {low} | end step | {mean} (n=2) | {mean} (n=2) | +0.000 |");
+        assert!(md.contains(&row), "{row}\n{md}");
     }
     let csv = std::fs::read_to_string(out.join("comparison.csv")).unwrap();
     assert!(csv.contains("\ndcn-4 (actor_lr = 0.001),end step,cos,mappo,2,2,"), "{csv}");

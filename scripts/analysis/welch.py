@@ -1,6 +1,8 @@
-"""Welch's t interval (scipy) of the difference of two sets of runs' final evaluation end steps,
-for comparisons `cos-grf report` does not make itself (one method with and without an option).
-Since f8641b0 the report's own CoS-against-MAPPO interval is the same computation.
+"""Welch's t interval (scipy) of the difference of two sets of runs' end steps, for the
+comparisons `cos-grf report` cannot make from run folders: a cell known only by a report's
+summary (stats:MEAN,STD,N) or an evaluation before each run's last (STEP). Every pair of
+variants of a scenario, and every `--vs` value within a variant, the report compares itself
+(its comparison.csv, the same computation).
 
 Usage: .venv/bin/python scripts/analysis/welch.py LABEL_A SIDE_A LABEL_B SIDE_B [STEP]
 SIDE: a glob of runs' eval.csv files ('DIR/cos/seed*/eval.csv'), or stats:MEAN,STD,N for a cell

@@ -1,6 +1,7 @@
-//! CoS against MAPPO in numbers a claim can rest on: the difference of the cells' means with a
-//! 95% Welch confidence interval (unequal variances, Welch–Satterthwaite degrees of freedom), and
-//! the first evaluation at which each run reached the paper's figure.
+//! Comparisons a claim can rest on: the difference of two cells' means with a 95% Welch
+//! confidence interval (unequal variances, Welch–Satterthwaite degrees of freedom), for every
+//! pair of variants of a scenario and, with `--vs`, for every value of the key against the first
+//! within a variant; and the first evaluation at which each run reached the paper's figure.
 
 use std::fmt::Write as _;
 
@@ -53,26 +54,64 @@ pub fn welch(a: &[f64], b: &[f64]) -> Option<(f64, f64, Option<f64>)> {
 const METRICS: [(&str, super::Metric); 3] =
     [("end step", |e| e.end_step_mean), ("return", |e| e.return_mean), ("success rate", |e| e.success_rate)];
 
-/// CoS against MAPPO in every scenario (and `--vs` value, named by `vs`) that has both.
-pub fn cos_against_mappo(aggregate: &Aggregate, vs: Option<&str>) -> Vec<Comparison> {
-    let find = |c: &Cell, variant: &str| {
-        aggregate.cells.iter().position(|o| o.scenario == c.scenario && o.vs == c.vs && o.variant == variant)
+/// The order variants are compared in: `a` is the earlier of a pair (CoS before MAPPO before
+/// the ablations and the baselines), so that CoS against MAPPO reads `cos - mappo`.
+fn variant_rank(variant: &str) -> usize {
+    use clap::ValueEnum;
+    crate::config::Variant::value_variants().iter().position(|v| v.name() == variant).unwrap_or(usize::MAX)
+}
+
+/// Every comparison the runs allow: within each scenario (and `--vs` value, named by `vs`) every
+/// pair of variants, the earlier first (CoS against MAPPO, CoS against its ablations, ...); and
+/// with `vs`, within each scenario and variant every value of the key against the smallest.
+pub fn comparisons(aggregate: &Aggregate, vs: Option<&str>) -> Vec<Comparison> {
+    let cells = &aggregate.cells;
+    let mut order: Vec<usize> = (0..cells.len()).collect();
+    order.sort_by(|&i, &j| {
+        let (a, b) = (&cells[i], &cells[j]);
+        (&a.scenario, a.vs.map(f64::to_bits), variant_rank(&a.variant)).cmp(&(
+            &b.scenario,
+            b.vs.map(f64::to_bits),
+            variant_rank(&b.variant),
+        ))
+    });
+    let mut pairs: Vec<(usize, usize, String, String, String)> = Vec::new();
+    for (n, &i) in order.iter().enumerate() {
+        for &j in &order[n + 1..] {
+            let (a, b) = (&cells[i], &cells[j]);
+            if a.scenario == b.scenario && a.vs == b.vs {
+                pairs.push((i, j, cell_name(a, vs), a.variant.clone(), b.variant.clone()));
+            }
+        }
+    }
+    if let Some(key) = vs {
+        for &i in &order {
+            let same = |k: &usize| cells[*k].scenario == cells[i].scenario && cells[*k].variant == cells[i].variant;
+            let smallest = order
+                .iter()
+                .copied()
+                .filter(same)
+                .min_by(|&x, &y| cells[x].vs.partial_cmp(&cells[y].vs).unwrap_or(std::cmp::Ordering::Equal));
+            let Some(base) = smallest.filter(|&base| base != i) else { continue };
+            let (a, b) = (&cells[i], &cells[base]);
+            let named = |c: &Cell| format!("{} ({key} = {})", c.variant, c.vs.unwrap_or(f64::NAN));
+            pairs.push((i, base, a.scenario.clone(), named(a), named(b)));
+        }
+    }
+    let finals = |k: usize, f: super::Metric| -> Vec<f64> {
+        aggregate.members[k].iter().filter_map(|r| r.evals.last().map(f)).collect()
     };
     let mut out = Vec::new();
-    for cell in aggregate.cells.iter().filter(|c| c.variant == "cos") {
-        let (Some(a), Some(b)) = (find(cell, "cos"), find(cell, "mappo")) else { continue };
-        let finals = |k: usize, f: super::Metric| -> Vec<f64> {
-            aggregate.members[k].iter().filter_map(|r| r.evals.last().map(f)).collect()
-        };
+    for (i, j, scenario, name_a, name_b) in pairs {
         for (metric, f) in METRICS {
-            let (xa, xb) = (finals(a, f), finals(b, f));
+            let (xa, xb) = (finals(i, f), finals(j, f));
             let Some((difference, half, df)) = welch(&xa, &xb) else { continue };
             let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
             out.push(Comparison {
-                scenario: cell_name(cell, vs),
+                scenario: scenario.clone(),
                 metric: metric.to_string(),
-                a: "cos".into(),
-                b: "mappo".into(),
+                a: name_a.clone(),
+                b: name_b.clone(),
                 runs_a: xa.len(),
                 runs_b: xb.len(),
                 mean_a: mean(&xa),
@@ -88,13 +127,13 @@ pub fn cos_against_mappo(aggregate: &Aggregate, vs: Option<&str>) -> Vec<Compari
 }
 
 /// What an interval says of "a beats b" (fewer end steps, more return or success).
-fn verdict(c: &Comparison) -> &'static str {
+fn verdict(c: &Comparison) -> String {
     let better_is_lower = c.metric == "end step";
     let (a_better, b_better) = if better_is_lower { (c.high < 0.0, c.low > 0.0) } else { (c.low > 0.0, c.high < 0.0) };
     match (a_better, b_better) {
-        (true, _) => "cos better",
-        (_, true) => "mappo better",
-        _ => "no difference shown",
+        (true, _) => format!("{} better", c.a),
+        (_, true) => format!("{} better", c.b),
+        _ => "no difference shown".to_string(),
     }
 }
 
@@ -103,14 +142,15 @@ pub fn markdown(comparisons: &[Comparison]) -> String {
     if comparisons.is_empty() {
         return String::new();
     }
-    let mut text = String::from("\n## CoS against MAPPO (difference of the means, 95% Welch interval)\n\n");
-    text +=
-        "| scenario | metric | cos | mappo | cos - mappo | 95% interval | verdict |\n|---|---|---|---|---|---|---|\n";
+    let mut text = String::from("\n## Comparisons (a - b: the difference of the means, 95% Welch interval)\n\n");
+    text += "| scenario | a | b | metric | a | b | a - b | 95% interval | verdict |\n|---|---|---|---|---|---|---|---|---|\n";
     for c in comparisons {
         let _ = writeln!(
             text,
-            "| {} | {} | {:.3} (n={}) | {:.3} (n={}) | {:+.3} | [{:+.3}, {:+.3}] | {} |",
+            "| {} | {} | {} | {} | {:.3} (n={}) | {:.3} (n={}) | {:+.3} | [{:+.3}, {:+.3}] | {} |",
             c.scenario,
+            c.a,
+            c.b,
             c.metric,
             c.mean_a,
             c.runs_a,

@@ -19,7 +19,8 @@
 //!   win rate on GRF), then what was left out and why, then CoS against MAPPO and the first
 //!   evaluation at which each run reached the paper's end step (see [`compare`]);
 //! - `comparison.csv`: `scenario, metric, a, b, runs_a, runs_b, mean_a, mean_b, difference, low,
-//!   high, df`: cos - mappo of each metric's final values with its 95% Welch interval;
+//!   high, df`: `a - b` of each metric's final values with its 95% Welch interval, for every pair
+//!   of variants of a scenario and, with `--vs`, every value of the key against the smallest;
 //! - `curves_SCENARIO_end_step.png`, `curves_SCENARIO_return.png` (and `_win_rate` on GRF):
 //!   the evaluation curves, mean across seeds with a 95% confidence band (Student t);
 //! - `vs_KEY_SCENARIO.png` with `--vs KEY`;
@@ -443,7 +444,7 @@ pub fn write(
     let table = out.join("end_steps.csv");
     write_csv(&table, &aggregate.cells)?;
     written.push(table);
-    let comparisons = compare::cos_against_mappo(&aggregate, vs);
+    let comparisons = compare::comparisons(&aggregate, vs);
     if !comparisons.is_empty() {
         let path = out.join("comparison.csv");
         write_csv(&path, &comparisons)?;
