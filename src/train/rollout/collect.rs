@@ -12,7 +12,12 @@ use crate::env::{EpisodeStats, VecEnv};
 use crate::nn::value_norm::ValueNorm;
 
 impl<E: VecEnv> Runner<E> {
-    /// Collects `steps` steps with sampled actions.
+    /// Collects `steps` steps with sampled actions, without gradients. Each part of the batch
+    /// steps on its own: as soon as it has answered, the policy acts on it (with every other part
+    /// that has answered by then) and it steps again, until every environment has taken `steps`
+    /// steps. Each step is stored at its own place `[t, e]`, so the rollout is the same whatever
+    /// order the parts answer in, and, since the actions come from noise drawn for the whole
+    /// rollout at the start, so are the actions.
     pub fn collect(
         &mut self,
         policy: &dyn Actor,
@@ -21,22 +26,7 @@ impl<E: VecEnv> Runner<E> {
         value_norm: Option<&ValueNorm>,
         bootstrap_truncated: bool,
     ) -> Result<(Rollout, Vec<EpisodeStats>)> {
-        tch::no_grad(|| self.collect_inner(policy, steps, acting, value_norm, bootstrap_truncated))
-    }
-
-    /// Each part of the batch steps on its own: as soon as it has answered, the policy acts on it
-    /// (with every other part that has answered by then) and it steps again, until every
-    /// environment has taken `steps` steps. Each step is stored at its own place `[t, e]`, so
-    /// the rollout is the same whatever order the parts answer in, and, since the actions come
-    /// from noise drawn for the whole rollout at the start, so are the actions.
-    fn collect_inner(
-        &mut self,
-        policy: &dyn Actor,
-        steps: usize,
-        acting: Acting,
-        value_norm: Option<&ValueNorm>,
-        bootstrap_truncated: bool,
-    ) -> Result<(Rollout, Vec<EpisodeStats>)> {
+        let _no_grad = tch::no_grad_guard();
         let envs = self.env.num_envs();
         let n = self.info.n_agents;
         let denorm =
