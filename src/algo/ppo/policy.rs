@@ -52,8 +52,8 @@ pub struct Policy {
     /// What the VQGC's history tokens hold of the observation, and the agents per environment
     /// (the intention features are per agent of an environment).
     history: Option<VqToken>,
+    history_width: Option<i64>,
     n_agents: usize,
-    obs_dim: usize,
 }
 
 /// One history token: what the encoder reads of the observation (the observation itself, or
@@ -140,8 +140,8 @@ impl Policy {
             discrete,
             device: root.device(),
             history: variant.uses_vq().then_some(config.vq.token),
+            history_width: variant.uses_vq().then(|| observed_width(info, config.vq.token)),
             n_agents: info.n_agents,
-            obs_dim: info.obs_dim,
         }
     }
 
@@ -322,10 +322,7 @@ impl Actor for Policy {
     }
 
     fn history_width(&self) -> Option<i64> {
-        self.history.map(|token| match token {
-            VqToken::Observation => self.obs_dim as i64,
-            VqToken::Intention => super::intention::width(self.n_agents),
-        })
+        self.history_width
     }
 
     fn history_features(&self, obs: &Tensor) -> Tensor {
