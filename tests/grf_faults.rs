@@ -21,8 +21,13 @@ fn fresh_dir(name: &str) -> PathBuf {
     dir
 }
 
-/// 3vs1 on two environments in one (fake) worker: 40 steps an update, `updates` updates.
-fn args(dir: &Path, updates: u64) -> Vec<String> {
+/// The two ways the PPO family collects: each promise below holds for both.
+const COLLECT: [&str; 2] = ["serial", "overlap"];
+
+/// 3vs1 on two environments in one (fake) worker: 40 steps an update, `updates` updates,
+/// collecting `collect`ly.
+fn args(dir: &Path, updates: u64, collect: &str) -> Vec<String> {
+    let collect = format!("ppo.collect={collect}");
     let sets = [
         "num_envs=2",
         "workers=1",
@@ -33,6 +38,7 @@ fn args(dir: &Path, updates: u64) -> Vec<String> {
         "eval_episodes=2",
         "checkpoint_interval=1",
         "update_threads=1",
+        &collect,
     ];
     let mut args: Vec<String> =
         ["train", "3vs1", "--variant", "mappo", "--quiet"].iter().map(|s| s.to_string()).collect();
@@ -58,8 +64,8 @@ fn command(dir: &Path, mode: &str, good_steps: usize) -> Command {
     command
 }
 
-fn run(dir: &Path, mode: &str, good_steps: usize, updates: u64) -> Output {
-    command(dir, mode, good_steps).args(args(dir, updates)).output().unwrap()
+fn run(dir: &Path, mode: &str, good_steps: usize, updates: u64, collect: &str) -> Output {
+    command(dir, mode, good_steps).args(args(dir, updates, collect)).output().unwrap()
 }
 
 fn text(bytes: &[u8]) -> String {
@@ -76,12 +82,13 @@ fn last(dir: &Path, column: &str) -> String {
 
 #[test]
 fn a_worker_that_misbehaves_once_is_replaced_and_the_run_says_so() {
-    for mode in ["bad-tag", "wrong-sizes", "partial-hang"] {
-        let dir = fresh_dir(mode);
-        let out = run(&dir, mode, 5, 3);
-        assert!(out.status.success(), "{mode}: {}", text(&out.stderr));
-        assert_eq!(last(&dir, "worker_restarts"), "1", "{mode}");
-        assert_eq!(last(&dir, "dropped_episodes"), "2", "{mode}: the worker's two environments");
+    for (mode, collect) in ["bad-tag", "wrong-sizes", "partial-hang"].into_iter().flat_map(|m| COLLECT.map(|c| (m, c)))
+    {
+        let dir = fresh_dir(&format!("{mode}-{collect}"));
+        let out = run(&dir, mode, 5, 3, collect);
+        assert!(out.status.success(), "{mode}, {collect}: {}", text(&out.stderr));
+        assert_eq!(last(&dir, "worker_restarts"), "1", "{mode}, {collect}");
+        assert_eq!(last(&dir, "dropped_episodes"), "2", "{mode}, {collect}: the worker's two environments");
         let log = std::fs::read_to_string(dir.join("run/workers.log")).unwrap();
         assert!(log.contains(&format!("misbehaving ({mode})")), "{mode}: the worker's stderr is in workers.log");
         std::fs::remove_dir_all(&dir).unwrap();
@@ -90,24 +97,28 @@ fn a_worker_that_misbehaves_once_is_replaced_and_the_run_says_so() {
 
 #[test]
 fn a_worker_that_keeps_failing_stops_the_run_with_its_checkpoint_and_last_words() {
-    let dir = fresh_dir("crash");
-    // One whole update (20 steps), then a crash at every step, replacement after replacement.
-    let out = run(&dir, "crash", 25, 3);
-    let said = text(&out.stderr);
-    assert!(!out.status.success());
-    assert!(said.contains("worker 0 was lost 5 times in a row"), "{said}");
-    assert!(said.contains("its last stderr lines") && said.contains("misbehaving (crash)"), "{said}");
-    assert!(said.contains("its checkpoint written") && said.contains("cos-grf train --resume"), "{said}");
-    let meta = cos_grf::train::checkpoint::load_meta(&dir.join("run")).unwrap();
-    assert_eq!((meta.update, meta.step, meta.finished), (1, 40, false));
-    assert_eq!(common::csv_rows(&dir.join("run/train.csv")).len(), 1);
-    std::fs::remove_dir_all(&dir).unwrap();
+    for collect in COLLECT {
+        let dir = fresh_dir(&format!("crash-{collect}"));
+        // One whole update (20 steps), then a crash at every step, replacement after
+        // replacement: serially while collecting the second rollout, overlapping while
+        // collecting it beside the first update, which is then logged and checkpointed.
+        let out = run(&dir, "crash", 25, 3, collect);
+        let said = text(&out.stderr);
+        assert!(!out.status.success());
+        assert!(said.contains("worker 0 was lost 5 times in a row"), "{collect}: {said}");
+        assert!(said.contains("its last stderr lines") && said.contains("misbehaving (crash)"), "{said}");
+        assert!(said.contains("its checkpoint written") && said.contains("cos-grf train --resume"), "{said}");
+        let meta = cos_grf::train::checkpoint::load_meta(&dir.join("run")).unwrap();
+        assert_eq!((meta.update, meta.step, meta.finished), (1, 40, false), "{collect}");
+        assert_eq!(common::csv_rows(&dir.join("run/train.csv")).len(), 1, "{collect}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
 
 #[test]
 fn a_worker_that_exits_at_start_is_an_error_that_says_so() {
     let dir = fresh_dir("exit");
-    let out = run(&dir, "exit-at-start", 0, 1);
+    let out = run(&dir, "exit-at-start", 0, 1, "serial");
     let said = text(&out.stderr);
     assert!(!out.status.success());
     assert!(said.contains("failed to start") && said.contains("exiting at start"), "{said}");
@@ -118,26 +129,29 @@ fn a_worker_that_exits_at_start_is_an_error_that_says_so() {
 /// trainer replaces none of them and writes the checkpoint of its last finished update.
 #[test]
 fn sigterm_to_the_process_group_stops_in_time_without_replacing_workers() {
-    let dir = fresh_dir("sigterm");
-    let mut command = command(&dir, "good", 0);
-    command.env("FAKE_WORKER_DELAY", "0.02");
-    let args = args(&dir, 1000);
-    let run = dir.join("run");
-    let started = Instant::now();
-    let (out, children) = common::command_then_signal(command, &args, &run, 2, libc::SIGTERM, Duration::from_secs(60));
-    let said = text(&out.stderr);
-    assert_eq!(out.status.code(), Some(143), "{said}");
-    assert!(said.contains("stopped by SIGTERM"), "{said}");
-    assert!(started.elapsed() < Duration::from_secs(60));
-    let rows = common::csv_rows(&run.join("train.csv"));
-    let meta = cos_grf::train::checkpoint::load_meta(&run).unwrap();
-    assert_eq!(meta.step.to_string(), rows.last().unwrap()[0], "the checkpoint is of the last row");
-    assert_eq!(last(&dir, "worker_restarts"), "0");
-    assert!(children.iter().all(|&pid| !common::alive(pid)), "no worker outlives the run");
-    // Every worker that ever started says so in workers.log: the one of the batch, no other.
-    let log = std::fs::read_to_string(run.join("workers.log")).unwrap();
-    assert_eq!(log.matches(": started").count(), 1, "a worker was replaced after the stop:\n{log}");
-    std::fs::remove_dir_all(&dir).unwrap();
+    for collect in COLLECT {
+        let dir = fresh_dir(&format!("sigterm-{collect}"));
+        let mut command = command(&dir, "good", 0);
+        command.env("FAKE_WORKER_DELAY", "0.02");
+        let args = args(&dir, 1000, collect);
+        let run = dir.join("run");
+        let started = Instant::now();
+        let (out, children) =
+            common::command_then_signal(command, &args, &run, 2, libc::SIGTERM, Duration::from_secs(60));
+        let said = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(143), "{collect}: {said}");
+        assert!(said.contains("stopped by SIGTERM"), "{said}");
+        assert!(started.elapsed() < Duration::from_secs(60));
+        let rows = common::csv_rows(&run.join("train.csv"));
+        let meta = cos_grf::train::checkpoint::load_meta(&run).unwrap();
+        assert_eq!(meta.step.to_string(), rows.last().unwrap()[0], "{collect}: the checkpoint is of the last row");
+        assert_eq!(last(&dir, "worker_restarts"), "0", "{collect}");
+        assert!(children.iter().all(|&pid| !common::alive(pid)), "no worker outlives the run");
+        // Every worker that ever started says so in workers.log: the one of the batch, no other.
+        let log = std::fs::read_to_string(run.join("workers.log")).unwrap();
+        assert_eq!(log.matches(": started").count(), 1, "{collect}: a worker was replaced after the stop:\n{log}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
 
 /// libtorch's idle threads must not spin: the trainer runs with OpenMP's passive wait policy
@@ -148,7 +162,7 @@ fn the_trainer_and_its_workers_run_with_the_passive_openmp_wait_policy() {
     let mut command = command(&dir, "good", 0);
     command.env("FAKE_WORKER_DELAY", "0.02").env_remove("OMP_WAIT_POLICY");
     let mut child = command
-        .args(args(&dir, 1000))
+        .args(args(&dir, 1000, "serial"))
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()

@@ -55,7 +55,9 @@ fn learns_on(scenario: &str, variant: Variant, steps: u64, sets: &[&str]) {
     let run = smoke_on(scenario, variant, steps);
     let random = train::random_episodes(&run.scenario, 100, run.train.seed, &train::Hosting::default()).unwrap();
     let random = train::summarise(0, &train::evaluation::stats(&random), false);
-    let dir = temp_dir(&format!("learns-{}-{scenario}", variant.name()));
+    // Named by its settings too: two runs of one variant and scenario may run at once.
+    let sets_name: String = sets.concat().chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
+    let dir = temp_dir(&format!("learns-{}-{scenario}-{sets_name}", variant.name()));
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_cos-grf"))
         .args(["train", scenario, "--variant", variant.name(), "--steps", &steps.to_string(), "--quiet"])
         .args(["--set", &format!("eval_interval={steps}"), "--run-dir", dir.to_str().unwrap()])
@@ -110,6 +112,13 @@ fn rollout_length(sets: &[&str]) -> Option<u64> {
 #[test]
 fn mappo_learns_to_reach_the_landmark() {
     learns(Variant::Mappo, 150_000);
+}
+
+/// With the next rollout collected beside each update (a policy lag of one update), at the
+/// serial run's budget.
+#[test]
+fn mappo_learns_to_reach_the_landmark_collecting_beside_its_updates() {
+    learns_on("dcn-2", Variant::Mappo, 150_000, &["ppo.collect=overlap"]);
 }
 
 #[test]
@@ -575,6 +584,25 @@ fn the_same_seed_on_one_thread_reproduces_the_run() {
     let sampled: Vec<train::EvalRow> =
         csv::Reader::from_path(a.join("eval.csv")).unwrap().deserialize().map(Result::unwrap).collect();
     assert!(sampled.iter().all(|e| !e.greedy) && sampled.len() == 3);
+    // Collecting beside the update: its own run, as repeatable, each update after the first
+    // learning from the rollout of the parameters before the one it updates.
+    let (o, p) = (run_with("o", "0", &["ppo.collect=overlap"]), run_with("p", "0", &["ppo.collect=overlap"]));
+    assert_eq!(columns_without_timing(&o), columns_without_timing(&p));
+    assert_eq!(std::fs::read(o.join("eval.csv")).unwrap(), std::fs::read(p.join("eval.csv")).unwrap());
+    assert_eq!(
+        std::fs::read(checkpoint::tensors_path(&o)).unwrap(),
+        std::fs::read(checkpoint::tensors_path(&p)).unwrap()
+    );
+    let lags: Vec<u64> = train_rows(&o).iter().map(|r| r.count("policy_lag")).collect();
+    assert_eq!(lags, [0, 1, 1]);
+    assert!(train_rows(&a).iter().all(|r| r.count("policy_lag") == 0));
+    let rollout = |dir: &Path| {
+        let rows = train_rows(dir);
+        let columns = ["episodes", "return_mean", "end_step_mean", "success_rate"];
+        rows.iter().map(|r| columns.map(|c| r.text(c).unwrap_or_default().to_string())).collect::<Vec<_>>()
+    };
+    assert_eq!(rollout(&a)[0], rollout(&o)[0], "the first rollout is the serial run's");
+    assert_ne!(columns_without_timing(&a), columns_without_timing(&o), "the updates learn from older rollouts");
     std::fs::remove_dir_all(dir).unwrap();
 }
 
@@ -823,9 +851,12 @@ fn every_variant_and_option_trains_on_both_action_kinds() {
 
 #[test]
 fn ctrl_c_or_sigterm_stops_a_cn_run_at_its_last_update_and_resume_continues_it() {
-    for (signal, code) in [(libc::SIGINT, 130), (libc::SIGTERM, 143)] {
-        let dir = temp_dir(&format!("stop-{signal}"));
-        let args = ["dcn-2", "--steps", "100000000", "--quiet", "--set", "eval_interval=100000000"];
+    for (signal, code, collect) in
+        [(libc::SIGINT, 130, "serial"), (libc::SIGTERM, 143, "serial"), (libc::SIGTERM, 143, "overlap")]
+    {
+        let dir = temp_dir(&format!("stop-{signal}-{collect}"));
+        let collect = format!("ppo.collect={collect}");
+        let args = ["dcn-2", "--steps", "100000000", "--quiet", "--set", "eval_interval=100000000", "--set", &collect];
         let (out, _) = common::train_then_signal(&args, &dir, 2, signal, Duration::from_secs(120));
         let step = common::assert_stopped_cleanly(&out, &dir, code);
         // One more update (16 environments x 100 steps) from where it stopped.

@@ -195,7 +195,7 @@ pub struct RoleSpace {
 }
 
 /// A learner family: its actor, its update, and the state a resumed run needs.
-pub trait Family {
+pub trait Family: Send {
     fn actor(&self) -> &dyn Actor;
     /// One update from a rollout; `step`: the environment steps before it (for the schedules).
     /// `vs` holds every parameter of the learner (the actor's and the family's own).

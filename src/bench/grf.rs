@@ -9,6 +9,7 @@ use anyhow::{bail, Context, Result};
 use rand::RngExt;
 
 use crate::bench::train::LoopSetting;
+use crate::config::Collect;
 use crate::env::grf::{pool::PoolOptions, GrfVecEnv, Placement};
 use crate::env::{Actions, StepBuffers, VecEnv};
 use crate::python::engine::ACTIONS;
@@ -221,29 +222,40 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
         }
         .min(run.num_envs);
         let engine = GrfBench { envs_per_worker: run.num_envs.div_ceil(workers), ..bench.clone() };
-        let (mut costs, mut shares, mut of_plain) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut costs, mut shares, mut of_plain, mut overlapped) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..spec.rounds {
             let plain_w = bench.plain(w)?;
             let alone = engine.pool(workers)?;
-            let setting = LoopSetting {
-                threads: run.run.threads,
-                update_threads: None,
-                workers,
-                device: run.run.device,
-                num_envs: None,
+            let measured = |collect: Collect| {
+                let setting = LoopSetting {
+                    threads: run.run.threads,
+                    update_threads: None,
+                    workers,
+                    device: run.run.device,
+                    num_envs: None,
+                    collect,
+                };
+                let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, setting)?;
+                let mut rates: Vec<f64> = rows.iter().map(|r| r.number("steps_per_s")).collect();
+                Ok::<_, anyhow::Error>((median(&mut rates), rows))
             };
-            let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, setting)?;
-            let mut rates: Vec<f64> = rows.iter().map(|r| r.number("steps_per_s")).collect();
-            let whole = median(&mut rates);
+            let (whole, rows) = measured(Collect::Serial)?;
             costs.push(1.0 - whole / alone.steps_per_s);
             // Within the same updates: the time outside the engines' `step`.
             let env: f64 = rows.iter().map(|r| r.number("env_s")).sum();
             let total: f64 = rows.iter().map(|r| r.number("collect_s") + r.number("update_s")).sum();
             shares.push(1.0 - env / total);
             of_plain.push(whole / plain_w.steps_per_s);
+            // Only the PPO family collects beside its update.
+            let beside = match variant.is_ppo() {
+                true => measured(Collect::Overlap)?.0,
+                false => f64::NAN,
+            };
+            overlapped.push(beside / plain_w.steps_per_s);
             println!(
                 "train {} {}: {whole:.1} env steps/s = {:.3} of {w} plain loops ({:.1}); its {} envs on {workers} \
-                 workers alone: {:.1} ({:+.1}%); time outside the engines in the same updates: {:.1}%",
+                 workers alone: {:.1} ({:+.1}%); time outside the engines in the same updates: {:.1}%; collecting \
+                 beside the update: {beside:.1} = {:.3} of the plain loops",
                 spec.scenario,
                 variant.name(),
                 of_plain[of_plain.len() - 1],
@@ -251,16 +263,19 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
                 workers * engine.envs_per_worker,
                 alone.steps_per_s,
                 -100.0 * costs[costs.len() - 1],
-                100.0 * shares[shares.len() - 1]
+                100.0 * shares[shares.len() - 1],
+                overlapped[overlapped.len() - 1]
             );
         }
         println!(
             "median {}: the training loop at {:.3} of {w} plain loops (goal >= 0.85); {:.1}% of each update outside \
-             the engines (goal < 10%); {:.1}% slower than the pool alone",
+             the engines (goal < 10%); {:.1}% slower than the pool alone; collecting beside the update \
+             (ppo.collect = \"overlap\"): {:.3} of the plain loops (goal >= 0.9)",
             variant.name(),
             median(&mut of_plain),
             100.0 * median(&mut shares),
-            100.0 * median(&mut costs)
+            100.0 * median(&mut costs),
+            median(&mut overlapped)
         );
     }
     Ok(())

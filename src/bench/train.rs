@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 
-use crate::config::Variant;
+use crate::config::{Collect, Variant};
 use crate::device::DeviceChoice;
 use crate::scenario::Scenario;
 use crate::train::{self, RunConfig, Start, TrainRow};
@@ -26,6 +26,8 @@ pub struct LoopSetting {
     pub device: DeviceChoice,
     /// Environments stepped together (none: the scenario's).
     pub num_envs: Option<usize>,
+    /// When the rollouts are collected (the PPO family).
+    pub collect: Collect,
 }
 
 /// Median environment steps/s of `updates` updates (the first, warm-up, left out), with the GCP
@@ -39,7 +41,9 @@ pub fn measure(scenario: &str, variant: Variant, updates: u64, setting: LoopSett
     Ok(rates[rates.len() / 2])
 }
 
-/// The `train.csv` rows of `updates` updates after a warm-up one (see [`measure`]).
+/// The `train.csv` rows of `updates` updates after a warm-up one (see [`measure`]). Collecting
+/// beside the update, the run takes one more, whose row is left out too: nothing is collected
+/// beside the last update of a run.
 pub fn measured_rows(scenario: &str, variant: Variant, updates: u64, setting: LoopSetting) -> Result<Vec<TrainRow>> {
     let scenario = Scenario::load(scenario)?;
     let mut config = scenario.train.clone().unwrap_or_default();
@@ -51,7 +55,12 @@ pub fn measured_rows(scenario: &str, variant: Variant, updates: u64, setting: Lo
     config.run.workers = setting.workers;
     config.run.device = setting.device;
     config.num_envs = setting.num_envs.unwrap_or(config.num_envs);
-    config.total_steps = (updates + 1) * config.steps_per_update();
+    config.ppo.collect = setting.collect;
+    let last = match setting.collect {
+        Collect::Serial => 0,
+        Collect::Overlap => 1,
+    };
+    config.total_steps = (updates + 1 + last) * config.steps_per_update();
     config.eval_interval = u64::MAX / 2;
     config.eval_episodes = 1;
     config.validate()?;
@@ -60,7 +69,7 @@ pub fn measured_rows(scenario: &str, variant: Variant, updates: u64, setting: Lo
     train::train(Start::Fresh { dir: dir.clone(), run: Box::new(RunConfig::new(scenario, config)) }, true)?;
     let rows = TrainRow::read_all(&dir.join("train.csv"))?;
     std::fs::remove_dir_all(&dir)?;
-    Ok(rows.into_iter().skip(1).collect())
+    Ok(rows.into_iter().skip(1).take(updates as usize).collect())
 }
 
 /// What `bench train` measures: every scenario x environment count x device x variant.
@@ -193,6 +202,7 @@ impl TrainBench {
                             workers: 0,
                             device,
                             num_envs,
+                            collect: Collect::Serial,
                         };
                         measured.push((device, variant, measure(scenario, variant, self.updates, setting)?));
                         if self.beside > 0 && device == DeviceChoice::Cpu {

@@ -16,7 +16,7 @@ mod run;
 pub mod tables;
 
 pub use crate::algo::ddpg::settings::{DdpgSettings, Td3Settings};
-pub use crate::algo::ppo::settings::{CosSettings, GcpSettings, GgpSettings, PpoSettings};
+pub use crate::algo::ppo::settings::{Collect, CosSettings, GcpSettings, GgpSettings, PpoSettings};
 pub use crate::algo::ppo::vq_settings::{CodebookUpdate, PolicyInput, VqInit, VqPreset, VqSettings, VqSpace, VqToken};
 pub use crate::algo::q::settings::{MixerSettings, QSettings, RodeSettings, RodeTargets, RomaSettings};
 pub use crate::nn::{
@@ -93,6 +93,10 @@ impl Variant {
         } else {
             None
         }
+    }
+    /// The on-policy PPO family: CoS, its ablations and MAPPO.
+    pub fn is_ppo(self) -> bool {
+        !self.is_value_based() && !self.is_deterministic_actor_critic()
     }
     pub fn uses_vq(self) -> bool {
         matches!(self, Variant::Cos | Variant::CosNoGcp | Variant::CosNoGgp)
@@ -346,6 +350,12 @@ impl TrainConfig {
         ensure!(self.eval_interval > 0, "train.eval_interval must be positive");
         self.run.validate()?;
         self.ppo.validate()?;
+        ensure!(
+            self.ppo.collect == Collect::Serial || self.variant.is_ppo(),
+            "train.ppo.collect = \"overlap\" is for the PPO family (cos, its ablations, mappo); {} does not read \
+             [train.ppo] and collects after its update: remove the setting",
+            self.variant.name()
+        );
         let chunk = self.ppo.chunk_length;
         ensure!(
             self.rollout_length > 0 && self.rollout_length.is_multiple_of(chunk),
@@ -577,6 +587,19 @@ mod tests {
             assert!(named, "{field} = {value}: {message}");
         }
         assert!(TrainConfig::default().validate().is_ok());
+    }
+
+    #[test]
+    fn only_the_ppo_family_collects_beside_its_update() {
+        for variant in [Variant::Cos, Variant::Mappo, Variant::CosNoGcp, Variant::CosNoGgp] {
+            let config = TrainConfig { variant, ..TrainConfig::default() }.with_assignment("ppo.collect=overlap");
+            assert!(config.unwrap().validate().is_ok(), "{}", variant.name());
+        }
+        for variant in [Variant::Qmix, Variant::Rode, Variant::Maddpg] {
+            let config = TrainConfig { variant, ..TrainConfig::default() }.with_assignment("ppo.collect=overlap");
+            let message = config.unwrap().validate().unwrap_err().to_string();
+            assert!(message.contains("train.ppo.collect") && message.contains(variant.name()), "{message}");
+        }
     }
 
     #[test]

@@ -142,7 +142,7 @@ pub struct Health {
 }
 
 /// E environments of N agents stepped together, with automatic reset.
-pub trait VecEnv {
+pub trait VecEnv: Send {
     fn info(&self) -> &EnvInfo;
     fn num_envs(&self) -> usize;
     /// Starts a new episode in every environment and writes the first observations.

@@ -8,6 +8,7 @@ pub mod checkpoint;
 pub mod evaluation;
 pub mod group_measures;
 pub mod groups;
+mod overlap;
 pub mod rollout;
 pub mod run_lock;
 pub mod train_log;
@@ -20,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 
 use crate::algo::{Actor, Family, Metrics};
-use crate::config::TrainConfig;
+use crate::config::{Collect, TrainConfig};
 use crate::env::grf::{pool::PoolOptions, GrfVecEnv, Placement};
 use crate::env::{cn::CnVecEnv, EpisodeStats, Health, VecEnv};
 use crate::scenario::{EnvConfig, Scenario};
@@ -422,6 +423,17 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     let hosting = Hosting::of(config, Some(dir.join("workers.log")));
     let env = make_env(&run.scenario, config.num_envs, env_seed, Stream::Env, &hosting)?;
     let info = env.info().clone();
+    // `ppo.collect = "overlap"`: the networks that collect beside each update. Made before the
+    // learner, with libtorch's generator seeded again after them, so that the learner and its
+    // first rollout are the serial run's.
+    let mut snapshot = match config.ppo.collect {
+        Collect::Overlap => {
+            let snapshot = overlap::Snapshot::new(&info, config, device)?;
+            seeding::seed_torch(config.seed, Stream::Torch, segment);
+            Some(snapshot)
+        }
+        Collect::Serial => None,
+    };
     let mut learner = Learner::new(&info, config, device)?;
     let mut meta = CheckpointMeta {
         scenario: run.scenario.name.clone(),
@@ -465,36 +477,59 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
     let started = Instant::now();
     let wall_before = meta.wall_s;
     let mut next_eval = (meta.step / config.eval_interval + 1) * config.eval_interval;
+    // The rollout collected beside the last update, for the next.
+    let mut ahead: Option<overlap::Ahead> = None;
     while meta.update < total_updates {
         if let Some(signal) = crate::stop::requested() {
             return Err(stop_run(&dir, &learner, &meta, &progress, signal));
         }
         let update_started = Instant::now();
-        let acting = learner.actor().acting(meta.step, config);
-        let collected = runner.collect(
-            learner.actor(),
-            config.rollout_length,
-            acting,
-            learner.family.value_norm(),
-            config.ppo.bootstrap_truncated,
-        );
-        let (rollout, episodes) = match collected {
-            Err(e) if e.is::<crate::stop::Interrupted>() => {
-                let signal = crate::stop::requested().unwrap_or(libc::SIGINT);
-                return Err(stop_run(&dir, &learner, &meta, &progress, signal));
+        // Updates between the policy that collected the rollout and the one updated.
+        let (rollout, episodes, collect_s, policy_lag) = match ahead.take() {
+            Some(ahead) => (ahead.rollout, ahead.episodes, ahead.collect_s, 1),
+            None => {
+                let acting = learner.actor().acting(meta.step, config);
+                let collected = runner.collect(
+                    learner.actor(),
+                    config.rollout_length,
+                    acting,
+                    learner.family.value_norm(),
+                    config.ppo.bootstrap_truncated,
+                );
+                let (rollout, episodes) = match collected {
+                    Err(e) if e.is::<crate::stop::Interrupted>() => {
+                        let signal = crate::stop::requested().unwrap_or(libc::SIGINT);
+                        return Err(stop_run(&dir, &learner, &meta, &progress, signal));
+                    }
+                    // The environments failed (an engine's exception, a worker lost too often):
+                    // the learner is as its last update left it, and that is worth keeping.
+                    Err(e) => return Err(fail_run(&dir, &learner, &meta, &progress, e)),
+                    Ok(collected) => collected,
+                };
+                (rollout, episodes, update_started.elapsed().as_secs_f64(), 0)
             }
-            // The environments failed (an engine's exception, a worker lost too often): the
-            // learner is as its last update left it, and that is worth keeping.
-            Err(e) => return Err(fail_run(&dir, &learner, &meta, &progress, e)),
-            Ok(collected) => collected,
         };
-        let collect_s = update_started.elapsed().as_secs_f64();
-        // The environments wait during the update (GRF's engines sit idle in their workers), so
-        // the update may take the cores they leave.
+        // Serially the environments wait during the update (GRF's engines sit idle in their
+        // workers), so the update may take the cores they leave.
         tch::set_num_threads(config.run.update_thread_count() as i32);
-        let stats = learner.update(&rollout, config, meta.step)?;
+        let last = meta.update + 1 == total_updates;
+        let (stats, update_s, collected_ahead) = match snapshot.as_mut().filter(|_| !last) {
+            Some(snapshot) => {
+                let acting = learner.actor().acting(meta.step + config.steps_per_update(), config);
+                let step = meta.step;
+                let ((stats, update_s), collected) =
+                    overlap::update_beside(&mut runner, snapshot, &mut learner, acting, config, |learner| {
+                        learner.update(&rollout, config, step)
+                    })?;
+                (stats, update_s, Some(collected))
+            }
+            None => {
+                let started = Instant::now();
+                let stats = learner.update(&rollout, config, meta.step)?;
+                (stats, started.elapsed().as_secs_f64(), None)
+            }
+        };
         tch::set_num_threads(config.run.threads as i32);
-        let update_s = update_started.elapsed().as_secs_f64() - collect_s;
         if let Some((name, value)) = stats.non_finite() {
             bail!(
                 "non-finite loss at update {}: {name} is {value}; training stopped; the last good checkpoint is in {}",
@@ -510,12 +545,24 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             collect_s,
             env_s: rollout.env_s,
             update_s,
+            policy_lag,
             steps_per_s: config.steps_per_update() as f64 / update_started.elapsed().as_secs_f64(),
         };
         let common = common_columns(&meta, &episodes, timing, runner.env.health());
         progress.set_position(meta.step.min(config.total_steps));
         progress.set_message(common.progress(&learner.family.progress(&stats)));
         train_log.push(&common, &stats)?;
+        // The update is logged; a stop or a failure met while collecting beside it ends the run
+        // with its checkpoint.
+        match collected_ahead {
+            Some(Err(e)) if e.is::<crate::stop::Interrupted>() => {
+                let signal = crate::stop::requested().unwrap_or(libc::SIGINT);
+                return Err(stop_run(&dir, &learner, &meta, &progress, signal));
+            }
+            Some(Err(e)) => return Err(fail_run(&dir, &learner, &meta, &progress, e)),
+            Some(Ok(collected)) => ahead = Some(collected),
+            None => {}
+        }
         let last = meta.update == total_updates;
         if meta.step >= next_eval || last {
             for log in &mut evals {
@@ -639,6 +686,7 @@ struct Timing {
     collect_s: f64,
     env_s: f64,
     update_s: f64,
+    policy_lag: u64,
     steps_per_s: f64,
 }
 
@@ -666,6 +714,7 @@ fn common_columns(
         collect_s: timing.collect_s,
         env_s: timing.env_s,
         update_s: timing.update_s,
+        policy_lag: timing.policy_lag,
         wall_s: meta.wall_s,
         worker_restarts: health.restarts,
         dropped_episodes: health.dropped_episodes,

@@ -12,8 +12,8 @@ use crate::algo::stats::{Metrics, Value};
 pub const HEAD: [&str; 7] =
     ["step", "update", "episodes", "return_mean", "end_step_mean", "success_rate", "goal_diff_mean"];
 /// The columns the run loop writes after the family's.
-pub const TAIL: [&str; 7] =
-    ["steps_per_s", "collect_s", "env_s", "update_s", "wall_s", "worker_restarts", "dropped_episodes"];
+pub const TAIL: [&str; 8] =
+    ["steps_per_s", "collect_s", "env_s", "update_s", "policy_lag", "wall_s", "worker_restarts", "dropped_episodes"];
 
 /// What the run loop measured of one update, besides the family's measures.
 #[derive(Clone, Debug, Default)]
@@ -30,6 +30,9 @@ pub struct Common {
     pub collect_s: f64,
     pub env_s: f64,
     pub update_s: f64,
+    /// Updates between the parameters that collected the rollout and those it updated (0
+    /// serially; 1 with `ppo.collect = "overlap"` from the second update on).
+    pub policy_lag: u64,
     pub wall_s: f64,
     pub worker_restarts: u64,
     pub dropped_episodes: u64,
@@ -48,12 +51,13 @@ impl Common {
         ]
     }
 
-    fn tail(&self) -> [Value; 7] {
+    fn tail(&self) -> [Value; 8] {
         [
             self.steps_per_s.into(),
             self.collect_s.into(),
             self.env_s.into(),
             self.update_s.into(),
+            self.policy_lag.into(),
             self.wall_s.into(),
             self.worker_restarts.into(),
             self.dropped_episodes.into(),
@@ -161,8 +165,8 @@ mod tests {
         }
         let written = std::fs::read_to_string(&path).unwrap();
         let lines: Vec<&str> = written.lines().collect();
-        assert_eq!(lines[0], "step,update,episodes,return_mean,end_step_mean,success_rate,goal_diff_mean,policy_loss,group_shares,steps_per_s,collect_s,env_s,update_s,wall_s,worker_restarts,dropped_episodes");
-        assert_eq!(lines[1], "100,1,0,0.25,,,,0.1,0.5000 0.5000,0.0,0.0,0.0,0.0,0.0,0,0");
+        assert_eq!(lines[0], "step,update,episodes,return_mean,end_step_mean,success_rate,goal_diff_mean,policy_loss,group_shares,steps_per_s,collect_s,env_s,update_s,policy_lag,wall_s,worker_restarts,dropped_episodes");
+        assert_eq!(lines[1], "100,1,0,0.25,,,,0.1,0.5000 0.5000,0.0,0.0,0.0,0.0,0,0.0,0,0");
         let mut resumed = TrainLog::resume(&path, 200).unwrap();
         resumed
             .push(&Common { step: 300, update: 3, return_mean: Some(0.25), ..Common::default() }, &metrics(0.1 * 3.0))
@@ -181,7 +185,7 @@ mod tests {
         log.push(&Common { step: 200, update: 2, ..Common::default() }, &metrics(0.25)).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
         let lines: Vec<&str> = text.lines().collect();
-        assert_eq!(lines[1], "100,1,,,,,,0.5,,,,,,3.0,,");
+        assert_eq!(lines[1], "100,1,,,,,,0.5,,,,,,,3.0,,");
         assert_eq!(lines.len(), 3);
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -55,6 +55,24 @@ pub struct PpoSettings {
     /// output, as marlbenchmark/on-policy's networks have. Off here; the `dcn-4` and 3vs1
     /// scenarios turn it on, where both methods learned faster with it (`docs/results.md`).
     pub layer_norm: bool,
+    /// When the next rollout is collected: after the update (`serial`), or while it runs
+    /// (`overlap`), with the parameters from before it.
+    pub collect: Collect,
+}
+
+/// When the PPO family collects its rollouts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Collect {
+    /// Collect, then update on what was collected: the rollout's policy is the one updated.
+    #[default]
+    Serial,
+    /// Collect the next rollout beside the update, with a snapshot of the parameters taken
+    /// before it (Sample Factory's double-buffered sampling): the environments keep stepping
+    /// while the learner updates, and each update from the second on reads a rollout of the
+    /// policy one update older than the one it updates (PPO's ratio uses the log-probabilities
+    /// the rollout stored, so the clip bounds the step from the policy that acted).
+    Overlap,
 }
 
 impl Default for PpoSettings {
@@ -82,6 +100,7 @@ impl Default for PpoSettings {
             activation: Activation::Tanh,
             input_norm: false,
             layer_norm: false,
+            collect: Collect::Serial,
         }
     }
 }

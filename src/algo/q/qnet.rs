@@ -234,7 +234,7 @@ impl QAgent {
 /// Mixes the agents' Q-values of the actions taken into the team's: `qs [M, N]` and the global
 /// `state [M, S]` -> `Q_tot [M]`. Monotonic in every `Q_i`, so the agents' greedy actions are
 /// the team's.
-pub trait Mixer: std::fmt::Debug {
+pub trait Mixer: std::fmt::Debug + Send {
     fn mix(&self, qs: &Tensor, state: &Tensor) -> Tensor;
 }
 

@@ -26,6 +26,21 @@ impl<E: VecEnv> Runner<E> {
         value_norm: Option<&ValueNorm>,
         bootstrap_truncated: bool,
     ) -> Result<(Rollout, Vec<EpisodeStats>)> {
+        self.collect_with(policy, steps, acting, value_norm, bootstrap_truncated, None)
+    }
+
+    /// [`collect`](Self::collect), acting with `noise`: the rollout's numbers drawn beforehand
+    /// ([`Runner::draw_noise`]), for a collection that runs beside other draws from libtorch's
+    /// generator (the update's); none: drawn at the first step.
+    pub fn collect_with(
+        &mut self,
+        policy: &dyn Actor,
+        steps: usize,
+        acting: Acting,
+        value_norm: Option<&ValueNorm>,
+        bootstrap_truncated: bool,
+        noise: Option<RolloutNoise>,
+    ) -> Result<(Rollout, Vec<EpisodeStats>)> {
         let _no_grad = tch::no_grad_guard();
         let envs = self.env.num_envs();
         let n = self.info.n_agents;
@@ -47,8 +62,7 @@ impl<E: VecEnv> Runner<E> {
         // Drawn at the first step (not before a stop request can end the collection): the
         // actions' noise, and the noise of the policy's own draws (ROMA's roles, RODE's role
         // choices), so that these too are the same whatever order the parts answer in.
-        let mut noise: Option<(Tensor, Option<Tensor>)> = None;
-        let aux_width = policy.draw_width();
+        let mut noise = noise;
         let mut ready: Vec<usize> = (0..parts.len()).collect();
         while t.iter().any(|&t| t < steps) {
             if crate::stop::requested().is_some() {
@@ -65,12 +79,8 @@ impl<E: VecEnv> Runner<E> {
                 // that act.
                 let (every_obs, every_state) = self.observe();
                 let (obs, state) = (rows.take(&every_obs), env_rows.take(&every_state));
-                let (action_noise, draws) = noise.get_or_insert_with(|| {
-                    let rows = self.rows();
-                    let draws = (aux_width > 0)
-                        .then(|| Tensor::rand([steps as i64, rows, aux_width], (Kind::Float, self.device)));
-                    (self.action_noise(&[steps as i64]), draws)
-                });
+                let RolloutNoise { actions: action_noise, draws } =
+                    noise.get_or_insert_with(|| self.draw_noise(policy, steps));
                 // Each row's numbers at its own part's step (a part that has finished reads the
                 // last step's: its rows act for nothing).
                 let mut env_steps = vec![0i64; envs];
@@ -174,6 +184,22 @@ impl<E: VecEnv> Runner<E> {
             },
             episodes,
         ))
+    }
+}
+
+/// The numbers a rollout of `steps` steps acts with: each row's action noise at each step, and
+/// the uniform numbers of the policy's own draws (`Actor::draw_width`), `[T, B, ...]`.
+pub struct RolloutNoise {
+    actions: Tensor,
+    draws: Option<Tensor>,
+}
+
+impl<E: VecEnv> Runner<E> {
+    /// Draws the numbers of a rollout of `steps` steps of `policy` from libtorch's generator.
+    pub fn draw_noise(&self, policy: &dyn Actor, steps: usize) -> RolloutNoise {
+        let width = policy.draw_width();
+        let draws = (width > 0).then(|| Tensor::rand([steps as i64, self.rows(), width], (Kind::Float, self.device)));
+        RolloutNoise { actions: self.action_noise(&[steps as i64]), draws }
     }
 }
 

@@ -16,6 +16,7 @@ mod evaluate;
 #[cfg(test)]
 mod tests;
 
+pub use collect::RolloutNoise;
 pub use evaluate::{EpisodeQuota, Evaluated, Trace};
 
 /// Environments plus the per-agent state that persists between steps.
