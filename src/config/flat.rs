@@ -37,6 +37,7 @@ const MOVED: &[(&str, &[&str])] = &[
     ("activation", &["ppo.activation"]),
     ("input_norm", &["ppo.input_norm"]),
     ("layer_norm", &["ppo.layer_norm"]),
+    ("collect", &["ppo.collect"]),
     ("vq_preset", &["vq.preset"]),
     ("vq_lr", &["vq.lr"]),
     ("vq_weight_decay", &["vq.weight_decay"]),
