@@ -220,14 +220,14 @@ fn a_killed_or_hung_worker_is_replaced_and_the_rollout_completes() {
     let train = TrainConfig { rollout_length: 20, ..TrainConfig::default() };
     let learner = cos_grf::train::Learner::new(env.info(), &train, tch::Device::Cpu).unwrap();
     let mut runner = cos_grf::train::rollout::Runner::new(env, learner.actor(), 1).unwrap();
-    let (rollout, _) = runner.collect(learner.actor(), 20, Acting::default(), None, true).unwrap();
+    let (rollout, _) = runner.collect(learner.actor(), 20, Acting::default(), None, true, None).unwrap();
     assert_eq!(rollout.rewards.len(), 20 * 4, "the rollout completed");
     assert_eq!(runner.env.health().restarts, 1, "healthy workers are not restarted");
 
     // A worker that stops answering (SIGSTOP) is killed after the timeout and replaced.
     // SAFETY: as above.
     unsafe { libc::kill(second[1] as i32, libc::SIGSTOP) };
-    let (rollout, _) = runner.collect(learner.actor(), 20, Acting::default(), None, true).unwrap();
+    let (rollout, _) = runner.collect(learner.actor(), 20, Acting::default(), None, true, None).unwrap();
     assert_eq!(rollout.rewards.len(), 20 * 4);
     assert_eq!(runner.env.health().restarts, 2);
     assert!(runner.env.last_loss().unwrap().contains("did not answer"), "{:?}", runner.env.last_loss());
@@ -369,7 +369,7 @@ fn asynchronous_workers_collect_the_rollout_of_lockstep_engines() {
         let env = GrfVecEnv::new(&config, 3, 5, Stream::Env, placement).unwrap();
         let mut runner = Runner::new(env, &policy, 1).unwrap();
         tch::manual_seed(3);
-        let (rollout, episodes) = runner.collect(&policy, 80, Acting::default(), None, true).unwrap();
+        let (rollout, episodes) = runner.collect(&policy, 80, Acting::default(), None, true, None).unwrap();
         (rollout, episodes.len())
     };
     let (here, ended) = rollout(Placement::InProcess);

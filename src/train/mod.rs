@@ -281,6 +281,19 @@ impl Learner {
         self.family.actor()
     }
 
+    /// A rollout of `config.rollout_length` steps of the actor on `runner`'s environments
+    /// (`noise`: see [`Runner::collect`]).
+    pub fn collect<E: VecEnv>(
+        &self,
+        runner: &mut Runner<E>,
+        acting: crate::algo::Acting,
+        config: &TrainConfig,
+        noise: Option<rollout::RolloutNoise>,
+    ) -> Result<(crate::algo::Rollout, Vec<EpisodeStats>)> {
+        let (actor, norm) = (self.actor(), self.family.value_norm());
+        runner.collect(actor, config.rollout_length, acting, norm, config.ppo.bootstrap_truncated, noise)
+    }
+
     /// One update from a rollout; `step`: the environment steps before it (for the schedules).
     pub fn update(&mut self, rollout: &crate::algo::Rollout, config: &TrainConfig, step: u64) -> Result<Metrics> {
         self.family.update(&self.vs, rollout, config, step)
@@ -489,13 +502,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             Some(ahead) => (ahead.rollout, ahead.episodes, ahead.collect_s, 1),
             None => {
                 let acting = learner.actor().acting(meta.step, config);
-                let collected = runner.collect(
-                    learner.actor(),
-                    config.rollout_length,
-                    acting,
-                    learner.family.value_norm(),
-                    config.ppo.bootstrap_truncated,
-                );
+                let collected = learner.collect(&mut runner, acting, config, None);
                 let (rollout, episodes) = match collected {
                     Err(e) if e.is::<crate::stop::Interrupted>() => {
                         let signal = crate::stop::requested().unwrap_or(libc::SIGINT);

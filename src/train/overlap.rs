@@ -67,15 +67,7 @@ pub fn update_beside<E: VecEnv>(
         let collector = scope.spawn(move || {
             tch::set_num_threads(threads);
             let started = Instant::now();
-            let snapshot = &snapshot.learner;
-            let collected = runner.collect_with(
-                snapshot.actor(),
-                config.rollout_length,
-                acting,
-                snapshot.family.value_norm(),
-                config.ppo.bootstrap_truncated,
-                Some(noise),
-            );
+            let collected = snapshot.learner.collect(runner, acting, config, Some(noise));
             collected.map(|(rollout, episodes)| Ahead { rollout, episodes, collect_s: started.elapsed().as_secs_f64() })
         });
         let started = Instant::now();

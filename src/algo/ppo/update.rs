@@ -667,7 +667,7 @@ mod tests {
         let mut family = super::super::PpoFamily::new(&vs, env.info(), config);
         let mut runner = Runner::new(env, &family.policy, config.vq.context_length as i64).unwrap();
         let acting = family.policy.acting(step, config);
-        let (rollout, _) = runner.collect(&family.policy, 40, acting, None, true).unwrap();
+        let (rollout, _) = runner.collect(&family.policy, 40, acting, None, true, None).unwrap();
         let variables = |vs: &tch::nn::VarStore| {
             let mut all: Named = vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
             all.sort_by(|a, b| a.0.cmp(&b.0));

@@ -17,22 +17,10 @@ impl<E: VecEnv> Runner<E> {
     /// that has answered by then) and it steps again, until every environment has taken `steps`
     /// steps. Each step is stored at its own place `[t, e]`, so the rollout is the same whatever
     /// order the parts answer in, and, since the actions come from noise drawn for the whole
-    /// rollout at the start, so are the actions.
-    pub fn collect(
-        &mut self,
-        policy: &dyn Actor,
-        steps: usize,
-        acting: Acting,
-        value_norm: Option<&ValueNorm>,
-        bootstrap_truncated: bool,
-    ) -> Result<(Rollout, Vec<EpisodeStats>)> {
-        self.collect_with(policy, steps, acting, value_norm, bootstrap_truncated, None)
-    }
-
-    /// [`collect`](Self::collect), acting with `noise`: the rollout's numbers drawn beforehand
+    /// rollout at the start, so are the actions. `noise`: those numbers drawn beforehand
     /// ([`Runner::draw_noise`]), for a collection that runs beside other draws from libtorch's
     /// generator (the update's); none: drawn at the first step.
-    pub fn collect_with(
+    pub fn collect(
         &mut self,
         policy: &dyn Actor,
         steps: usize,

@@ -76,7 +76,7 @@ fn next_values(limit_ends_task: bool, bootstrap_truncated: bool) -> Vec<[f32; 2]
     let env = Scripted::new(limit_ends_task);
     let (_vs, policy) = constant_critic(&env.info, 0.5);
     let mut runner = Runner::new(env, &policy, 1).unwrap();
-    let (rollout, _) = runner.collect(&policy, 10, Acting::default(), None, bootstrap_truncated).unwrap();
+    let (rollout, _) = runner.collect(&policy, 10, Acting::default(), None, bootstrap_truncated, None).unwrap();
     assert_eq!(rollout.values, vec![0.5; 20]);
     rollout.next_values.chunks_exact(2).map(|v| [v[0], v[1]]).collect()
 }
@@ -108,7 +108,7 @@ fn a_cn_episode_at_its_limit_is_not_bootstrapped() {
     let env = crate::train::make_env(&scenario, 2, 0, crate::seeding::Stream::Env, &Default::default()).unwrap();
     let (_vs, policy) = constant_critic(env.info(), 2.0);
     let mut runner = Runner::new(env, &policy, 1).unwrap();
-    let (rollout, episodes) = runner.collect(&policy, 50, Acting::default(), None, true).unwrap();
+    let (rollout, episodes) = runner.collect(&policy, 50, Acting::default(), None, true, None).unwrap();
     let unsolved: Vec<_> = episodes.iter().filter(|e| !e.success).collect();
     assert!(!unsolved.is_empty(), "some episode reaches the limit");
     for (k, (&next, &done)) in rollout.next_values.iter().zip(&rollout.dones).enumerate() {
@@ -275,9 +275,9 @@ fn parts_that_answer_in_any_order_make_the_lockstep_rollout_to_the_bit() {
         for _ in 0..2 {
             tch::manual_seed(11);
             let acting = Acting { gcp_weight: 1.0, epsilon: 0.5, ..Acting::default() };
-            let (r, ep_a) = a.collect(policy, 30, acting, None, true).unwrap();
+            let (r, ep_a) = a.collect(policy, 30, acting, None, true, None).unwrap();
             tch::manual_seed(11);
-            let (s, ep_b) = b.collect(policy, 30, acting, None, true).unwrap();
+            let (s, ep_b) = b.collect(policy, 30, acting, None, true, None).unwrap();
             let (mut ep_a, mut ep_b) = (ep_a, ep_b);
             ep_a.sort_by_key(|e| (e.env_index, e.length));
             ep_b.sort_by_key(|e| (e.env_index, e.length));
