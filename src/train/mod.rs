@@ -503,14 +503,10 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
             None => {
                 let acting = learner.actor().acting(meta.step, config);
                 let collected = learner.collect(&mut runner, acting, config, None);
+                // Stopped, or the environments failed (an engine's exception, a worker lost too
+                // often): the learner is as its last update left it, and that is worth keeping.
                 let (rollout, episodes) = match collected {
-                    Err(e) if e.is::<crate::stop::Interrupted>() => {
-                        let signal = crate::stop::requested().unwrap_or(libc::SIGINT);
-                        return Err(stop_run(&dir, &learner, &meta, &progress, signal));
-                    }
-                    // The environments failed (an engine's exception, a worker lost too often):
-                    // the learner is as its last update left it, and that is worth keeping.
-                    Err(e) => return Err(fail_run(&dir, &learner, &meta, &progress, e)),
+                    Err(e) => return Err(end_run(&dir, &learner, &meta, &progress, e)),
                     Ok(collected) => collected,
                 };
                 (rollout, episodes, update_started.elapsed().as_secs_f64(), 0)
@@ -562,11 +558,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
         // The update is logged; a stop or a failure met while collecting beside it ends the run
         // with its checkpoint.
         match collected_ahead {
-            Some(Err(e)) if e.is::<crate::stop::Interrupted>() => {
-                let signal = crate::stop::requested().unwrap_or(libc::SIGINT);
-                return Err(stop_run(&dir, &learner, &meta, &progress, signal));
-            }
-            Some(Err(e)) => return Err(fail_run(&dir, &learner, &meta, &progress, e)),
+            Some(Err(e)) => return Err(end_run(&dir, &learner, &meta, &progress, e)),
             Some(Ok(collected)) => ahead = Some(collected),
             None => {}
         }
@@ -577,11 +569,7 @@ pub fn train(start: Start, quiet: bool) -> Result<RunSummary> {
                     Ok(eval) => eval,
                     // Stopped or failed while evaluating: the update itself is finished and in
                     // train.csv, so the checkpoint is of it (this evaluation is not redone).
-                    Err(e) if e.is::<crate::stop::Interrupted>() => {
-                        let signal = crate::stop::requested().unwrap_or(libc::SIGINT);
-                        return Err(stop_run(&dir, &learner, &meta, &progress, signal));
-                    }
-                    Err(e) => return Err(fail_run(&dir, &learner, &meta, &progress, e)),
+                    Err(e) => return Err(end_run(&dir, &learner, &meta, &progress, e)),
                 };
                 if eval.lost_episodes > 0 {
                     let warning = format!(
@@ -634,6 +622,21 @@ fn already_done(dir: &Path, run: &RunConfig, meta: &CheckpointMeta) -> Result<Ru
         .filter_map(|(name, _)| read_csv::<EvalRow>(&dir.join(name)).ok()?.pop())
         .collect();
     Ok(RunSummary { dir: dir.to_path_buf(), meta, last_evals })
+}
+
+/// Ends a run on `e`, met while collecting or evaluating: as stopped ([`stop_run`]) when `e` is
+/// a stop request, else as failed ([`fail_run`]).
+fn end_run(
+    dir: &Path,
+    learner: &Learner,
+    meta: &CheckpointMeta,
+    progress: &indicatif::ProgressBar,
+    e: anyhow::Error,
+) -> anyhow::Error {
+    match e.is::<crate::stop::Interrupted>() {
+        true => stop_run(dir, learner, meta, progress, crate::stop::requested().unwrap_or(libc::SIGINT)),
+        false => fail_run(dir, learner, meta, progress, e),
+    }
 }
 
 /// Ends a run on a stop signal: the checkpoint of the last finished update (its CSV rows are
