@@ -300,6 +300,14 @@ pub enum Bench {
         /// ratios to the solo figure say what sharing the machine costs.
         #[arg(long, default_value_t = 0)]
         beside: usize,
+        /// Set any training option for every measured configuration, as `train --set`
+        /// (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Measure every variant at each value of one setting, e.g. `--vs
+        /// ddpg.train_every_steps=100,25`: each row also gives its ratio to the first value's.
+        #[arg(long, value_name = "KEY=V1,V2")]
+        vs: Option<crate::bench::train::VsSetting>,
     },
 }
 
@@ -395,6 +403,8 @@ pub fn run(cli: Cli) -> Result<()> {
             envs,
             devices,
             beside,
+            set,
+            vs,
         }) => crate::bench::train::TrainBench {
             scenarios,
             variants,
@@ -404,6 +414,8 @@ pub fn run(cli: Cli) -> Result<()> {
             threads,
             update_threads,
             beside,
+            sets: set,
+            vs,
         }
         .run(),
         Command::Scenarios => {

@@ -235,7 +235,7 @@ pub fn report(spec: &ReportSpec) -> Result<()> {
                     num_envs: None,
                     collect,
                 };
-                let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, setting)?;
+                let rows = crate::bench::train::measured_rows(&spec.scenario, variant, spec.updates, setting, &[])?;
                 let mut rates: Vec<f64> = rows.iter().map(|r| r.number("steps_per_s")).collect();
                 Ok::<_, anyhow::Error>((median(&mut rates), rows))
             };

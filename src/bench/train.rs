@@ -34,8 +34,8 @@ pub struct LoopSetting {
 /// acting from the start (`jump = 0`) so that CoS is measured at its steady-state cost, and
 /// MADDPG and MATD3 learning as soon as their buffer holds a batch (their warm-up alone would
 /// outlast the measurement).
-pub fn measure(scenario: &str, variant: Variant, updates: u64, setting: LoopSetting) -> Result<f64> {
-    let rows = measured_rows(scenario, variant, updates, setting)?;
+pub fn measure(scenario: &str, variant: Variant, updates: u64, setting: LoopSetting, sets: &[String]) -> Result<f64> {
+    let rows = measured_rows(scenario, variant, updates, setting, sets)?;
     let mut rates: Vec<f64> = rows.iter().map(|r| r.number("steps_per_s")).collect();
     rates.sort_by(f64::total_cmp);
     Ok(rates[rates.len() / 2])
@@ -43,10 +43,20 @@ pub fn measure(scenario: &str, variant: Variant, updates: u64, setting: LoopSett
 
 /// The `train.csv` rows of `updates` updates after a warm-up one (see [`measure`]). Collecting
 /// beside the update, the run takes one more, whose row is left out too: nothing is collected
-/// beside the last update of a run.
-pub fn measured_rows(scenario: &str, variant: Variant, updates: u64, setting: LoopSetting) -> Result<Vec<TrainRow>> {
+/// beside the last update of a run. `sets` are `train --set` assignments, applied after the
+/// scenario's [train] tables and before what the measurement itself fixes.
+pub fn measured_rows(
+    scenario: &str,
+    variant: Variant,
+    updates: u64,
+    setting: LoopSetting,
+    sets: &[String],
+) -> Result<Vec<TrainRow>> {
     let scenario = Scenario::load(scenario)?;
     let mut config = scenario.train.clone().unwrap_or_default();
+    for assignment in sets {
+        config = config.with_assignment(assignment)?;
+    }
     config.variant = variant;
     config.cos.jump = 0.0;
     config.ddpg.warmup_steps = config.ddpg.batch;
@@ -85,6 +95,49 @@ pub struct TrainBench {
     pub update_threads: Option<usize>,
     /// Other training processes run beside each measurement after its solo one (0: solo only).
     pub beside: usize,
+    /// `train --set` assignments for every measured configuration.
+    pub sets: Vec<String>,
+    /// One setting measured at each of its values (`KEY=V1,V2,...`), every variant at each.
+    pub vs: Option<VsSetting>,
+}
+
+/// A setting that `bench train --vs` measures at each of its values.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VsSetting {
+    pub key: String,
+    pub values: Vec<String>,
+}
+
+impl std::str::FromStr for VsSetting {
+    type Err = anyhow::Error;
+
+    /// `KEY=V1,V2,...`, at least two values (one value is a `--set`).
+    fn from_str(text: &str) -> Result<VsSetting> {
+        let Some((key, values)) = text.split_once('=') else {
+            bail!("--vs {text:?}: expected KEY=V1,V2 (e.g. --vs ddpg.train_every_steps=100,25)");
+        };
+        let values: Vec<String> = values.split(',').map(|v| v.trim().to_string()).filter(|v| !v.is_empty()).collect();
+        if key.trim().is_empty() || values.len() < 2 {
+            bail!("--vs {text:?}: expected a key and at least two values, KEY=V1,V2 (one value is a --set)");
+        }
+        Ok(VsSetting { key: key.trim().to_string(), values })
+    }
+}
+
+impl VsSetting {
+    /// Each value's assignment, in the order given.
+    fn assignments(&self) -> Vec<String> {
+        self.values.iter().map(|v| format!("{}={v}", self.key)).collect()
+    }
+}
+
+/// One measured configuration of a [`TrainBench`] row.
+struct Measured {
+    device: DeviceChoice,
+    variant: Variant,
+    /// Index into the `--vs` values (0 without `--vs`).
+    value: usize,
+    rate: f64,
 }
 
 /// Training processes of this binary that run beside a measurement: the scenario's own `cos-grf
@@ -176,58 +229,93 @@ impl TrainBench {
         // Every device resolved before the first run seeds libtorch (see `device`).
         let resolved: Vec<String> =
             self.devices.iter().map(|d| d.resolve().map(|r| format!("{d} = {r:?}"))).collect::<Result<_>>()?;
+        // Every assignment checked once before the first measurement, so a typo fails at once.
+        let values: Vec<Option<String>> = match &self.vs {
+            Some(vs) => vs.assignments().into_iter().map(Some).collect(),
+            None => vec![None],
+        };
+        for scenario in &self.scenarios {
+            let mut config = Scenario::load(scenario)?.train.unwrap_or_default();
+            for assignment in self.sets.iter().chain(values.iter().flatten()) {
+                config = config.with_assignment(assignment)?;
+            }
+        }
         println!(
-            "training loop throughput, {} updates each (median), {} thread(s), update threads {}, GCP acting from the start; devices: {}",
+            "training loop throughput, {} updates each (median), {} thread(s), update threads {}, GCP acting from the start; devices: {}{}",
             self.updates,
             self.threads,
             self.update_threads.map_or("as the scenario's".to_string(), |n| n.to_string()),
-            resolved.join(", ")
+            resolved.join(", "),
+            if self.sets.is_empty() { String::new() } else { format!("; set {}", self.sets.join(" ")) }
         );
+        let vs_label = |value: usize| self.vs.as_ref().map_or(String::new(), |vs| vs.values[value].clone());
+        let vs_width =
+            self.vs.as_ref().map_or(0, |vs| vs.key.len().max(vs.values.iter().map(String::len).max().unwrap_or(0)));
+        let vs_head = self.vs.as_ref().map_or(String::new(), |vs| format!(" {:<vs_width$}", vs.key));
         println!(
-            "{:<12} {:>6} {:<8} {:<12} {:>14} {:>9} {:>9}",
-            "scenario", "envs", "device", "variant", "env steps/s", "x mappo", "x cpu"
+            "{:<12} {:>6} {:<8} {:<12}{vs_head} {:>14} {:>9} {:>9}{}",
+            "scenario",
+            "envs",
+            "device",
+            "variant",
+            "env steps/s",
+            "x mappo",
+            "x cpu",
+            if self.vs.is_some() { format!(" {:>9}", "x first") } else { String::new() }
         );
         let envs: Vec<Option<usize>> =
             if self.envs.is_empty() { vec![None] } else { self.envs.iter().map(|&e| Some(e)).collect() };
         for scenario in &self.scenarios {
             let own_envs = Scenario::load(scenario)?.train.unwrap_or_default().num_envs;
             for &num_envs in &envs {
-                let mut measured: Vec<(DeviceChoice, Variant, f64)> = Vec::new();
+                let mut measured: Vec<Measured> = Vec::new();
                 let mut shared: Vec<(Variant, f64, Option<f64>)> = Vec::new();
                 for &device in &self.devices {
                     for &variant in &self.variants {
-                        let setting = LoopSetting {
-                            threads: self.threads,
-                            update_threads: self.update_threads,
-                            workers: 0,
-                            device,
-                            num_envs,
-                            collect: Collect::Serial,
-                        };
-                        measured.push((device, variant, measure(scenario, variant, self.updates, setting)?));
-                        if self.beside > 0 && device == DeviceChoice::Cpu {
-                            let others = Beside::start(self.beside, scenario, variant)?;
-                            let rate = measure(scenario, variant, self.updates, setting)?;
-                            shared.push((variant, rate, others.finish()));
+                        for (value, assignment) in values.iter().enumerate() {
+                            let sets: Vec<String> = self.sets.iter().chain(assignment).cloned().collect();
+                            let setting = LoopSetting {
+                                threads: self.threads,
+                                update_threads: self.update_threads,
+                                workers: 0,
+                                device,
+                                num_envs,
+                                collect: Collect::Serial,
+                            };
+                            let rate = measure(scenario, variant, self.updates, setting, &sets)?;
+                            measured.push(Measured { device, variant, value, rate });
+                            if self.beside > 0 && device == DeviceChoice::Cpu && value == 0 {
+                                let others = Beside::start(self.beside, scenario, variant)?;
+                                let rate = measure(scenario, variant, self.updates, setting, &sets)?;
+                                shared.push((variant, rate, others.finish()));
+                            }
                         }
                     }
                 }
-                let peer = |d: DeviceChoice, v: Variant| {
-                    measured.iter().find(|(md, mv, _)| *md == d && *mv == v).map(|(_, _, r)| *r)
+                let peer = |d: DeviceChoice, v: Variant, value: usize| {
+                    measured.iter().find(|m| m.device == d && m.variant == v && m.value == value).map(|m| m.rate)
                 };
-                for &(device, variant, rate) in &measured {
-                    let ratio = |peer: Option<f64>| peer.map_or("-".to_string(), |p| format!("{:.2}", rate / p));
+                for m in &measured {
+                    let ratio = |peer: Option<f64>| peer.map_or("-".to_string(), |p| format!("{:.2}", m.rate / p));
+                    let vs_cell =
+                        if self.vs.is_some() { format!(" {:<vs_width$}", vs_label(m.value)) } else { String::new() };
+                    let first = if self.vs.is_some() {
+                        format!(" {:>9}", ratio(peer(m.device, m.variant, 0)))
+                    } else {
+                        String::new()
+                    };
                     println!(
-                        "{scenario:<12} {:>6} {:<8} {:<12} {rate:>14.0} {:>9} {:>9}",
+                        "{scenario:<12} {:>6} {:<8} {:<12}{vs_cell} {:>14.0} {:>9} {:>9}{first}",
                         num_envs.unwrap_or(own_envs),
-                        device.to_string(),
-                        variant.name(),
-                        ratio(peer(device, Variant::Mappo)),
-                        ratio(peer(DeviceChoice::Cpu, variant)),
+                        m.device.to_string(),
+                        m.variant.name(),
+                        m.rate,
+                        ratio(peer(m.device, Variant::Mappo, m.value)),
+                        ratio(peer(DeviceChoice::Cpu, m.variant, m.value)),
                     );
                 }
                 for (variant, rate, others) in shared {
-                    let solo = peer(DeviceChoice::Cpu, variant).unwrap_or(f64::NAN);
+                    let solo = peer(DeviceChoice::Cpu, variant, 0).unwrap_or(f64::NAN);
                     let others = others.map_or("- (no update finished)".to_string(), |o| {
                         format!("{o:.0} steps/s, x solo {:.2}", o / solo)
                     });
@@ -244,5 +332,42 @@ impl TrainBench {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_vs_setting_reads_a_key_and_its_values() {
+        let vs: VsSetting = "ddpg.train_every_steps=100, 25".parse().unwrap();
+        assert_eq!(vs, VsSetting { key: "ddpg.train_every_steps".into(), values: vec!["100".into(), "25".into()] });
+        assert_eq!(vs.assignments(), ["ddpg.train_every_steps=100", "ddpg.train_every_steps=25"]);
+        for bad in ["ddpg.train_every_steps", "ddpg.train_every_steps=100", "=1,2", "key=,"] {
+            let err = bad.parse::<VsSetting>().unwrap_err().to_string();
+            assert!(err.contains("KEY=V1,V2"), "{bad}: {err}");
+        }
+    }
+
+    #[test]
+    fn a_bad_assignment_fails_before_anything_is_measured() {
+        let bench = |sets: Vec<String>, vs: Option<VsSetting>| TrainBench {
+            scenarios: vec!["dcn-2".into()],
+            variants: vec![Variant::Mappo],
+            envs: Vec::new(),
+            devices: vec![DeviceChoice::Cpu],
+            updates: 1,
+            threads: 1,
+            update_threads: Some(1),
+            beside: 0,
+            sets,
+            vs,
+        };
+        let err = bench(vec!["ddpg.no_such_key=1".into()], None).run().unwrap_err();
+        assert!(format!("{err:#}").contains("no_such_key"), "{err:#}");
+        let vs = VsSetting { key: "ddpg.train_every_steps".into(), values: vec!["100".into(), "many".into()] };
+        let err = bench(Vec::new(), Some(vs)).run().unwrap_err();
+        assert!(format!("{err:#}").contains("many"), "{err:#}");
     }
 }
