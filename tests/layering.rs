@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 const FAMILIES: [&str; 3] = ["ppo", "q", "ddpg"];
 const ABOVE_THE_FAMILIES: [&str; 6] = ["train", "report", "sweep", "cli", "bench", "python"];
-const SHARED_ALGO_FILES: [&str; 3] = ["family", "rollout", "stats"];
+const SHARED_ALGO_FILES: [&str; 4] = ["family", "replay_family", "rollout", "stats"];
 /// A family's settings modules: its tables of `[train]`.
 const SETTINGS_MODULES: [&str; 2] = ["settings", "vq_settings"];
 

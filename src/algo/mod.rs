@@ -18,6 +18,7 @@ pub mod ddpg;
 pub mod family;
 pub mod ppo;
 pub mod q;
+pub mod replay_family;
 pub mod rollout;
 pub mod stats;
 

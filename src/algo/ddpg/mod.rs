@@ -12,7 +12,8 @@ use std::collections::HashMap;
 use anyhow::Result;
 use tch::{nn::VarStore, Device, Tensor};
 
-use crate::algo::family::{Acted, Acting, Actor, Family, StepInput};
+use crate::algo::family::{Acted, Acting, Actor, StepInput};
+use crate::algo::replay_family::{ReplayFamily, ReplayLearner};
 use crate::algo::rollout::Rollout;
 use crate::algo::stats::Metrics;
 use crate::config::TrainConfig;
@@ -53,46 +54,45 @@ impl Actor for DdpgActor {
     }
 }
 
-pub struct DdpgFamily {
-    pub actor: DdpgActor,
-    learner: DdpgLearner,
-}
+/// MADDPG and MATD3: the actors and the learner of their critics.
+pub type DdpgFamily = ReplayFamily<DdpgLearner>;
 
 impl DdpgFamily {
     pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<DdpgFamily> {
         let actor = DeterministicActor::for_run(vs.root() / "ddpg" / "actor", info, config)?;
         let actor = DdpgActor { actor, device: vs.device() };
-        Ok(DdpgFamily { actor, learner: DdpgLearner::new(vs, info, config)? })
+        Ok(ReplayFamily::from_parts(actor, DdpgLearner::new(vs, info, config)?))
     }
 }
 
-impl Family for DdpgFamily {
-    fn actor(&self) -> &dyn Actor {
-        &self.actor
+impl ReplayLearner for DdpgLearner {
+    type Actor = DdpgActor;
+
+    fn learn(
+        &mut self,
+        vs: &VarStore,
+        actor: &DdpgActor,
+        rollout: &Rollout,
+        config: &TrainConfig,
+        step: u64,
+    ) -> Result<Metrics> {
+        self.update(vs, &actor.actor, rollout, config, step)
     }
 
-    fn update(&mut self, vs: &VarStore, rollout: &Rollout, config: &TrainConfig, step: u64) -> Result<Metrics> {
-        self.learner.update(vs, &self.actor.actor, rollout, config, step)
+    fn training_state(&self) -> Vec<(String, Tensor)> {
+        self.state()
     }
 
-    fn progress(&self, metrics: &Metrics) -> String {
+    fn load_training_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        self.load_state(saved)
+    }
+
+    fn progress(metrics: &Metrics) -> String {
         let critic = metrics.number("critic_loss").map_or("-".into(), |v| format!("{v:.3}"));
         format!(" noise {:.2} critic loss {critic}", metrics.number("noise_std").unwrap_or(0.0))
     }
 
-    /// The target networks, the optimisers and the transition count.
-    fn extra_state(&self) -> Vec<(String, Tensor)> {
-        self.learner.state()
-    }
-
-    fn load_state(&mut self, saved: &HashMap<String, Tensor>, with_training_state: bool) -> Result<()> {
-        match with_training_state {
-            true => self.learner.load_state(saved),
-            false => Ok(()),
-        }
-    }
-
-    fn describe_buffer(&self, info: &EnvInfo, config: &TrainConfig, resumed: bool) -> Option<String> {
-        Some(transitions::describe_buffer(info, config, resumed))
+    fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> String {
+        transitions::describe_buffer(info, config, resumed)
     }
 }

@@ -14,7 +14,8 @@ use std::collections::HashMap;
 use anyhow::Result;
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
-use crate::algo::family::{Acted, Acting, Actor, Family, GroupPoints, RoleSpace, StepInput};
+use crate::algo::family::{Acted, Acting, Actor, GroupPoints, RoleSpace, StepInput};
+use crate::algo::replay_family::{ReplayFamily, ReplayLearner};
 use crate::algo::rollout::Rollout;
 use crate::algo::stats::Metrics;
 use crate::config::TrainConfig;
@@ -102,46 +103,45 @@ impl Actor for QActor {
     }
 }
 
-pub struct QFamily {
-    pub actor: QActor,
-    learner: QLearner,
-}
+/// VDN, QMIX, ROMA and RODE: the agent network and the learner of `Q_tot`.
+pub type QFamily = ReplayFamily<QLearner>;
 
 impl QFamily {
     pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<QFamily> {
         let agent = QAgent::for_run(vs.root() / "q" / "agent", info, config)?;
         let actor = QActor { agent, device: vs.device() };
-        Ok(QFamily { actor, learner: QLearner::new(vs, info, config)? })
+        Ok(ReplayFamily::from_parts(actor, QLearner::new(vs, info, config)?))
     }
 }
 
-impl Family for QFamily {
-    fn actor(&self) -> &dyn Actor {
-        &self.actor
+impl ReplayLearner for QLearner {
+    type Actor = QActor;
+
+    fn learn(
+        &mut self,
+        vs: &VarStore,
+        actor: &QActor,
+        rollout: &Rollout,
+        config: &TrainConfig,
+        step: u64,
+    ) -> Result<Metrics> {
+        self.update(vs, &actor.agent, rollout, config, step)
     }
 
-    fn update(&mut self, vs: &VarStore, rollout: &Rollout, config: &TrainConfig, step: u64) -> Result<Metrics> {
-        self.learner.update(vs, &self.actor.agent, rollout, config, step)
+    fn training_state(&self) -> Vec<(String, Tensor)> {
+        self.state()
     }
 
-    fn progress(&self, metrics: &Metrics) -> String {
+    fn load_training_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        self.load_state(saved)
+    }
+
+    fn progress(metrics: &Metrics) -> String {
         let td = metrics.number("td_error").map_or("-".into(), |v| format!("{v:.3}"));
         format!(" epsilon {:.2} td {td}", metrics.number("epsilon").unwrap_or(0.0))
     }
 
-    /// The target networks, the optimiser and the episode count.
-    fn extra_state(&self) -> Vec<(String, Tensor)> {
-        self.learner.state()
-    }
-
-    fn load_state(&mut self, saved: &HashMap<String, Tensor>, with_training_state: bool) -> Result<()> {
-        match with_training_state {
-            true => self.learner.load_state(saved),
-            false => Ok(()),
-        }
-    }
-
-    fn describe_buffer(&self, info: &EnvInfo, config: &TrainConfig, resumed: bool) -> Option<String> {
-        Some(replay::describe_buffer(info, config, resumed))
+    fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> String {
+        replay::describe_buffer(info, config, resumed)
     }
 }
