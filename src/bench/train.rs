@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 
-use crate::config::{Collect, Variant};
+use crate::config::{Collect, TrainConfig, Variant};
 use crate::device::DeviceChoice;
 use crate::scenario::Scenario;
 use crate::train::{self, RunConfig, Start, TrainRow};
@@ -53,10 +53,7 @@ pub fn measured_rows(
     sets: &[String],
 ) -> Result<Vec<TrainRow>> {
     let scenario = Scenario::load(scenario)?;
-    let mut config = scenario.train.clone().unwrap_or_default();
-    for assignment in sets {
-        config = config.with_assignment(assignment)?;
-    }
+    let mut config = configured(&scenario, sets.iter())?;
     config.variant = variant;
     config.cos.jump = 0.0;
     config.ddpg.warmup_steps = config.ddpg.batch;
@@ -80,6 +77,15 @@ pub fn measured_rows(
     let rows = TrainRow::read_all(&dir.join("train.csv"))?;
     std::fs::remove_dir_all(&dir)?;
     Ok(rows.into_iter().skip(1).take(updates as usize).collect())
+}
+
+/// The scenario's training configuration with the `train --set` assignments `sets` applied.
+fn configured<'a>(scenario: &Scenario, sets: impl Iterator<Item = &'a String>) -> Result<TrainConfig> {
+    let mut config = scenario.train.clone().unwrap_or_default();
+    for assignment in sets {
+        config = config.with_assignment(assignment)?;
+    }
+    Ok(config)
 }
 
 /// What `bench train` measures: every scenario x environment count x device x variant.
@@ -235,10 +241,7 @@ impl TrainBench {
             None => vec![None],
         };
         for scenario in &self.scenarios {
-            let mut config = Scenario::load(scenario)?.train.unwrap_or_default();
-            for assignment in self.sets.iter().chain(values.iter().flatten()) {
-                config = config.with_assignment(assignment)?;
-            }
+            configured(&Scenario::load(scenario)?, self.sets.iter().chain(values.iter().flatten()))?;
         }
         println!(
             "training loop throughput, {} updates each (median), {} thread(s), update threads {}, GCP acting from the start; devices: {}{}",
@@ -271,17 +274,17 @@ impl TrainBench {
                 let mut measured: Vec<Measured> = Vec::new();
                 let mut shared: Vec<(Variant, f64, Option<f64>)> = Vec::new();
                 for &device in &self.devices {
+                    let setting = LoopSetting {
+                        threads: self.threads,
+                        update_threads: self.update_threads,
+                        workers: 0,
+                        device,
+                        num_envs,
+                        collect: Collect::Serial,
+                    };
                     for &variant in &self.variants {
                         for (value, assignment) in values.iter().enumerate() {
                             let sets: Vec<String> = self.sets.iter().chain(assignment).cloned().collect();
-                            let setting = LoopSetting {
-                                threads: self.threads,
-                                update_threads: self.update_threads,
-                                workers: 0,
-                                device,
-                                num_envs,
-                                collect: Collect::Serial,
-                            };
                             let rate = measure(scenario, variant, self.updates, setting, &sets)?;
                             measured.push(Measured { device, variant, value, rate });
                             if self.beside > 0 && device == DeviceChoice::Cpu && value == 0 {

@@ -108,6 +108,7 @@ const MOVED: &[(&str, &[&str])] = &[
     ("ddpg_hidden", &["ddpg.hidden"]),
     ("ddpg_max_grad_norm", &["ddpg.max_grad_norm"]),
     ("ddpg_shared", &["ddpg.shared"]),
+    ("ddpg_actor", &["ddpg.actor"]),
     ("ddpg_standardise_rewards", &["ddpg.standardise_rewards"]),
     ("noise_start", &["ddpg.noise_start"]),
     ("noise_finish", &["ddpg.noise_finish"]),

@@ -27,6 +27,15 @@ pub enum ActionDist {
     /// density that anything reads: its log-probability and entropy are zeros (its learners
     /// are off-policy and never ask).
     Deterministic { action: Tensor, noise_std: f64, low: f64, high: f64 },
+    /// A Gaussian of `[B, A]` means and `[B, A]` log standard deviations (both per row) mapped
+    /// into `[low, high]` by a tanh: the MADDPG authors' continuous actor. Its mode is the
+    /// squashed mean; like `Deterministic` its density is read by nothing (zeros).
+    Squashed { mean: Tensor, log_std: Tensor, low: f64, high: f64 },
+}
+
+/// `x` mapped into `[low, high]` by a tanh.
+pub fn squash(x: &Tensor, low: f64, high: f64) -> Tensor {
+    x.tanh() * ((high - low) / 2.0) + (high + low) / 2.0
 }
 
 /// A policy head's raw output: logits (discrete) or means (continuous).
@@ -114,7 +123,9 @@ impl ActionDist {
     pub fn noise(&self, lead: &[i64]) -> Tensor {
         match self {
             ActionDist::Categorical { log_probs } => action_noise(None, lead, log_probs.size()[0], log_probs.device()),
-            ActionDist::Gaussian { mean, .. } | ActionDist::Deterministic { action: mean, .. } => {
+            ActionDist::Gaussian { mean, .. }
+            | ActionDist::Deterministic { action: mean, .. }
+            | ActionDist::Squashed { mean, .. } => {
                 let (rows, dim) = (mean.size()[0], mean.size()[1]);
                 action_noise(Some(dim), lead, rows, mean.device())
             }
@@ -135,6 +146,7 @@ impl ActionDist {
             ActionDist::Deterministic { action, noise_std, low, high } => {
                 (action + noise * *noise_std).clamp(*low, *high)
             }
+            ActionDist::Squashed { mean, log_std, low, high } => squash(&(mean + noise * log_std.exp()), *low, *high),
         }
     }
 
@@ -144,6 +156,7 @@ impl ActionDist {
             ActionDist::Categorical { log_probs } => log_probs.argmax(-1, false),
             ActionDist::Gaussian { mean, .. } => mean.shallow_clone(),
             ActionDist::Deterministic { action, .. } => action.shallow_clone(),
+            ActionDist::Squashed { mean, low, high, .. } => squash(mean, *low, *high),
         }
     }
 
@@ -161,7 +174,9 @@ impl ActionDist {
                     Kind::Float,
                 )
             }
-            ActionDist::Deterministic { action, .. } => action.zeros_like().sum_dim_intlist(-1i64, false, Kind::Float),
+            ActionDist::Deterministic { action, .. } | ActionDist::Squashed { mean: action, .. } => {
+                action.zeros_like().sum_dim_intlist(-1i64, false, Kind::Float)
+            }
         }
     }
 
@@ -175,7 +190,9 @@ impl ActionDist {
                 let per_dim = log_std + 0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln());
                 per_dim.sum(Kind::Float).expand([mean.size()[0]], false)
             }
-            ActionDist::Deterministic { action, .. } => action.zeros_like().sum_dim_intlist(-1i64, false, Kind::Float),
+            ActionDist::Deterministic { action, .. } | ActionDist::Squashed { mean: action, .. } => {
+                action.zeros_like().sum_dim_intlist(-1i64, false, Kind::Float)
+            }
         }
     }
 

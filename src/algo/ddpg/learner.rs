@@ -13,8 +13,10 @@ use std::collections::HashMap;
 use anyhow::{Context, Result};
 use tch::{nn::VarStore, Kind, Tensor};
 
-use super::nets::{joint_with_own, CentralCritic, DeterministicActor};
+use super::nets::{joint_with_own, CentralCritic, ContinuousActor};
 use super::transitions::{TransitionAssembler, TransitionBuffer, Transitions};
+use super::DdpgActor;
+use crate::algo::replay_family::ReplayLearner;
 use crate::algo::rollout::Rollout;
 use crate::algo::stats::Metrics;
 use crate::config::{TrainConfig, Variant};
@@ -22,7 +24,8 @@ use crate::env::EnvInfo;
 use crate::nn::optim::Adam;
 use crate::nn::running_stats::RunningMeanStd;
 
-/// MADDPG's actor loss adds this much of the mean squared pre-activation (its code's `p_reg`).
+/// MADDPG's actor loss adds this much of the mean squared output of the actor network (its
+/// code's `p_reg`: the pre-activations, and a Gaussian actor's log-stds).
 const PREACTIVATION_PENALTY: f64 = 1e-3;
 
 pub struct DdpgLearner {
@@ -30,7 +33,7 @@ pub struct DdpgLearner {
     critics: Vec<CentralCritic>,
     /// The target actors and critics: a store of their own with the same names.
     target_vs: VarStore,
-    target_actor: DeterministicActor,
+    target_actor: ContinuousActor,
     target_critics: Vec<CentralCritic>,
     pub actor_opt: Adam,
     pub critic_opt: Adam,
@@ -57,6 +60,8 @@ struct StepStats {
     q_mean: f64,
     grad_norm_critic: f64,
     grad_norm_actor: Option<f64>,
+    /// A Gaussian actor's mean standard deviation (before the tanh) on the batch.
+    actor_std: Option<f64>,
 }
 
 /// The online critics (one; two for MATD3) under `ddpg.critic.K` in `vs`.
@@ -67,7 +72,7 @@ fn critics(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<Vec<Ce
 
 /// MATD3's target policy smoothing: Gaussian noise clipped to +-`td3_noise_clip` on the target
 /// actions, the result clipped to the action box.
-pub fn smoothed(actions: &Tensor, actor: &DeterministicActor, config: &TrainConfig) -> Tensor {
+pub fn smoothed(actions: &Tensor, actor: &ContinuousActor, config: &TrainConfig) -> Tensor {
     let noise = (actions.randn_like() * config.td3.target_noise).clamp(-config.td3.noise_clip, config.td3.noise_clip);
     (actions + noise).clamp(actor.low, actor.high)
 }
@@ -83,7 +88,7 @@ impl DdpgLearner {
     pub fn new(vs: &VarStore, info: &EnvInfo, config: &TrainConfig) -> Result<DdpgLearner> {
         let online_critics = critics(vs, info, config)?;
         let mut target_vs = VarStore::new(vs.device());
-        let target_actor = DeterministicActor::for_run(target_vs.root() / "ddpg" / "actor", info, config)?;
+        let target_actor = ContinuousActor::for_run(target_vs.root() / "ddpg" / "actor", info, config)?;
         let target_critics = critics(&target_vs, info, config)?;
         target_vs.copy(vs).context("the target networks have the online networks' names")?;
         target_vs.freeze();
@@ -108,7 +113,7 @@ impl DdpgLearner {
     pub fn update(
         &mut self,
         vs: &VarStore,
-        actor: &DeterministicActor,
+        actor: &ContinuousActor,
         rollout: &Rollout,
         config: &TrainConfig,
         step: u64,
@@ -137,6 +142,7 @@ impl DdpgLearner {
         m.push_guarded("actor_loss", mean(&|s| s.actor_loss));
         m.push("q_mean", mean(&|s| Some(s.q_mean)));
         m.push("noise_std", config.ddpg.noise_std(step));
+        m.push("actor_std", mean(&|s| s.actor_std));
         m.push("buffer_steps", self.buffer.len() as u64);
         Ok(m)
     }
@@ -174,7 +180,7 @@ impl DdpgLearner {
     fn gradient_step(
         &mut self,
         vs: &VarStore,
-        actor: &DeterministicActor,
+        actor: &ContinuousActor,
         batch: &Transitions,
         config: &TrainConfig,
     ) -> StepStats {
@@ -193,9 +199,10 @@ impl DdpgLearner {
             ..StepStats::default()
         };
         if self.actor_due(config) {
-            let (own, pre) = actor.forward(&batch.obs);
+            let (own, outputs) = actor.forward(&batch.obs);
             let q = self.critics[0].values_per_agent(&batch.state, &joint_with_own(&own, &batch.actions));
-            let actor_loss = -q.mean(Kind::Float) + pre.square().mean(Kind::Float) * PREACTIVATION_PENALTY;
+            let actor_loss = -q.mean(Kind::Float) + outputs.square().mean(Kind::Float) * PREACTIVATION_PENALTY;
+            stats.actor_std = actor.log_std_of(&outputs).map(|s| s.exp().mean(Kind::Float).double_value(&[]));
             self.actor_opt.zero_grad();
             actor_loss.backward();
             stats.grad_norm_actor = Some(self.actor_opt.clip_and_step(config.ddpg.max_grad_norm));
@@ -227,10 +234,25 @@ impl DdpgLearner {
             }
         });
     }
+}
+
+impl ReplayLearner for DdpgLearner {
+    type Actor = DdpgActor;
+
+    fn learn(
+        &mut self,
+        vs: &VarStore,
+        actor: &DdpgActor,
+        rollout: &Rollout,
+        config: &TrainConfig,
+        step: u64,
+    ) -> Result<Metrics> {
+        self.update(vs, &actor.actor, rollout, config, step)
+    }
 
     /// The target networks, both optimisers and the schedules' counts, for a checkpoint (the
     /// buffer is not saved: see `docs/internals.md`).
-    pub fn state(&self) -> Vec<(String, Tensor)> {
+    fn training_state(&self) -> Vec<(String, Tensor)> {
         let mut out = crate::nn::target::target_state(&self.target_vs);
         out.extend(self.actor_opt.state());
         out.extend(self.critic_opt.state());
@@ -240,7 +262,7 @@ impl DdpgLearner {
         out
     }
 
-    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+    fn load_training_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
         crate::nn::target::load_target_state(&mut self.target_vs, saved)?;
         self.actor_opt.load_state(saved)?;
         self.critic_opt.load_state(saved)?;
@@ -259,6 +281,18 @@ impl DdpgLearner {
             ),
         }
         Ok(())
+    }
+
+    fn progress(metrics: &Metrics) -> String {
+        let critic = metrics.number("critic_loss").map_or("-".into(), |v| format!("{v:.3}"));
+        match metrics.number("actor_std") {
+            Some(spread) => format!(" actor std {spread:.2} critic loss {critic}"),
+            None => format!(" noise {:.2} critic loss {critic}", metrics.number("noise_std").unwrap_or(0.0)),
+        }
+    }
+
+    fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> String {
+        super::transitions::describe_buffer(info, config, resumed)
     }
 }
 
@@ -279,10 +313,10 @@ mod tests {
         }
     }
 
-    fn build(variant: Variant, config: TrainConfig) -> (VarStore, DeterministicActor, DdpgLearner, TrainConfig) {
+    fn build(variant: Variant, config: TrainConfig) -> (VarStore, ContinuousActor, DdpgLearner, TrainConfig) {
         let config = TrainConfig { variant, ..config };
         let vs = VarStore::new(Device::Cpu);
-        let actor = DeterministicActor::for_run(vs.root() / "ddpg" / "actor", &info(2), &config).unwrap();
+        let actor = ContinuousActor::for_run(vs.root() / "ddpg" / "actor", &info(2), &config).unwrap();
         let learner = DdpgLearner::new(&vs, &info(2), &config).unwrap();
         (vs, actor, learner, config)
     }
@@ -357,16 +391,16 @@ mod tests {
         on.ddpg.standardise_rewards = true;
         let (_vs, _actor, mut learner, _) = build(Variant::Maddpg, on.clone());
         pushed(&mut learner, 64);
-        let saved: HashMap<String, Tensor> = learner.state().into_iter().collect();
+        let saved: HashMap<String, Tensor> = learner.training_state().into_iter().collect();
         let (_vs, _actor, mut back, _) = build(Variant::Maddpg, on.clone());
-        back.load_state(&saved).unwrap();
+        back.load_training_state(&saved).unwrap();
         assert_eq!(back.reward_stats, learner.reward_stats);
         let mut old = saved;
         old.remove(REWARD_STATS);
         let (_vs, _actor, mut without, _) = build(Variant::Maddpg, TrainConfig::default());
-        without.load_state(&old).expect("a run that does not standardise resumes from an old checkpoint");
+        without.load_training_state(&old).expect("a run that does not standardise resumes from an old checkpoint");
         let (_vs, _actor, mut with, _) = build(Variant::Maddpg, on);
-        let err = with.load_state(&old).unwrap_err().to_string();
+        let err = with.load_training_state(&old).unwrap_err().to_string();
         assert!(err.contains("no ddpg.reward_stats") && err.contains("standardise_rewards"), "{err}");
     }
 
@@ -446,6 +480,23 @@ mod tests {
             let steps = learner.actor_opt.state().into_iter().find(|(k, _)| k.ends_with(".steps")).unwrap().1;
             assert!(Vec::<i64>::try_from(steps).unwrap().iter().all(|&s| s == want_actor_steps as i64));
         }
+    }
+
+    #[test]
+    fn a_gaussian_actor_learns_through_the_same_step_and_reports_its_spread() {
+        tch::manual_seed(0);
+        let mut config = TrainConfig::default();
+        config.ddpg.actor = super::super::settings::ActorKind::Gaussian;
+        assert_eq!(config.ddpg.noise_std(0), 0.0, "it explores by its own spread, not the schedule");
+        let (vs, actor, mut learner, config) = build(Variant::Maddpg, config);
+        let out = || vs.variables().into_iter().find(|(k, _)| k == "ddpg.actor.out.weight").unwrap().1.copy();
+        let before = out();
+        let stats = learner.gradient_step(&vs, &actor, &batch(8), &config);
+        let spread = stats.actor_std.expect("a Gaussian actor's spread is measured");
+        assert!(spread > 0.0 && spread.is_finite(), "{spread}");
+        assert!(!out().narrow(-1, 2, 2).allclose(&before.narrow(-1, 2, 2), 0.0, 0.0, false), "the log-std moved");
+        let (vs, actor, mut quiet, config) = build(Variant::Maddpg, TrainConfig::default());
+        assert!(quiet.gradient_step(&vs, &actor, &batch(8), &config).actor_std.is_none());
     }
 
     #[test]

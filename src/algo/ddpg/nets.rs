@@ -1,5 +1,6 @@
-//! The deterministic actor-critic family's networks (MADDPG, MATD3): a deterministic actor that
-//! maps an agent's observation to its action in the action box, and a centralised critic `Q_i`
+//! The deterministic actor-critic family's networks (MADDPG, MATD3): an actor that maps an
+//! agent's observation to its action in the action box (deterministic, or the MADDPG authors'
+//! Gaussian with a learned spread), and a centralised critic `Q_i`
 //! per agent on the global state and every agent's action (Lowe et al. 2017). Either one pair
 //! shared by the agents, with the agent id one-hot in the inputs (CN's agents are alike), or a
 //! pair per agent: both are one set of batched weights `[G, in, out]`, G = 1 or N, so the agents
@@ -7,8 +8,10 @@
 
 use tch::{nn, Kind, Tensor};
 
+use super::settings::ActorKind;
 use crate::config::TrainConfig;
 use crate::env::{ActionSpace, EnvInfo};
+use crate::nn::dist::ActionDist;
 use crate::nn::layers::{agent_ids, pytorch_uniform};
 
 /// The action dimension and box of a continuous action space.
@@ -105,17 +108,25 @@ impl Grouping {
     }
 }
 
-/// The deterministic actors: `o_i -> a_i` in `[low, high]^A` through a tanh.
+/// The actors: `o_i -> a_i` in `[low, high]^A` through a tanh. Deterministic (DDPG's), or
+/// Gaussian (the MADDPG authors' continuous actor): the network then gives a mean and a log-std
+/// per action dimension, and the action is the tanh of a reparameterised sample, so the actor
+/// loss reaches the spread as well as the mean.
 #[derive(Debug)]
-pub struct DeterministicActor {
+pub struct ContinuousActor {
     mlp: GroupMlp,
     grouping: Grouping,
+    gaussian: bool,
     pub action_dim: i64,
     pub low: f64,
     pub high: f64,
 }
 
-impl DeterministicActor {
+/// A Gaussian actor's log-std is kept in this range: below, it cannot be told from a
+/// deterministic actor through the tanh; above, every sample is at the box's corners.
+pub const LOG_STD_RANGE: (f64, f64) = (-5.0, 2.0);
+
+impl ContinuousActor {
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         p: nn::Path,
@@ -124,34 +135,80 @@ impl DeterministicActor {
         n_agents: i64,
         hidden: i64,
         shared: bool,
-        low: f64,
-        high: f64,
-    ) -> DeterministicActor {
+        gaussian: bool,
+        (low, high): (f64, f64),
+    ) -> ContinuousActor {
         let grouping = Grouping { n_agents, shared };
-        let mlp = GroupMlp::new(p, grouping.groups(), obs_dim + grouping.id_width(), hidden, action_dim);
-        DeterministicActor { mlp, grouping, action_dim, low, high }
+        let out_dim = if gaussian { 2 * action_dim } else { action_dim };
+        let mlp = GroupMlp::new(p, grouping.groups(), obs_dim + grouping.id_width(), hidden, out_dim);
+        ContinuousActor { mlp, grouping, gaussian, action_dim, low, high }
     }
 
-    /// The run's actors under `p`, sized by `info` and `config` (`ddpg_hidden`, `ddpg_shared`).
-    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> anyhow::Result<DeterministicActor> {
+    /// The run's actors under `p`, sized by `info` and `config` (`ddpg_hidden`, `ddpg_shared`,
+    /// `ddpg_actor`).
+    pub fn for_run(p: nn::Path, info: &EnvInfo, config: &TrainConfig) -> anyhow::Result<ContinuousActor> {
         let (dim, low, high) = continuous(info, config)?;
         let (n, hidden) = (info.n_agents as i64, config.ddpg.hidden as i64);
-        Ok(DeterministicActor::new(p, info.obs_dim as i64, dim, n, hidden, config.ddpg.shared, low, high))
+        let gaussian = config.ddpg.actor == ActorKind::Gaussian;
+        Ok(ContinuousActor::new(p, info.obs_dim as i64, dim, n, hidden, config.ddpg.shared, gaussian, (low, high)))
     }
 
-    /// `obs [M, N, obs]` -> `(actions [M, N, A], pre-activations [M, N, A])`; MADDPG's actor
-    /// loss penalises the pre-activations a little so that the tanh does not saturate.
+    /// `obs [M, N, obs]` -> the network's parameters of the actions: the pre-activation means
+    /// `[M, N, A]` and, for a Gaussian actor, the log-stds `[M, N, A]`.
+    fn heads(&self, obs: &Tensor) -> (Tensor, Option<Tensor>) {
+        let out = self.grouping.apply(&self.mlp, obs);
+        if !self.gaussian {
+            return (out, None);
+        }
+        let parts = out.split(self.action_dim, -1);
+        (parts[0].shallow_clone(), Some(parts[1].clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)))
+    }
+
+    /// `x` mapped into the action box by a tanh.
+    fn squash(&self, x: &Tensor) -> Tensor {
+        crate::nn::dist::squash(x, self.low, self.high)
+    }
+
+    /// `obs [M, N, obs]` -> `(actions [M, N, A], the network's outputs [M, N, A or 2A])`: the
+    /// deterministic action, or a Gaussian actor's sample (differentiable in its mean and
+    /// log-std). MADDPG's actor loss penalises the outputs a little (its code's `p_reg`), so
+    /// that the tanh does not saturate.
     pub fn forward(&self, obs: &Tensor) -> (Tensor, Tensor) {
-        let pre = self.grouping.apply(&self.mlp, obs);
-        let (mid, half) = ((self.high + self.low) / 2.0, (self.high - self.low) / 2.0);
-        (pre.tanh() * half + mid, pre)
+        match self.heads(obs) {
+            (mean, None) => (self.squash(&mean), mean),
+            (mean, Some(log_std)) => {
+                let sample = &mean + mean.randn_like() * log_std.exp();
+                (self.squash(&sample), Tensor::cat(&[mean, log_std], -1))
+            }
+        }
     }
 
-    /// The actions of `B` agent rows (environment-major): `obs [B, obs] -> [B, A]`.
-    pub fn act(&self, obs: &Tensor) -> Tensor {
+    /// A Gaussian actor's log-stds in the outputs [`forward`](Self::forward) gave; none for a
+    /// deterministic actor.
+    pub fn log_std_of(&self, outputs: &Tensor) -> Option<Tensor> {
+        self.gaussian.then(|| outputs.narrow(-1, self.action_dim, self.action_dim))
+    }
+
+    /// The action distribution of `B` agent rows (environment-major), `obs [B, obs]`: the
+    /// deterministic action with exploration noise of `noise_std`, or the Gaussian actor's own.
+    pub fn dist(&self, obs: &Tensor, noise_std: f64) -> ActionDist {
         let n = self.grouping.n_agents;
         let rows = obs.size()[0];
-        self.forward(&obs.view([rows / n, n, -1])).0.view([rows, -1])
+        let (low, high) = (self.low, self.high);
+        match self.heads(&obs.view([rows / n, n, -1])) {
+            (mean, None) => {
+                ActionDist::Deterministic { action: self.squash(&mean).view([rows, -1]), noise_std, low, high }
+            }
+            (mean, Some(log_std)) => {
+                ActionDist::Squashed { mean: mean.view([rows, -1]), log_std: log_std.view([rows, -1]), low, high }
+            }
+        }
+    }
+
+    /// The most likely action of `B` agent rows: the deterministic action, or the tanh of the
+    /// Gaussian's mean.
+    pub fn act(&self, obs: &Tensor) -> Tensor {
+        self.dist(obs, 0.0).mode()
     }
 }
 
@@ -219,7 +276,7 @@ mod tests {
         for shared in [true, false] {
             tch::manual_seed(0);
             let vs = nn::VarStore::new(Device::Cpu);
-            let actor = DeterministicActor::new(vs.root(), 3, 2, 4, 16, shared, -1.0, 1.0);
+            let actor = ContinuousActor::new(vs.root(), 3, 2, 4, 16, shared, false, (-1.0, 1.0));
             let obs = Tensor::randn([5, 4, 3], (Kind::Float, Device::Cpu)) * 100.0;
             let (a, _) = actor.forward(&obs);
             assert_eq!(a.size(), vec![5, 4, 2]);
@@ -238,9 +295,43 @@ mod tests {
             assert!(!c.get(0).get(0).allclose(&c.get(0).get(1), 1e-4, 1e-4, false), "shared={shared}");
         }
         let vs = nn::VarStore::new(Device::Cpu);
-        let shifted = DeterministicActor::new(vs.root(), 3, 2, 2, 8, true, 0.0, 2.0);
+        let shifted = ContinuousActor::new(vs.root(), 3, 2, 2, 8, true, false, (0.0, 2.0));
         let (a, _) = shifted.forward(&(Tensor::randn([6, 2, 3], (Kind::Float, Device::Cpu)) * 100.0));
         assert!(a.min().double_value(&[]) >= 0.0 && a.max().double_value(&[]) <= 2.0);
+    }
+
+    #[test]
+    fn a_gaussian_actor_samples_in_the_box_around_its_squashed_mean_and_its_loss_reaches_the_spread() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let actor = ContinuousActor::new(vs.root(), 3, 2, 4, 16, true, true, (-1.0, 1.0));
+        let obs = Tensor::randn([50, 4, 3], (Kind::Float, Device::Cpu));
+        let (a, outputs) = actor.forward(&obs);
+        assert_eq!((a.size(), outputs.size()), (vec![50, 4, 2], vec![50, 4, 4]));
+        assert!(a.abs().max().double_value(&[]) <= 1.0);
+        // Two calls draw two samples; the deterministic actor's are one action.
+        let (b, _) = actor.forward(&obs);
+        assert!((&a - &b).abs().mean(Kind::Float).double_value(&[]) > 0.05, "a spread near 1 at the start");
+        // The mode is the squashed mean, the samples spread around it.
+        let rows = obs.view([200, 3]);
+        let dist = actor.dist(&rows, 0.0);
+        let mean = outputs.narrow(-1, 0, 2).view([200, 2]).tanh();
+        assert!(dist.mode().allclose(&mean, 1e-6, 1e-6, false));
+        assert!(actor.act(&rows).allclose(&mean, 1e-6, 1e-6, false));
+        let sample = dist.sample();
+        assert!(sample.abs().max().double_value(&[]) <= 1.0 && !sample.allclose(&mean, 1e-3, 1e-3, false));
+        let log_std = actor.log_std_of(&outputs).expect("a Gaussian actor has a spread");
+        assert!(
+            log_std.min().double_value(&[]) >= LOG_STD_RANGE.0 && log_std.max().double_value(&[]) <= LOG_STD_RANGE.1
+        );
+        // The loss of a sample reaches the weights that make the log-std (the reparameterised
+        // sample): the output layer's last A columns get a gradient.
+        a.square().sum(Kind::Float).backward();
+        let out = vs.variables().into_iter().find(|(k, _)| k == "out.weight").unwrap().1;
+        let spread_grad = out.grad().narrow(-1, 2, 2).abs().sum(Kind::Float).double_value(&[]);
+        assert!(spread_grad > 0.0, "no gradient reached the spread");
+        let quiet = ContinuousActor::new(nn::VarStore::new(Device::Cpu).root(), 3, 2, 4, 16, true, false, (-1.0, 1.0));
+        assert!(quiet.log_std_of(&quiet.forward(&obs).1).is_none());
     }
 
     #[test]

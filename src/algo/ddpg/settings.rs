@@ -31,8 +31,15 @@ pub struct DdpgSettings {
     /// One actor and one critic shared by the agents, with the agent id one-hot in their input
     /// (CN's agents are alike), instead of a pair per agent.
     pub shared: bool,
-    /// Gaussian exploration noise on the actions: its standard deviation from `noise_start` to
-    /// `noise_finish`, linearly over `noise_anneal_steps` environment steps, then constant.
+    /// What the actors are: `deterministic` (DDPG's: one action per observation, explored by
+    /// the noise below) or `gaussian` (the MADDPG authors' code's continuous actor: a mean and a
+    /// log-std per action dimension, acting with a sample that the actor loss differentiates
+    /// through, so each agent learns how widely to explore where; the noise below is then not
+    /// used).
+    pub actor: ActorKind,
+    /// Gaussian exploration noise on a deterministic actor's actions: its standard deviation
+    /// from `noise_start` to `noise_finish`, linearly over `noise_anneal_steps` environment
+    /// steps, then constant.
     pub noise_start: f64,
     pub noise_finish: f64,
     pub noise_anneal_steps: u64,
@@ -40,6 +47,14 @@ pub struct DdpgSettings {
     /// of every reward put into the buffer (EPyMARL's `standardise_rewards`), instead of the
     /// scenario's own units. Off: the MADDPG authors' code learns on the raw rewards.
     pub standardise_rewards: bool,
+}
+
+/// [`DdpgSettings::actor`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActorKind {
+    Deterministic,
+    Gaussian,
 }
 
 impl Default for DdpgSettings {
@@ -55,6 +70,7 @@ impl Default for DdpgSettings {
             hidden: 64,
             max_grad_norm: 0.5,
             shared: true,
+            actor: ActorKind::Deterministic,
             noise_start: 0.3,
             noise_finish: 0.05,
             noise_anneal_steps: 500_000,
@@ -64,8 +80,12 @@ impl Default for DdpgSettings {
 }
 
 impl DdpgSettings {
-    /// The exploration noise (standard deviation) at `step`.
+    /// The exploration noise (standard deviation) at `step`; none for a Gaussian actor, which
+    /// explores by its own spread.
     pub fn noise_std(&self, step: u64) -> f64 {
+        if self.actor == ActorKind::Gaussian {
+            return 0.0;
+        }
         let done = (step as f64 / self.noise_anneal_steps.max(1) as f64).min(1.0);
         self.noise_start + (self.noise_finish - self.noise_start) * done
     }

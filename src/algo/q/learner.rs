@@ -12,6 +12,8 @@ use tch::{nn::VarStore, Kind, Tensor};
 use super::qnet::{mixer, Mixer, QAgent, QMixer};
 use super::replay::{Batch, EpisodeAssembler, ReplayBuffer};
 use super::rode::{ActionEncoder, Rode};
+use super::QActor;
+use crate::algo::replay_family::ReplayLearner;
 use crate::algo::rollout::Rollout;
 use crate::algo::stats::Metrics;
 use crate::config::{RodeTargets, TrainConfig};
@@ -268,32 +270,6 @@ impl QLearner {
         learning.encoder_opt.clip_and_step(config.q.max_grad_norm);
         Some(loss.double_value(&[]))
     }
-
-    /// The target networks' parameters, the optimiser and the schedules' episode count, for a
-    /// checkpoint (the buffer is not saved: see `docs/internals.md`).
-    pub fn state(&self) -> Vec<(String, Tensor)> {
-        let mut out = crate::nn::target::target_state(&self.target_vs);
-        out.extend(self.opt.state());
-        out.push(("q.episodes_seen".into(), Tensor::from_slice(&[self.episodes_seen as i64])));
-        out.push(("q.steps_seen".into(), Tensor::from_slice(&[self.steps_seen as i64])));
-        if let Some(roles) = &self.roles {
-            out.extend(roles.encoder_opt.state());
-        }
-        out
-    }
-
-    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        crate::nn::target::load_target_state(&mut self.target_vs, saved)?;
-        self.opt.load_state(saved)?;
-        let seen = saved.get("q.episodes_seen").context("checkpoint lacks q.episodes_seen")?;
-        self.episodes_seen = seen.int64_value(&[0]) as u64;
-        // Checkpoints written before it was counted lack it; only RODE's phases read it.
-        self.steps_seen = saved.get("q.steps_seen").map_or(0, |t| t.int64_value(&[0]) as u64);
-        if let Some(roles) = &mut self.roles {
-            roles.encoder_opt.load_state(saved)?;
-        }
-        Ok(())
-    }
 }
 
 /// RODE's role selector's TD loss, on the coarser time scale: the role steps are every `c`-th
@@ -411,6 +387,56 @@ pub fn td_targets(
     }
     out.reverse();
     Tensor::stack(&out, 0)
+}
+
+impl ReplayLearner for QLearner {
+    type Actor = QActor;
+
+    fn learn(
+        &mut self,
+        vs: &VarStore,
+        actor: &QActor,
+        rollout: &Rollout,
+        config: &TrainConfig,
+        step: u64,
+    ) -> Result<Metrics> {
+        self.update(vs, &actor.agent, rollout, config, step)
+    }
+
+    /// The target networks' parameters, the optimiser and the schedules' episode count, for a
+    /// checkpoint (the buffer is not saved: see `docs/internals.md`).
+    fn training_state(&self) -> Vec<(String, Tensor)> {
+        let mut out = crate::nn::target::target_state(&self.target_vs);
+        out.extend(self.opt.state());
+        out.push(("q.episodes_seen".into(), Tensor::from_slice(&[self.episodes_seen as i64])));
+        out.push(("q.steps_seen".into(), Tensor::from_slice(&[self.steps_seen as i64])));
+        if let Some(roles) = &self.roles {
+            out.extend(roles.encoder_opt.state());
+        }
+        out
+    }
+
+    fn load_training_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        crate::nn::target::load_target_state(&mut self.target_vs, saved)?;
+        self.opt.load_state(saved)?;
+        let seen = saved.get("q.episodes_seen").context("checkpoint lacks q.episodes_seen")?;
+        self.episodes_seen = seen.int64_value(&[0]) as u64;
+        // Checkpoints written before it was counted lack it; only RODE's phases read it.
+        self.steps_seen = saved.get("q.steps_seen").map_or(0, |t| t.int64_value(&[0]) as u64);
+        if let Some(roles) = &mut self.roles {
+            roles.encoder_opt.load_state(saved)?;
+        }
+        Ok(())
+    }
+
+    fn progress(metrics: &Metrics) -> String {
+        let td = metrics.number("td_error").map_or("-".into(), |v| format!("{v:.3}"));
+        format!(" epsilon {:.2} td {td}", metrics.number("epsilon").unwrap_or(0.0))
+    }
+
+    fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> String {
+        super::replay::describe_buffer(info, config, resumed)
+    }
 }
 
 #[cfg(test)]

@@ -9,15 +9,12 @@ pub mod rode;
 pub mod roma;
 pub mod settings;
 
-use std::collections::HashMap;
-
 use anyhow::Result;
-use tch::{nn::VarStore, Device, Kind, Tensor};
+use tch::{nn::VarStore, Device, Kind};
 
 use crate::algo::family::{Acted, Acting, Actor, GroupPoints, RoleSpace, StepInput};
-use crate::algo::replay_family::{ReplayFamily, ReplayLearner};
+use crate::algo::replay_family::ReplayFamily;
 use crate::algo::rollout::Rollout;
-use crate::algo::stats::Metrics;
 use crate::config::TrainConfig;
 use crate::env::EnvInfo;
 use learner::QLearner;
@@ -111,37 +108,5 @@ impl QFamily {
         let agent = QAgent::for_run(vs.root() / "q" / "agent", info, config)?;
         let actor = QActor { agent, device: vs.device() };
         Ok(ReplayFamily::from_parts(actor, QLearner::new(vs, info, config)?))
-    }
-}
-
-impl ReplayLearner for QLearner {
-    type Actor = QActor;
-
-    fn learn(
-        &mut self,
-        vs: &VarStore,
-        actor: &QActor,
-        rollout: &Rollout,
-        config: &TrainConfig,
-        step: u64,
-    ) -> Result<Metrics> {
-        self.update(vs, &actor.agent, rollout, config, step)
-    }
-
-    fn training_state(&self) -> Vec<(String, Tensor)> {
-        self.state()
-    }
-
-    fn load_training_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        self.load_state(saved)
-    }
-
-    fn progress(metrics: &Metrics) -> String {
-        let td = metrics.number("td_error").map_or("-".into(), |v| format!("{v:.3}"));
-        format!(" epsilon {:.2} td {td}", metrics.number("epsilon").unwrap_or(0.0))
-    }
-
-    fn describe_buffer(info: &EnvInfo, config: &TrainConfig, resumed: bool) -> String {
-        replay::describe_buffer(info, config, resumed)
     }
 }
