@@ -369,20 +369,28 @@ impl TrainConfig {
             self.ppo.minibatches
         );
         self.vq.validate()?;
-        if self.vq.assignment_terms() {
+        if self.vq.time_layout() {
             // The VQ epochs then take minibatches of whole chunks of consecutive env-steps.
             let chunks = self.rollout_length / chunk;
             ensure!(
                 !self.vq.rl_grad_to_codebook,
                 "train.vq.rl_grad_to_codebook = true trains the VQ module in the PPO minibatches, which do not \
                  hold whole env-steps: the assignment terms (train.vq.usage_coef, train.vq.split_coef, \
-                 train.vq.consistency_coef) need them; set those to 0 or rl_grad_to_codebook = false"
+                 train.vq.consistency_coef) and the decoder's steps ahead (train.vq.predict_steps) need them; set \
+                 those to 0 or rl_grad_to_codebook = false"
             );
             ensure!(
                 self.ppo.minibatches <= chunks,
-                "train.ppo.minibatches = {}: with the assignment terms the VQ epochs split the {chunks} chunks of \
-                 train.ppo.chunk_length steps of a rollout, so at most {chunks}",
+                "train.ppo.minibatches = {}: with the assignment terms or train.vq.predict_steps the VQ epochs \
+                 split the {chunks} chunks of train.ppo.chunk_length steps of a rollout, so at most {chunks}",
                 self.ppo.minibatches
+            );
+            ensure!(
+                self.vq.predict_steps < chunk,
+                "train.vq.predict_steps = {}: the decoder predicts within a chunk of train.ppo.chunk_length = \
+                 {chunk} steps, so at most {}",
+                self.vq.predict_steps,
+                chunk - 1
             );
         }
         self.gcp.validate()?;
@@ -639,6 +647,20 @@ mod tests {
         };
         assert!(close(rode.epsilon(200), 0.525) && close(rode.epsilon(599), 0.05));
         assert!(close(rode.epsilon(600), 1.0) && close(rode.epsilon(800), 0.525) && close(rode.epsilon(5000), 0.05));
+    }
+
+    #[test]
+    fn the_decoder_predicts_within_a_chunk_and_not_in_the_ppo_minibatches() {
+        let ahead = |k: usize, joint: bool| {
+            let mut c = TrainConfig::default();
+            c.vq.predict_steps = k;
+            c.vq.rl_grad_to_codebook = joint;
+            c.validate()
+        };
+        assert!(ahead(9, false).is_ok());
+        let err = ahead(10, false).unwrap_err().to_string();
+        assert!(err.contains("train.vq.predict_steps = 10") && err.contains("at most 9"), "{err}");
+        assert!(ahead(3, true).unwrap_err().to_string().contains("train.vq.predict_steps"));
     }
 
     #[test]

@@ -409,7 +409,7 @@ pub fn update(
         .collect();
     let vq_data = policy.vq.as_ref().filter(|_| !joint_vq).zip(rollout.tokens.as_ref()).map(|(vq, tokens)| {
         let (chunk, agents) = (config.ppo.chunk_length as i64, rollout.agents as i64);
-        VqData::of(tokens, &rollout.masks, vq.settings.assignment_terms(), chunk, agents)
+        VqData::of(tokens, &rollout.masks, vq.settings.time_layout(), chunk, agents)
     });
     let vq_orders: Vec<Option<Tensor>> = match &vq_data {
         Some(data) => (0..config.ppo.epochs).map(|_| shuffled(data.units(), minibatches, device)).collect(),

@@ -95,12 +95,18 @@ impl Vqgc {
     pub fn new(p: nn::Path, shape: VqShape, snapshot_capacity: usize, settings: VqSettings) -> Vqgc {
         let VqShape { token_dim, context, dim, entries, .. } = shape;
         let hidden = 64;
+        // Reconstructing: the entry alone gives the window. Predicting: the entry and the present
+        // token give the token ahead.
+        let (decoder_in, decoder_out) = match settings.predict_steps {
+            0 => (dim, context * token_dim),
+            _ => (dim + token_dim, token_dim),
+        };
         let decoder = nn::seq()
-            .add(nn::linear(&p / "dec1", dim, hidden, Default::default()))
+            .add(nn::linear(&p / "dec1", decoder_in, hidden, Default::default()))
             .add_fn(|x| x.relu())
             .add(nn::linear(&p / "dec2", hidden, hidden, Default::default()))
             .add_fn(|x| x.relu())
-            .add(nn::linear(&p / "dec3", hidden, context * token_dim, Default::default()));
+            .add(nn::linear(&p / "dec3", hidden, decoder_out, Default::default()));
         // Created in this order: each draws its start from libtorch's generator, so the order
         // decides every value a seeded run starts from.
         let token_in = nn::linear(&p / "token_in", token_dim, dim, Default::default());
@@ -265,12 +271,39 @@ impl Vqgc {
     /// weighted assignment terms, from a batch of token windows `[B, c, token]`. The codebook
     /// term and `L_P` train gradient codebooks only (the EMA codebook follows its data; its
     /// `L_P` is still measured). The assignment terms need the batch's [`Layout`].
+    /// The decoder's loss: the window's reconstruction from `entries [B, D]` (straight through
+    /// to the encoder), or with `predict_steps = k` the present token's successor k steps ahead
+    /// from the entry and the present token, over the rows whose episode goes on that far.
+    fn decoder_loss(&self, tokens: &Tensor, entries: &Tensor, layout: Option<&Layout<'_>>) -> Tensor {
+        let b = tokens.size()[0];
+        let k = self.settings.predict_steps as i64;
+        if k == 0 {
+            return entries.apply(&self.decoder).mse_loss(&tokens.view([b, -1]).detach(), tch::Reduction::Mean);
+        }
+        let layout = layout.expect("vq.predict_steps reads the batch's time layout (the configuration checks it)");
+        let steps = layout.steps;
+        if steps <= k {
+            return Tensor::zeros([], (Kind::Float, tokens.device()));
+        }
+        let present = tokens.select(1, self.shape.context - 1).detach();
+        let rows = b / steps;
+        let by_step = |t: &Tensor| t.view([steps, rows, -1]);
+        let (present, entries) = (by_step(&present), by_step(entries));
+        let ahead = present.narrow(0, k, steps - k);
+        // A row counts when no episode starts in the k steps after it.
+        let mut goes_on = Tensor::ones([steps - k, rows], (Kind::Float, tokens.device()));
+        for j in 1..=k {
+            goes_on *= layout.masks.narrow(0, j, steps - k).to_kind(Kind::Float);
+        }
+        let input = Tensor::cat(&[entries.narrow(0, 0, steps - k), present.narrow(0, 0, steps - k)], -1);
+        let error = (input.apply(&self.decoder) - ahead).square().mean_dim(-1, false, Kind::Float);
+        (error * &goes_on).sum(Kind::Float) / goes_on.sum(Kind::Float).clamp_min(1.0)
+    }
+
     pub fn losses(&self, tokens: &Tensor, layout: Option<&Layout<'_>>) -> VqLosses {
         let s = &self.settings;
         let q = self.forward(tokens);
-        let b = tokens.size()[0];
-        let recon =
-            q.straight_through.apply(&self.decoder).mse_loss(&tokens.view([b, -1]).detach(), tch::Reduction::Mean);
+        let recon = self.decoder_loss(tokens, &q.straight_through, layout);
         let codebook = q.entry.mse_loss(&q.z_e.detach(), tch::Reduction::Mean);
         let commit = q.z_e.mse_loss(&q.entry.detach(), tch::Reduction::Mean);
         let gradient = s.codebook_update == CodebookUpdate::Gradient;
@@ -644,6 +677,58 @@ mod tests {
         }
         let (used, perplexity, nmi) = measure(&vq, 1.0);
         (used, perplexity, nmi, halfway)
+    }
+
+    /// Walkers on a line, `rows` of them for `steps` steps, each heading one way throughout
+    /// (`x_t = x_0 + 0.3 d t`, `x_0` spread over [-3, 3], `d = +-1`): token windows of the last
+    /// two positions `[steps * rows, 2, 1]` in time order, the masks (0 at each walk's start)
+    /// and each row's heading.
+    fn walkers(rows: i64, steps: i64) -> (Tensor, Tensor, Vec<i64>) {
+        let opts = (Kind::Float, tch::Device::Cpu);
+        let start = Tensor::rand([1, rows], opts) * 6.0 - 3.0;
+        let heading = Tensor::arange(rows, (Kind::Int64, tch::Device::Cpu)).remainder(2);
+        let d = heading.to_kind(Kind::Float) * 2.0 - 1.0;
+        let t = Tensor::arange(steps + 1, opts).view([-1, 1]) - 1.0;
+        let x = start + t * &d.view([1, rows]) * 0.3;
+        let windows = Tensor::stack(&[x.narrow(0, 0, steps), x.narrow(0, 1, steps)], -1);
+        let masks = Tensor::ones([steps, rows], opts);
+        let _ = masks.get(0).fill_(0.0);
+        let labels = Vec::<i64>::try_from(&heading.repeat([steps])).unwrap();
+        (windows.view([steps * rows, 2, 1]), masks, labels)
+    }
+
+    /// NMI(entry, heading) of a module trained on walkers for 600 steps.
+    fn heading_nmi(predict_steps: usize) -> f64 {
+        tch::set_num_threads(1);
+        tch::manual_seed(3);
+        let settings = VqSettings { space: VqSpace::Sphere, usage_coef: 0.1, predict_steps, ..Default::default() };
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let shape = VqShape { token_dim: 1, context: 2, dim: 16, heads: 4, entries: 2 };
+        let mut vq = Vqgc::new(vs.root() / "vq", shape, 10, settings);
+        let mut opt = crate::nn::optim::Adam::new(&vs, "vq", 5e-3, 1e-8, 0.0);
+        let (rows, steps) = (64, 10);
+        for _ in 0..600 {
+            let (tokens, masks, _) = walkers(rows, steps);
+            vq.initialise_from(&tokens, rows);
+            let layout = Layout { steps, agents: 1, masks: &masks };
+            let losses = vq.losses(&tokens, Some(&layout));
+            opt.zero_grad();
+            losses.total.backward();
+            opt.clip_and_step(10.0);
+            vq.push_snapshot();
+        }
+        let (tokens, _, labels) = walkers(rows, steps);
+        let codes = Vec::<i64>::try_from(&tch::no_grad(|| vq.forward(&tokens).index)).unwrap();
+        crate::nn::information::nmi(&codes.into_iter().zip(labels).collect::<Vec<_>>())
+    }
+
+    #[test]
+    fn a_decoder_that_predicts_ahead_makes_the_entries_carry_the_heading_the_present_does_not_show() {
+        // Predicting two steps ahead from the present position, the entry must say which way the
+        // walker goes; reconstructing the window, two entries split it by where it is.
+        let (ahead, window) = (heading_nmi(2), heading_nmi(0));
+        assert!(ahead >= 0.8, "NMI(entry, heading) {ahead} predicting ahead");
+        assert!(window < 0.5 * ahead, "reconstructing, NMI(entry, heading) {window} against {ahead} ahead");
     }
 
     /// VQ-VAE's practice: the sphere, the EMA k-means codebook with restarts, commitment 0.25.

@@ -200,6 +200,12 @@ pub struct VqSettings {
     /// Temperature of the soft assignments (squared distances; on the sphere they lie in
     /// `[0, 4 radius^2]`).
     pub temperature: f64,
+    /// What the decoder learns: 0, the VQ-VAE's reconstruction of the history window from its
+    /// entry; k >= 1, the token k steps ahead in the episode from the entry and the present
+    /// token, so that the entry must carry what the present does not say of the agent's next
+    /// steps (where it is heading), not what the observation already shows. Needs the time
+    /// layout of the assignment terms, and k below `ppo.chunk_length`.
+    pub predict_steps: usize,
     /// What the encoder reads (see [`VqToken`]).
     pub token: VqToken,
     /// What the policies see of the entry (see [`PolicyInput`]).
@@ -233,6 +239,7 @@ impl Default for VqSettings {
             split_coef: 0.0,
             consistency_coef: 0.0,
             temperature: 0.1,
+            predict_steps: 0,
             token: VqToken::Observation,
             policy_input: PolicyInput::Ball,
             group_window: 25,
@@ -253,6 +260,12 @@ impl VqSettings {
     /// Whether any assignment term is on (they need whole env-steps in a VQ minibatch).
     pub fn assignment_terms(&self) -> bool {
         self.usage_coef > 0.0 || self.split_coef > 0.0 || self.consistency_coef > 0.0
+    }
+
+    /// Whether the VQ epochs take whole chunks of consecutive env-steps (the assignment terms,
+    /// the decoder's steps ahead), not rows in any order.
+    pub fn time_layout(&self) -> bool {
+        self.assignment_terms() || self.predict_steps > 0
     }
 
     pub fn validate(&self) -> Result<()> {
