@@ -111,6 +111,41 @@ pub struct Scenario {
     /// each run against).
     #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     pub paper_end_steps: std::collections::BTreeMap<String, f64>,
+    /// Published figures to mark on the evaluation curves (`[[references]]`): an anchor's
+    /// final win rate, say, where the paper gives none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub references: Vec<Reference>,
+}
+
+/// A published figure for one variant on one of the evaluation curves' metrics.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Reference {
+    pub metric: ReferenceMetric,
+    pub variant: crate::config::Variant,
+    pub value: f64,
+    /// Where it comes from and at what budget, as the picture's legend shows it.
+    pub source: String,
+}
+
+/// The evaluation curves a [`Reference`] can mark.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReferenceMetric {
+    EndStep,
+    Return,
+    WinRate,
+}
+
+impl ReferenceMetric {
+    /// The name of its curves in `report`'s files (`curves_SCENARIO_NAME.png`).
+    pub fn name(self) -> &'static str {
+        match self {
+            ReferenceMetric::EndStep => "end_step",
+            ReferenceMetric::Return => "return",
+            ReferenceMetric::WinRate => "win_rate",
+        }
+    }
 }
 
 impl Scenario {
@@ -161,6 +196,15 @@ impl Scenario {
         if let Some(train) = &scenario.train {
             train.validate()?;
         }
+        for r in &scenario.references {
+            anyhow::ensure!(r.value.is_finite(), "[[references]] {:?}: its value must be a number", r.source);
+            anyhow::ensure!(
+                r.metric != ReferenceMetric::WinRate || (0.0..=1.0).contains(&r.value),
+                "[[references]] {:?}: a win rate is a fraction in [0, 1], not {}",
+                r.source,
+                r.value
+            );
+        }
         Ok(scenario)
     }
 }
@@ -208,6 +252,24 @@ mod tests {
         let err = format!("{:#}", Scenario::load("dcn-5").unwrap_err());
         assert!(err.contains("unknown scenario \"dcn-5\""), "{err}");
         assert!(err.contains("dcn-4") && err.contains("3vs1") && err.contains("ccn-10"), "{err}");
+    }
+
+    #[test]
+    fn references_name_a_variant_and_a_metric_and_a_win_rate_is_a_fraction() {
+        let hard = Scenario::load("counterattack_hard").unwrap();
+        let r = &hard.references[0];
+        assert_eq!((r.metric, r.variant, r.value), (ReferenceMetric::WinRate, crate::config::Variant::Mappo, 0.82));
+        let base = "description = \"x\"\n[env]\nkind = \"cn\"\nlandmarks = 2\nactions = \"discrete\"\n";
+        let with = |r: &str| Scenario::parse("x", &format!("{base}[[references]]\n{r}\n"));
+        assert!(with("metric = \"end_step\"\nvariant = \"cos\"\nvalue = 19.8\nsource = \"p\"").is_ok());
+        let err =
+            format!("{:#}", with("metric = \"win_rate\"\nvariant = \"cos\"\nvalue = 82\nsource = \"p\"").unwrap_err());
+        assert!(err.contains("a win rate is a fraction in [0, 1], not 82"), "{err}");
+        let err = format!(
+            "{:#}",
+            with("metric = \"win_rate\"\nvariant = \"nope\"\nvalue = 0.5\nsource = \"p\"").unwrap_err()
+        );
+        assert!(err.contains("nope"), "{err}");
     }
 
     #[test]

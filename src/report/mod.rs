@@ -497,6 +497,39 @@ fn is_grf(runs: &[Run]) -> bool {
     runs.first().is_some_and(|r| matches!(r.config.scenario.env, EnvConfig::Grf(_)))
 }
 
+/// The published figures to mark on one scenario's `metric` curves (`cells` in series order):
+/// the paper's end step of each variant drawn, and the scenario's `[[references]]`, each in
+/// the colour of its variant's first series; a figure for a variant not drawn is left out.
+/// Runs recorded before their scenario had `[[references]]` take the built-in scenario's of
+/// the same name (published figures do not change with the run).
+fn references(aggregate: &Aggregate, cells: &[(usize, &Cell)], metric: &str) -> Vec<plot::Reference> {
+    let Some(recorded) = cells.first().and_then(|(k, _)| aggregate.members[*k].first()).map(|r| &r.config.scenario)
+    else {
+        return Vec::new();
+    };
+    let builtin = match recorded.references.is_empty() {
+        true => crate::scenario::Scenario::load(&recorded.name).ok(),
+        false => None,
+    };
+    let scenario = builtin.as_ref().unwrap_or(recorded);
+    let series_of = |variant: &str| cells.iter().position(|(_, c)| c.variant == variant);
+    let mut marks = Vec::new();
+    if metric == "end_step" {
+        for (variant, &value) in &scenario.paper_end_steps {
+            if let Some(series) = series_of(variant) {
+                marks.push(plot::Reference { label: format!("the paper's {variant}: {value}"), value, series });
+            }
+        }
+    }
+    for r in scenario.references.iter().filter(|r| r.metric.name() == metric) {
+        if let Some(series) = series_of(r.variant.name()) {
+            let label = format!("{}: {}", r.source, plot::tick_label(r.value));
+            marks.push(plot::Reference { label, value: r.value, series });
+        }
+    }
+    marks
+}
+
 /// The curves of each scenario; `evaluation` names the evaluations in the titles.
 fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>, evaluation: &str) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
@@ -525,7 +558,8 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>, evaluation: 
                 .collect();
             let path = out.join(format!("curves_{scenario}_{name}.png"));
             let title = format!("{scenario}: {evaluation} {label}, mean and 95% CI across seeds");
-            plot::curves(&path, &title, (plot::STEPS, label), &series, y_range)?;
+            let marks = references(aggregate, &cells, name);
+            plot::curves(&path, &title, (plot::STEPS, label), &series, &marks, y_range)?;
             written.push(path);
         }
         if let Some(key) = vs {
@@ -553,7 +587,7 @@ fn draw_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>, evaluation: 
             }
             let path = out.join(format!("vs_{key}_{scenario}.png"));
             let title = format!("{scenario}: final return against {key}, mean +/- std across seeds");
-            plot::curves(&path, &title, (key, "final return"), &series, None)?;
+            plot::curves(&path, &title, (key, "final return"), &series, &[], None)?;
             written.push(path);
         }
     }
@@ -609,7 +643,7 @@ fn draw_training_curves(aggregate: &Aggregate, out: &Path, vs: Option<&str>) -> 
             }
             let path = out.join(file);
             let title = format!("{scenario}: {label} over training, mean and 95% CI across seeds");
-            plot::curves(&path, &title, (plot::STEPS, label), &series, range)?;
+            plot::curves(&path, &title, (plot::STEPS, label), &series, &[], range)?;
             written.push(path);
         }
     }

@@ -97,6 +97,16 @@ pub struct Series {
     pub points: Vec<(f64, f64, f64, f64)>,
 }
 
+/// A published figure drawn across a curves picture as a dashed line, in the colour of the
+/// series it belongs to.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Reference {
+    pub label: String,
+    pub value: f64,
+    /// The index of its series (for the colour).
+    pub series: usize,
+}
+
 fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
     let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
     if !lo.is_finite() {
@@ -139,13 +149,15 @@ pub fn tick_label(x: f64) -> String {
 /// A fixed y axis, low to high; none: the data's span.
 pub type YRange = Option<(f64, f64)>;
 
-/// Learning curves: a line per series and its band, shaded; the legend above them. `y_range`
-/// fixes the y axis (a rate on its whole scale, 0 to 1); none: the data's span.
+/// Learning curves: a line per series and its band, shaded, and each reference as a dashed
+/// line; the legend above them. `y_range` fixes the y axis (a rate on its whole scale, 0 to 1);
+/// none: the data's span, the references included.
 pub fn curves(
     path: &Path,
     title: &str,
     (x_label, y_label): (&str, &str),
     series: &[Series],
+    references: &[Reference],
     y_range: YRange,
 ) -> Result<()> {
     if series.iter().all(|s| s.points.is_empty()) {
@@ -153,10 +165,11 @@ pub fn curves(
     }
     let all = || series.iter().flat_map(|s| s.points.iter());
     let (x0, x1) = span(all().map(|p| p.0));
-    let (y0, y1) = y_range.unwrap_or_else(|| span(all().flat_map(|p| [p.2, p.3])));
+    let marked = references.iter().map(|r| r.value);
+    let (y0, y1) = y_range.unwrap_or_else(|| span(all().flat_map(|p| [p.2, p.3]).chain(marked)));
     // Headroom above the curves for the legend (about 20 px a line of the ~530 px plot), so
     // that it never covers a curve.
-    let legend = (20.0 * series.len() as f64 + 28.0) / 530.0;
+    let legend = (20.0 * (series.len() + references.len()) as f64 + 28.0) / 530.0;
     let y1 = y1 + (y1 - y0) * legend / (1.0 - legend);
     let steps_axis = x_label == STEPS;
     render(path, |root| {
@@ -190,6 +203,16 @@ pub fn curves(
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
             // Each evaluation marked, so that a curve of one point still shows.
             chart.draw_series(s.points.iter().map(|p| Circle::new((p.0, p.1), 3, c.filled()))).map_err(plot_error)?;
+        }
+        for r in references {
+            let c = colour(r.series);
+            chart
+                .draw_series(DashedLineSeries::new([(x0, r.value), (x1, r.value)], 8, 6, c.stroke_width(2)))
+                .map_err(plot_error)?
+                .label(r.label.clone())
+                .legend(move |(x, y)| {
+                    plotters::element::DashedPathElement::new(vec![(x, y), (x + 20, y)], 5, 3, c.stroke_width(2))
+                });
         }
         draw_legend(&mut chart, 16)?;
         Ok(())
@@ -448,6 +471,30 @@ pub fn png_size(path: &Path) -> Result<(u32, u32)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// How many pixels of `path` (RGB or RGBA) have exactly the colour `c`.
+    fn pixels_of(path: &Path, c: RGBColor) -> usize {
+        let mut reader = png::Decoder::new(std::fs::File::open(path).unwrap()).read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size()];
+        let frame = reader.next_frame(&mut buf).unwrap();
+        let width = frame.color_type.samples();
+        buf[..frame.buffer_size()].chunks(width).filter(|p| p[0] == c.0 && p[1] == c.1 && p[2] == c.2).count()
+    }
+
+    #[test]
+    fn a_reference_is_drawn_across_the_curves_in_its_series_colour() {
+        let dir = std::env::temp_dir().join(format!("cos-grf-plot-ref-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let series = [Series { label: "mappo (n=1)".into(), points: vec![(0.0, 0.1, 0.0, 0.2), (1e6, 0.3, 0.2, 0.4)] }];
+        // Its colour is another series' (1) than the one drawn (0), so only the line has it.
+        let reference = Reference { label: "anchor: 0.82".into(), value: 0.82, series: 1 };
+        let (plain, marked) = (dir.join("plain.png"), dir.join("marked.png"));
+        curves(&plain, "t", (STEPS, "win rate"), &series, &[], Some((0.0, 1.0))).unwrap();
+        curves(&marked, "t", (STEPS, "win rate"), &series, &[reference], Some((0.0, 1.0))).unwrap();
+        assert_eq!(pixels_of(&plain, colour(1)), 0);
+        assert!(pixels_of(&marked, colour(1)) > 500, "{} pixels", pixels_of(&marked, colour(1)));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn step_counts_read_in_k_and_m() {
