@@ -485,7 +485,7 @@ mod tests {
             assert!(same(Variant::Qmix, set) && same(Variant::Cos, set), "others with {set}");
         }
         assert!(!same(Variant::Roma, "mixer_embed=7") && same(Variant::Roma, "actor_lr=0.1"));
-        for set in ["rode_role_clusters=2", "rode_role_interval=3", "rode_pretrain_steps=7", "rode_target_actions=role"]
+        for set in ["rode_role_clusters=2", "rode_role_interval=3", "rode_pretrain_steps=7", "rode_target_actions=all"]
         {
             assert!(!same(Variant::Rode, set), "rode with {set}");
             assert!(same(Variant::Qmix, set) && same(Variant::Roma, set), "others with {set}");

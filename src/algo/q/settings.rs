@@ -197,7 +197,9 @@ pub struct RodeSettings {
     /// RODE's epsilon anneals over this many steps, in each phase (the authors' 70k, for
     /// actions and roles alike), in place of `q.epsilon_anneal_steps`.
     pub epsilon_anneal_steps: u64,
-    /// The next step's best action among `all` actions (the authors') or among its `role`'s.
+    /// The next step's best action among its `role`'s actions (the default: the values of the
+    /// policy that acts, which learned on every seed measured where the authors' form did not)
+    /// or among `all` actions (the authors').
     pub target_actions: RodeTargets,
 }
 
@@ -210,7 +212,7 @@ impl Default for RodeSettings {
             state_latent: 32,
             pretrain_steps: 50_000,
             epsilon_anneal_steps: 70_000,
-            target_actions: RodeTargets::All,
+            target_actions: RodeTargets::Role,
         }
     }
 }
