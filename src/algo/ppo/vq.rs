@@ -267,10 +267,6 @@ impl Vqgc {
         });
     }
 
-    /// `recon + ||sg[z_e] - e||^2 + beta ||z_e - sg[e]||^2 + poincare_coef * L_P` plus the
-    /// weighted assignment terms, from a batch of token windows `[B, c, token]`. The codebook
-    /// term and `L_P` train gradient codebooks only (the EMA codebook follows its data; its
-    /// `L_P` is still measured). The assignment terms need the batch's [`Layout`].
     /// The decoder's loss: the window's reconstruction from `entries [B, D]` (straight through
     /// to the encoder), or with `predict_steps = k` the present token's successor k steps ahead
     /// from the entry and the present token, over the rows whose episode goes on that far.
@@ -300,6 +296,11 @@ impl Vqgc {
         (error * &goes_on).sum(Kind::Float) / goes_on.sum(Kind::Float).clamp_min(1.0)
     }
 
+    /// `recon + ||sg[z_e] - e||^2 + beta ||z_e - sg[e]||^2 + poincare_coef * L_P` plus the
+    /// weighted assignment terms, from a batch of token windows `[B, c, token]`. The codebook
+    /// term and `L_P` train gradient codebooks only (the EMA codebook follows its data; its
+    /// `L_P` is still measured). The assignment terms need the batch's [`Layout`]; `recon` is
+    /// the decoder's loss ([`Vqgc::decoder_loss`]).
     pub fn losses(&self, tokens: &Tensor, layout: Option<&Layout<'_>>) -> VqLosses {
         let s = &self.settings;
         let q = self.forward(tokens);
