@@ -52,6 +52,7 @@ const MOVED: &[(&str, &[&str])] = &[
     ("snapshot_buffer", &["vq.snapshot_buffer"]),
     ("rl_grad_to_codebook", &["vq.rl_grad_to_codebook"]),
     ("vq_predict_steps", &["vq.predict_steps"]),
+    ("vq_predict_end", &["vq.predict_end"]),
     ("vq_restart_unused", &["vq.restart_unused"]),
     ("vq_space", &["vq.space"]),
     ("vq_radius", &["vq.radius"]),

@@ -376,13 +376,19 @@ impl TrainConfig {
                 !self.vq.rl_grad_to_codebook,
                 "train.vq.rl_grad_to_codebook = true trains the VQ module in the PPO minibatches, which do not \
                  hold whole env-steps: the assignment terms (train.vq.usage_coef, train.vq.split_coef, \
-                 train.vq.consistency_coef) and the decoder's steps ahead (train.vq.predict_steps) need them; set \
-                 those to 0 or rl_grad_to_codebook = false"
+                 train.vq.consistency_coef) and the decoder's prediction (train.vq.predict_steps, \
+                 train.vq.predict_end) need them; set those to 0 (false) or rl_grad_to_codebook = false"
             );
             ensure!(
                 self.ppo.minibatches <= chunks,
                 "train.ppo.minibatches = {}: with the assignment terms or train.vq.predict_steps the VQ epochs \
                  split the {chunks} chunks of train.ppo.chunk_length steps of a rollout, so at most {chunks}",
+                self.ppo.minibatches
+            );
+            ensure!(
+                !self.vq.predict_end || self.ppo.minibatches == 1,
+                "train.vq.predict_end = true trains the VQ module on whole rollouts (an episode's end must lie \
+                 inside its batch), one minibatch per epoch; train.ppo.minibatches = {} splits them: set it to 1",
                 self.ppo.minibatches
             );
             ensure!(
@@ -661,6 +667,22 @@ mod tests {
         let err = ahead(10, false).unwrap_err().to_string();
         assert!(err.contains("train.vq.predict_steps = 10") && err.contains("at most 9"), "{err}");
         assert!(ahead(3, true).unwrap_err().to_string().contains("train.vq.predict_steps"));
+    }
+
+    #[test]
+    fn the_decoder_predicts_the_episode_end_from_whole_rollouts_and_with_one_target() {
+        let end = |minibatches: usize, predict_steps: usize| {
+            let mut c = TrainConfig::default();
+            c.vq.predict_end = true;
+            c.vq.predict_steps = predict_steps;
+            c.ppo.minibatches = minibatches;
+            c.validate().map_err(|e| e.to_string())
+        };
+        assert!(end(1, 0).is_ok());
+        let err = end(2, 0).unwrap_err();
+        assert!(err.contains("train.vq.predict_end") && err.contains("train.ppo.minibatches = 2"), "{err}");
+        let err = end(1, 3).unwrap_err();
+        assert!(err.contains("two targets") && err.contains("predict_steps = 3"), "{err}");
     }
 
     #[test]

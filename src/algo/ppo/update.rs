@@ -408,7 +408,9 @@ pub fn update(
         .map(|_| (shuffled(batches.chunks, minibatches, device), shuffled(batches.env_rows, minibatches, device)))
         .collect();
     let vq_data = policy.vq.as_ref().filter(|_| !joint_vq).zip(rollout.tokens.as_ref()).map(|(vq, tokens)| {
-        let (chunk, agents) = (config.ppo.chunk_length as i64, rollout.agents as i64);
+        // Predicting an episode's end needs the episode whole: the rollout is then one chunk.
+        let chunk = if vq.settings.predict_end { tokens.size()[0] } else { config.ppo.chunk_length as i64 };
+        let agents = rollout.agents as i64;
         VqData::of(tokens, &rollout.masks, vq.settings.time_layout(), chunk, agents)
     });
     let vq_orders: Vec<Option<Tensor>> = match &vq_data {

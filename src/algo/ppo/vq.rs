@@ -96,10 +96,10 @@ impl Vqgc {
         let VqShape { token_dim, context, dim, entries, .. } = shape;
         let hidden = 64;
         // Reconstructing: the entry alone gives the window. Predicting: the entry and the present
-        // token give the token ahead.
-        let (decoder_in, decoder_out) = match settings.predict_steps {
-            0 => (dim, context * token_dim),
-            _ => (dim + token_dim, token_dim),
+        // token give the token ahead (or the episode's last).
+        let (decoder_in, decoder_out) = match settings.predicts() {
+            false => (dim, context * token_dim),
+            true => (dim + token_dim, token_dim),
         };
         let decoder = nn::seq()
             .add(nn::linear(&p / "dec1", decoder_in, hidden, Default::default()))
@@ -269,22 +269,34 @@ impl Vqgc {
 
     /// The decoder's loss: the window's reconstruction from `entries [B, D]` (straight through
     /// to the encoder), or with `predict_steps = k` the present token's successor k steps ahead
-    /// from the entry and the present token, over the rows whose episode goes on that far.
+    /// from the entry and the present token, over the rows whose episode goes on that far, or
+    /// with `predict_end` the token of the episode's last step, over the rows whose episode
+    /// ends inside the batch.
     fn decoder_loss(&self, tokens: &Tensor, entries: &Tensor, layout: Option<&Layout<'_>>) -> Tensor {
         let b = tokens.size()[0];
-        let k = self.settings.predict_steps as i64;
-        if k == 0 {
+        if !self.settings.predicts() {
             return entries.apply(&self.decoder).mse_loss(&tokens.view([b, -1]).detach(), tch::Reduction::Mean);
         }
-        let layout = layout.expect("vq.predict_steps reads the batch's time layout (the configuration checks it)");
+        let layout =
+            layout.expect("the decoder's prediction reads the batch's time layout (the configuration checks it)");
         let steps = layout.steps;
-        if steps <= k {
-            return Tensor::zeros([], (Kind::Float, tokens.device()));
-        }
         let present = tokens.select(1, self.shape.context - 1).detach();
         let rows = b / steps;
         let by_step = |t: &Tensor| t.view([steps, rows, -1]);
         let (present, entries) = (by_step(&present), by_step(entries));
+        if self.settings.predict_end {
+            let (last, ends_inside) = episode_last_steps(layout.masks);
+            let index = last.unsqueeze(-1).expand([steps, rows, present.size()[2]], false);
+            let target = present.gather(0, &index, false);
+            let input = Tensor::cat(&[entries, present], -1);
+            let error = (input.apply(&self.decoder) - target).square().mean_dim(-1, false, Kind::Float);
+            let counts = ends_inside.to_kind(Kind::Float);
+            return (error * &counts).sum(Kind::Float) / counts.sum(Kind::Float).clamp_min(1.0);
+        }
+        let k = self.settings.predict_steps as i64;
+        if steps <= k {
+            return Tensor::zeros([], (Kind::Float, tokens.device()));
+        }
         let ahead = present.narrow(0, k, steps - k);
         // A row counts when no episode starts in the k steps after it.
         let mut goes_on = Tensor::ones([steps - k, rows], (Kind::Float, tokens.device()));
@@ -443,6 +455,25 @@ struct AssignmentTerms {
     usage: Tensor,
     split: Tensor,
     consistency: Tensor,
+}
+
+/// For every row `[steps, rows]` of a batch laid out in time (`masks` 0 where an episode starts):
+/// the step of the last row of its episode, and whether that episode ends inside the batch (a
+/// later row starts the next one). Rows whose episode runs past the batch's end get their own
+/// step and `false`.
+fn episode_last_steps(masks: &Tensor) -> (Tensor, Tensor) {
+    let steps = masks.size()[0];
+    let device = masks.device();
+    let time = Tensor::arange(steps, (Kind::Int64, device)).unsqueeze(-1).expand_as(masks);
+    // Each row's next episode start after it: the smallest start step among the later rows
+    // (`steps` where none is).
+    let starts = time.where_self(&masks.eq(0), &Tensor::full_like(&time, steps));
+    let from_here = starts.flip([0]).cummin(0).0.flip([0]);
+    let beyond = Tensor::full([1, masks.size()[1]], steps, (Kind::Int64, device));
+    let next_start = Tensor::cat(&[from_here.narrow(0, 1, steps - 1), beyond], 0);
+    let ends_inside = next_start.lt(steps);
+    let last = (next_start - 1).where_self(&ends_inside, &time);
+    (last, ends_inside)
 }
 
 /// The assignment terms on the soft assignments `softmax(-distances / temperature)` of a batch
@@ -698,19 +729,49 @@ mod tests {
         (windows.view([steps * rows, 2, 1]), masks, labels)
     }
 
-    /// NMI(entry, heading) of a module trained on walkers for 600 steps.
-    fn heading_nmi(predict_steps: usize) -> f64 {
+    /// Walkers on a line, `rows` of them for two episodes of `length` steps each and one step of
+    /// a third (its start closes the second), each episode from `x_0` in [-1, 1] straight to a
+    /// destination at -2 or +2 reached at its last step (and one step before its first on the
+    /// same line, so that every window shows the heading): token windows of the last two positions
+    /// `[steps * rows, 2, 1]` in time order, the masks (0 at each episode's start) and each row's
+    /// destination (0: left, 1: right).
+    fn walkers_to_destinations(rows: i64, length: i64) -> (Tensor, Tensor, Vec<i64>) {
+        let opts = (Kind::Float, tch::Device::Cpu);
+        let episode = || {
+            let start = Tensor::rand([1, rows], opts) * 2.0 - 1.0;
+            let right = Tensor::rand([1, rows], opts).gt(0.5).to_kind(Kind::Int64);
+            let destination = right.to_kind(Kind::Float) * 4.0 - 2.0;
+            // Positions at t = -1 (one step of the same walk before the first) through length - 1.
+            let t = (Tensor::arange(length + 1, opts).view([-1, 1]) - 1.0) / (length - 1) as f64;
+            let x = &start + t * (&destination - &start);
+            let windows = Tensor::stack(&[x.narrow(0, 0, length), x.narrow(0, 1, length)], -1);
+            (windows, right.expand([length, rows], false))
+        };
+        let (episodes, destinations): (Vec<Tensor>, Vec<Tensor>) = (0..3).map(|_| episode()).unzip();
+        let steps = 2 * length + 1;
+        let windows = Tensor::cat(&episodes, 0).narrow(0, 0, steps);
+        let masks = Tensor::ones([steps, rows], opts);
+        for start in [0, length, 2 * length] {
+            let _ = masks.get(start).fill_(0.0);
+        }
+        let labels = Vec::<i64>::try_from(&Tensor::cat(&destinations, 0).narrow(0, 0, steps).flatten(0, 1)).unwrap();
+        (windows.view([steps * rows, 2, 1]), masks, labels)
+    }
+
+    /// NMI(entry, label) of a two-entry module with `settings` (on the sphere, with the usage
+    /// term) trained for 600 steps on fresh batches of `data` (token windows, masks, labels).
+    fn trained_nmi(settings: VqSettings, data: impl Fn() -> (Tensor, Tensor, Vec<i64>)) -> f64 {
         tch::set_num_threads(1);
         tch::manual_seed(3);
-        let settings = VqSettings { space: VqSpace::Sphere, usage_coef: 0.1, predict_steps, ..Default::default() };
+        let settings = VqSettings { space: VqSpace::Sphere, usage_coef: 0.1, ..settings };
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let shape = VqShape { token_dim: 1, context: 2, dim: 16, heads: 4, entries: 2 };
         let mut vq = Vqgc::new(vs.root() / "vq", shape, 10, settings);
         let mut opt = crate::nn::optim::Adam::new(&vs, "vq", 5e-3, 1e-8, 0.0);
-        let (rows, steps) = (64, 10);
         for _ in 0..600 {
-            let (tokens, masks, _) = walkers(rows, steps);
-            vq.initialise_from(&tokens, rows);
+            let (tokens, masks, _) = data();
+            let steps = masks.size()[0];
+            vq.initialise_from(&tokens, masks.size()[1]);
             let layout = Layout { steps, agents: 1, masks: &masks };
             let losses = vq.losses(&tokens, Some(&layout));
             opt.zero_grad();
@@ -718,9 +779,14 @@ mod tests {
             opt.clip_and_step(10.0);
             vq.push_snapshot();
         }
-        let (tokens, _, labels) = walkers(rows, steps);
+        let (tokens, _, labels) = data();
         let codes = Vec::<i64>::try_from(&tch::no_grad(|| vq.forward(&tokens).index)).unwrap();
         crate::nn::information::nmi(&codes.into_iter().zip(labels).collect::<Vec<_>>())
+    }
+
+    /// NMI(entry, heading) of a module trained on walkers, predicting `predict_steps` ahead.
+    fn heading_nmi(predict_steps: usize) -> f64 {
+        trained_nmi(VqSettings { predict_steps, ..Default::default() }, || walkers(64, 10))
     }
 
     #[test]
@@ -730,6 +796,32 @@ mod tests {
         let (ahead, window) = (heading_nmi(2), heading_nmi(0));
         assert!(ahead >= 0.8, "NMI(entry, heading) {ahead} predicting ahead");
         assert!(window < 0.5 * ahead, "reconstructing, NMI(entry, heading) {window} against {ahead} ahead");
+    }
+
+    #[test]
+    fn each_row_is_told_the_last_step_of_its_episode_when_it_ends_inside_the_batch() {
+        // Two rows over six steps: one with episodes starting at 0 and 3, one at 0, 2 and 5.
+        let masks = Tensor::from_slice(&[0f32, 0., 1., 1., 1., 0., 0., 1., 1., 1., 1., 0.]).view([6, 2]);
+        let (last, inside) = episode_last_steps(&masks);
+        let last = Vec::<i64>::try_from(&last.flatten(0, 1)).unwrap();
+        let inside = Vec::<bool>::try_from(&inside.flatten(0, 1)).unwrap();
+        // Row 0: steps 0-2 end at 2; steps 3-5 run past the batch (their own step, not inside).
+        // Row 1: steps 0-1 end at 1, steps 2-4 at 4; step 5 runs past the batch.
+        assert_eq!(last, vec![2, 1, 2, 1, 2, 4, 3, 4, 4, 4, 5, 5]);
+        assert_eq!(inside, vec![true, true, true, true, true, true, false, true, false, true, false, false]);
+    }
+
+    #[test]
+    fn a_decoder_that_predicts_the_episode_end_makes_the_entries_name_the_destination() {
+        // Where a walker ends is not in its present position; from a window of two it shows in
+        // which way it goes, so the entry can carry it. Reconstructing the window, the two entries
+        // split the walkers by where they are.
+        let data = || walkers_to_destinations(64, 10);
+        let end = trained_nmi(VqSettings { predict_end: true, ..Default::default() }, data);
+        let window = trained_nmi(VqSettings::default(), data);
+        let seen = format!("NMI(entry, destination) {end} predicting the episode's end, {window} reconstructing");
+        assert!(end >= 0.8, "{seen}");
+        assert!(window < 0.5 * end, "{seen}");
     }
 
     /// VQ-VAE's practice: the sphere, the EMA k-means codebook with restarts, commitment 0.25.

@@ -206,6 +206,12 @@ pub struct VqSettings {
     /// steps (where it is heading), not what the observation already shows. Needs the time
     /// layout of the assignment terms, and k below `ppo.chunk_length`.
     pub predict_steps: usize,
+    /// The decoder learns, from the entry and the present token, the token of the last step of
+    /// the present episode: where the agent ends up, which is what its group should name when
+    /// groups stand for intentions (with `token = "intention"`, the landmark it goes to in the
+    /// landmarks' fixed order). Its time layout is the whole rollout, so that episodes end inside
+    /// it (rows whose episode does not are left out); one VQ minibatch per epoch.
+    pub predict_end: bool,
     /// What the encoder reads (see [`VqToken`]).
     pub token: VqToken,
     /// What the policies see of the entry (see [`PolicyInput`]).
@@ -240,6 +246,7 @@ impl Default for VqSettings {
             consistency_coef: 0.0,
             temperature: 0.1,
             predict_steps: 0,
+            predict_end: false,
             token: VqToken::Observation,
             policy_input: PolicyInput::Ball,
             group_window: 25,
@@ -262,10 +269,15 @@ impl VqSettings {
         self.usage_coef > 0.0 || self.split_coef > 0.0 || self.consistency_coef > 0.0
     }
 
+    /// Whether the decoder predicts (ahead or to the episode's end) instead of reconstructing.
+    pub fn predicts(&self) -> bool {
+        self.predict_steps > 0 || self.predict_end
+    }
+
     /// Whether the VQ epochs take whole chunks of consecutive env-steps (the assignment terms,
-    /// the decoder's steps ahead), not rows in any order.
+    /// the decoder's steps ahead or to the episode's end), not rows in any order.
     pub fn time_layout(&self) -> bool {
-        self.assignment_terms() || self.predict_steps > 0
+        self.assignment_terms() || self.predicts()
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -289,6 +301,12 @@ impl VqSettings {
             "train.vq.embedding_dim = {} must be a positive multiple of train.vq.attention_heads = {}",
             self.embedding_dim,
             self.attention_heads
+        );
+        anyhow::ensure!(
+            !(self.predict_end && self.predict_steps > 0),
+            "train.vq.predict_end = true and train.vq.predict_steps = {} give the decoder two targets: keep one \
+             (predict_steps = 0, or predict_end = false)",
+            self.predict_steps
         );
         anyhow::ensure!(self.snapshot_buffer >= 1, "train.vq.snapshot_buffer must be at least 1");
         anyhow::ensure!(
