@@ -284,28 +284,28 @@ impl Vqgc {
         let rows = b / steps;
         let by_step = |t: &Tensor| t.view([steps, rows, -1]);
         let (present, entries) = (by_step(&present), by_step(entries));
-        if self.settings.predict_end {
+        // What each row predicts from its entry and present token, and which rows count.
+        let (entries, present, target, counts) = if self.settings.predict_end {
             let (last, ends_inside) = episode_last_steps(layout.masks);
             let index = last.unsqueeze(-1).expand([steps, rows, present.size()[2]], false);
             let target = present.gather(0, &index, false);
-            let input = Tensor::cat(&[entries, present], -1);
-            let error = (input.apply(&self.decoder) - target).square().mean_dim(-1, false, Kind::Float);
-            let counts = ends_inside.to_kind(Kind::Float);
-            return (error * &counts).sum(Kind::Float) / counts.sum(Kind::Float).clamp_min(1.0);
-        }
-        let k = self.settings.predict_steps as i64;
-        if steps <= k {
-            return Tensor::zeros([], (Kind::Float, tokens.device()));
-        }
-        let ahead = present.narrow(0, k, steps - k);
-        // A row counts when no episode starts in the k steps after it.
-        let mut goes_on = Tensor::ones([steps - k, rows], (Kind::Float, tokens.device()));
-        for j in 1..=k {
-            goes_on *= layout.masks.narrow(0, j, steps - k).to_kind(Kind::Float);
-        }
-        let input = Tensor::cat(&[entries.narrow(0, 0, steps - k), present.narrow(0, 0, steps - k)], -1);
-        let error = (input.apply(&self.decoder) - ahead).square().mean_dim(-1, false, Kind::Float);
-        (error * &goes_on).sum(Kind::Float) / goes_on.sum(Kind::Float).clamp_min(1.0)
+            (entries, present, target, ends_inside.to_kind(Kind::Float))
+        } else {
+            let k = self.settings.predict_steps as i64;
+            if steps <= k {
+                return Tensor::zeros([], (Kind::Float, tokens.device()));
+            }
+            let ahead = present.narrow(0, k, steps - k);
+            // A row counts when no episode starts in the k steps after it.
+            let mut goes_on = Tensor::ones([steps - k, rows], (Kind::Float, tokens.device()));
+            for j in 1..=k {
+                goes_on *= layout.masks.narrow(0, j, steps - k).to_kind(Kind::Float);
+            }
+            (entries.narrow(0, 0, steps - k), present.narrow(0, 0, steps - k), ahead, goes_on)
+        };
+        let input = Tensor::cat(&[entries, present], -1);
+        let error = (input.apply(&self.decoder) - target).square().mean_dim(-1, false, Kind::Float);
+        (error * &counts).sum(Kind::Float) / counts.sum(Kind::Float).clamp_min(1.0)
     }
 
     /// `recon + ||sg[z_e] - e||^2 + beta ||z_e - sg[e]||^2 + poincare_coef * L_P` plus the
