@@ -70,6 +70,7 @@ const MOVED: &[(&str, &[&str])] = &[
     ("gcp_hidden", &["gcp.hidden"]),
     ("ggp_hidden", &["ggp.hidden"]),
     ("ggp_head_hidden", &["ggp.head_hidden"]),
+    ("ggp_team_groups", &["ggp.team_groups"]),
     ("combine", &["cos.combine"]),
     ("jump", &["cos.jump"]),
     ("jump_ramp", &["cos.jump_ramp"]),

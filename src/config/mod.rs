@@ -113,7 +113,8 @@ impl Variant {
     pub fn tables(self) -> &'static [(&'static str, &'static [&'static str])] {
         match self {
             Variant::Cos => &[("ppo", &[]), ("vq", &[]), ("gcp", &[]), ("ggp", &[]), ("cos", &[])],
-            Variant::Mappo => &[("ppo", &[]), ("ggp", &[])],
+            // MAPPO has no groups, its own or its teammates'.
+            Variant::Mappo => &[("ppo", &[]), ("ggp", &["team_groups"])],
             Variant::CosNoGcp => &[("ppo", &[]), ("vq", &[]), ("ggp", &[])],
             Variant::CosNoGgp => &[("ppo", &[]), ("vq", &[]), ("gcp", &[])],
             Variant::Vdn => &[("q", &[])],
@@ -399,6 +400,12 @@ impl TrainConfig {
                 chunk - 1
             );
         }
+        ensure!(
+            !(self.ggp.team_groups && self.variant.uses_vq() && self.variant.uses_ggp()) || self.ppo.minibatches == 1,
+            "train.ggp.team_groups = true counts each agent's teammates in each group, so a PPO minibatch must hold \
+             every agent of its environments; train.ppo.minibatches = {} splits them: set it to 1",
+            self.ppo.minibatches
+        );
         self.gcp.validate()?;
         self.ggp.validate()?;
         self.cos.validate()?;
@@ -457,10 +464,17 @@ mod tests {
             "vq_space=sphere",
             "codebook_update=ema",
             "vq_split_coef=0.5",
+            "ggp_team_groups=true",
         ] {
             assert!(same(Variant::Mappo, set), "mappo with {set}");
         }
-        for set in ["vq_space=sphere", "codebook_update=ema", "vq_split_coef=0.5", "vq_token=intention"] {
+        for set in [
+            "vq_space=sphere",
+            "codebook_update=ema",
+            "vq_split_coef=0.5",
+            "vq_token=intention",
+            "ggp_team_groups=true",
+        ] {
             assert!(!same(Variant::Cos, set), "cos with {set}");
         }
         for set in ["combine=mixture", "jump=0.5", "codebook_size=8", "vq_lr=0.1", "gcp_hidden=7", "actor_lr=0.1"] {
@@ -683,6 +697,20 @@ mod tests {
         assert!(err.contains("train.vq.predict_end") && err.contains("train.ppo.minibatches = 2"), "{err}");
         let err = end(1, 3).unwrap_err();
         assert!(err.contains("two targets") && err.contains("predict_steps = 3"), "{err}");
+    }
+
+    #[test]
+    fn teammates_groups_need_whole_environments_in_a_minibatch_and_mappo_ignores_them() {
+        let team = |variant: Variant, minibatches: usize| {
+            let mut c = TrainConfig { variant, ..Default::default() };
+            c.ggp.team_groups = true;
+            c.ppo.minibatches = minibatches;
+            c.validate().map_err(|e| e.to_string())
+        };
+        assert!(team(Variant::Cos, 1).is_ok() && team(Variant::CosNoGcp, 1).is_ok());
+        let err = team(Variant::Cos, 2).unwrap_err();
+        assert!(err.contains("train.ggp.team_groups") && err.contains("train.ppo.minibatches = 2"), "{err}");
+        assert!(team(Variant::Mappo, 2).is_ok(), "MAPPO has no groups to count");
     }
 
     #[test]

@@ -38,6 +38,8 @@ pub struct Policy {
     /// The codebook's K, kept apart from `vq` so that the GCP can evaluate while the VQ module
     /// trains on another thread (see `update::update`).
     codebook_entries: Option<i64>,
+    /// Whether the GGP reads its teammates' groups (`ggp.team_groups`, with a VQ module).
+    team_groups: bool,
     gcp: Option<HyperPolicy>,
     ggp: Option<Ggp>,
     /// The continuous actions' learned log standard deviations (none for discrete actions).
@@ -100,9 +102,15 @@ impl Policy {
         let actor = root / "actor";
         let gcp = variant.uses_gcp().then(|| HyperPolicy::new(&actor / "gcp", d, config.gcp.hidden as i64, head_dim));
         let hidden = config.ggp.hidden as i64;
+        let team_groups = config.ggp.team_groups && variant.uses_vq() && variant.uses_ggp();
         let ggp = variant.uses_ggp().then(|| {
             let p = &actor / "ggp";
-            let in_dim = info.obs_dim as i64 + if variant.uses_vq() { d } else { 0 };
+            let groups_width = match (variant.uses_vq(), team_groups) {
+                (false, _) => 0,
+                (true, false) => d,
+                (true, true) => d + config.vq.codebook_entries(info.n_agents) as i64,
+            };
+            let in_dim = info.obs_dim as i64 + groups_width;
             let head = config.ggp.head_hidden as i64;
             Ggp {
                 norm: layers.input_norm(&p / "norm", info.obs_dim as i64),
@@ -131,6 +139,7 @@ impl Policy {
             variant,
             combine: config.cos.combine,
             codebook_entries: vq.as_ref().map(|vq| vq.shape.entries),
+            team_groups,
             vq,
             gcp,
             hidden_dim,
@@ -187,7 +196,7 @@ impl Policy {
     ) -> Result<(ActionDist, Tensor)> {
         let (gg, hidden) = match &self.ggp {
             Some(ggp) => {
-                let x = self.ggp_input(ggp, obs, group)?.apply(&ggp.input);
+                let x = self.ggp_input(ggp, obs, group, group_index)?.apply(&ggp.input);
                 let h = ggp.gru.step(&x, hidden);
                 (Some(self.ggp_head(ggp, &h)), h)
             }
@@ -228,9 +237,9 @@ impl Policy {
         let flat = |t: &Tensor| t.flatten(0, 1);
         let gg = match &self.ggp {
             Some(ggp) => {
-                let group = group.map(flat);
+                let (group, group_index) = (group.map(flat), group_index.map(flat));
                 // The input layer of every step at once; only the recurrence goes step by step.
-                let x = self.ggp_input(ggp, &flat(obs), group.as_ref())?.apply(&ggp.input);
+                let x = self.ggp_input(ggp, &flat(obs), group.as_ref(), group_index.as_ref())?.apply(&ggp.input);
                 let (outs, _) = ggp.gru.unroll(&x.view([l, b, -1]), h0, Some(masks));
                 Some(self.ggp_head(ggp, &outs.flatten(0, 1)))
             }
@@ -242,13 +251,25 @@ impl Policy {
         Ok((dist.log_prob(&actions).view([l, b]), dist.entropy().view([l, b])))
     }
 
-    fn ggp_input(&self, ggp: &Ggp, obs: &Tensor, group: Option<&Tensor>) -> Result<Tensor> {
+    fn ggp_input(
+        &self,
+        ggp: &Ggp,
+        obs: &Tensor,
+        group: Option<&Tensor>,
+        group_index: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let obs = match &ggp.norm {
             Some(norm) => obs.apply(norm),
             None => obs.shallow_clone(),
         };
         let obs = &obs;
         match (self.variant.uses_vq(), group) {
+            (true, Some(e)) if self.team_groups => {
+                let Some(index) = group_index else {
+                    bail!("the GGP reads its teammates' groups (ggp.team_groups) and no group indices were given")
+                };
+                Ok(Tensor::cat(&[obs, e, &self.team_shares(index)?.to_kind(e.kind())], -1))
+            }
             (true, Some(e)) => Ok(Tensor::cat(&[obs, e], -1)),
             (true, None) => bail!(
                 "the GGP of {} reads e^j, and none was given: give the groups of its history",
@@ -256,6 +277,20 @@ impl Policy {
             ),
             (false, _) => Ok(obs.shallow_clone()),
         }
+    }
+
+    /// For each agent of `index [B]` (the rows in whole environments, each environment's agents
+    /// side by side, as the runner and the chunks lay them), the share of its teammates in each
+    /// codebook entry, `[B, K]`; zeros when it has none.
+    fn team_shares(&self, index: &Tensor) -> Result<Tensor> {
+        let (n, entries) = (self.n_agents as i64, self.codebook_entries.unwrap_or(1));
+        let rows = index.size()[0];
+        if rows % n != 0 {
+            bail!("{rows} agent rows do not hold whole environments of {n} agents, so their teammates' groups cannot be counted");
+        }
+        let own = index.view([-1, n]).one_hot(entries).to_kind(Kind::Float);
+        let others = own.sum_dim_intlist([1i64].as_slice(), true, Kind::Float) - &own;
+        Ok((others / (n - 1).max(1) as f64).view([rows, entries]))
     }
 
     fn gcp_head(
@@ -485,6 +520,62 @@ mod tests {
             assert!(change(0.01) < 0.01, "{combine:?}: {}", change(0.01));
             assert!(change(1.0) > 10.0 * change(0.01), "{combine:?}: the GCP takes part at full weight");
         }
+    }
+
+    #[test]
+    fn with_team_groups_the_ggp_reads_the_teammates_shares_and_evaluating_reproduces_acting() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let config = {
+            let mut c = TrainConfig { variant: Variant::CosNoGcp, ..Default::default() };
+            c.ggp.team_groups = true;
+            c.vq.codebook_size = 3;
+            c
+        };
+        let policy = Policy::new(&vs.root(), &info(true), &config);
+        // Two environments of two agents, side by side: each agent's teammate is the other row.
+        let index = Tensor::from_slice(&[0i64, 2, 1, 1]);
+        let shares = Vec::<f32>::try_from(policy.team_shares(&index).unwrap().flatten(0, -1)).unwrap();
+        assert_eq!(shares, [0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0]);
+        assert!(policy.team_shares(&Tensor::from_slice(&[0i64, 1, 2])).unwrap_err().to_string().contains("whole"));
+
+        let vq = policy.vq.as_ref().unwrap();
+        let (l, b) = (3, 4);
+        let obs = Tensor::randn([l, b, 6], (Kind::Float, Device::Cpu));
+        let index = Tensor::from_slice(&[0i64, 2, 1, 1, 2, 2, 0, 1, 1, 0, 0, 0]).view([l, b]);
+        let group = vq.embedding_of(&index.flatten(0, 1)).view([l, b, -1]);
+        let masks = Tensor::ones([l, b], (Kind::Float, Device::Cpu));
+        let h = policy.initial_hidden(b);
+        let log_probs = |index: &Tensor| match policy.act_with(&obs.get(0), Some(&group.get(0)), Some(index), &h, 0.0) {
+            Ok((ActionDist::Categorical { log_probs }, _)) => log_probs,
+            other => panic!("{other:?}"),
+        };
+        // Only agent 1's index changes (2 -> 0), its e^j kept: agent 0 alone sees its teammate move.
+        let moved = log_probs(&Tensor::from_slice(&[0i64, 0, 1, 1])) - log_probs(&index.get(0));
+        let moved = Vec::<f64>::try_from(moved.abs().amax([1i64].as_slice(), false)).unwrap();
+        assert!(moved[0] > 1e-6 && moved[1..] == [0.0, 0.0, 0.0], "{moved:?}");
+        assert!(policy.act_with(&obs.get(0), Some(&group.get(0)), None, &h, 0.0).is_err(), "the shares need indices");
+
+        let mut h = policy.initial_hidden(b);
+        let (mut want, mut actions) = (vec![], vec![]);
+        for t in 0..l {
+            let (dist, h2) = policy.act_with(&obs.get(t), Some(&group.get(t)), Some(&index.get(t)), &h, 0.0).unwrap();
+            h = h2;
+            let a = dist.sample();
+            want.push(dist.log_prob(&a));
+            actions.push(a);
+        }
+        let (logp, _) = policy
+            .evaluate_chunk(
+                &obs,
+                Some(&group),
+                Some(&index),
+                &policy.initial_hidden(b),
+                &masks,
+                &Tensor::stack(&actions, 0),
+                0.0,
+            )
+            .unwrap();
+        assert!(logp.allclose(&Tensor::stack(&want, 0), 1e-4, 1e-5, false));
     }
 
     #[test]

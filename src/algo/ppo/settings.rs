@@ -176,11 +176,16 @@ impl GcpSettings {
 pub struct GgpSettings {
     pub hidden: usize,
     pub head_hidden: usize,
+    /// Whether the GGP also reads its teammates' groups: the share of the other agents of its
+    /// environment in each codebook entry (`[K]`, beside `[o, e^j]`). Off in the paper, whose
+    /// agent sees its own group only; on, a group says to the team where an agent is heading,
+    /// which its observation does not (the price is K numbers shared per step).
+    pub team_groups: bool,
 }
 
 impl Default for GgpSettings {
     fn default() -> Self {
-        GgpSettings { hidden: 64, head_hidden: 32 }
+        GgpSettings { hidden: 64, head_hidden: 32, team_groups: false }
     }
 }
 
