@@ -222,6 +222,12 @@ impl TrainConfig {
         from_nested(train)
     }
 
+    /// Whether the GGP reads its teammates' groups: asked for (`ggp.team_groups`) and a variant
+    /// with both groups and a GGP to read them.
+    pub fn ggp_reads_team_groups(&self) -> bool {
+        self.ggp.team_groups && self.variant.uses_vq() && self.variant.uses_ggp()
+    }
+
     /// Environment steps per update.
     pub fn steps_per_update(&self) -> u64 {
         (self.num_envs * self.rollout_length) as u64
@@ -401,7 +407,7 @@ impl TrainConfig {
             );
         }
         ensure!(
-            !(self.ggp.team_groups && self.variant.uses_vq() && self.variant.uses_ggp()) || self.ppo.minibatches == 1,
+            !self.ggp_reads_team_groups() || self.ppo.minibatches == 1,
             "train.ggp.team_groups = true counts each agent's teammates in each group, so a PPO minibatch must hold \
              every agent of its environments; train.ppo.minibatches = {} splits them: set it to 1",
             self.ppo.minibatches

@@ -102,7 +102,7 @@ impl Policy {
         let actor = root / "actor";
         let gcp = variant.uses_gcp().then(|| HyperPolicy::new(&actor / "gcp", d, config.gcp.hidden as i64, head_dim));
         let hidden = config.ggp.hidden as i64;
-        let team_groups = config.ggp.team_groups && variant.uses_vq() && variant.uses_ggp();
+        let team_groups = config.ggp_reads_team_groups();
         let ggp = variant.uses_ggp().then(|| {
             let p = &actor / "ggp";
             let groups_width = match (variant.uses_vq(), team_groups) {
