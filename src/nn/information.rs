@@ -36,6 +36,19 @@ fn information(pairs: &[(i64, i64)]) -> (f64, f64, f64) {
     (hx + hy - hxy, hx, hy)
 }
 
+/// The share of items whose group's most common label is their own, from `[group][label]`
+/// counts (1 for no items): how pure the groups are in the labels, whatever the number of
+/// groups. Beside the NMI, which more groups than labels caps below 1 even when each group holds
+/// one label (four even groups over two labels: `sqrt(ln 2 / ln 4)`, about 0.71).
+pub fn purity(counts: &[Vec<usize>]) -> f64 {
+    let total: usize = counts.iter().flatten().sum();
+    if total == 0 {
+        return 1.0;
+    }
+    let majority: usize = counts.iter().map(|group| group.iter().copied().max().unwrap_or(0)).sum();
+    majority as f64 / total as f64
+}
+
 /// The NMI of paired labels within each of several sets (episodes), pooled: `sum_e w_e I_e /
 /// sqrt(sum_e w_e H_e(X) * sum_e w_e H_e(Y))` with `w_e` each set's share of the pairs. How much
 /// an agent's group says about its label within an episode, whatever the labels mean across
@@ -62,6 +75,17 @@ pub fn nmi_within(sets: &[Vec<(i64, i64)>]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn purity_counts_each_groups_majority_label() {
+        assert_eq!(purity(&[vec![8, 2], vec![1, 9], vec![0, 0]]), 17.0 / 20.0);
+        assert_eq!(purity(&[vec![5, 5]]), 0.5, "one group over two even labels");
+        assert_eq!(purity(&[vec![0, 0]]), 1.0, "no items");
+        // Four pure, even groups over two labels: purity 1, the NMI at its ceiling below 1.
+        let pairs: Vec<(i64, i64)> = (0..4).flat_map(|g| std::iter::repeat_n((g, g % 2), 10)).collect();
+        assert_eq!(purity(&[vec![10, 0], vec![0, 10], vec![10, 0], vec![0, 10]]), 1.0);
+        assert!((nmi(&pairs) - (2f64.ln() / 4f64.ln()).sqrt()).abs() < 1e-12, "{}", nmi(&pairs));
+    }
 
     #[test]
     fn nmi_is_one_for_a_relabelling_and_zero_for_independence() {

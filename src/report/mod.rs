@@ -794,8 +794,11 @@ pub fn draw_group_labels(csv_path: &Path, path: &Path, name: &str) -> Result<()>
     }
     let names: Vec<String> = (0..groups).map(|g| format!("group {g}")).collect();
     let title = format!(
-        "{name}: groups against {} (NMI {:.2}, within episodes {:.2})",
-        first.kind, first.nmi, first.nmi_within
+        "{name}: groups against {} (NMI {:.2}, within episodes {:.2}; purity {:.0}%)",
+        first.kind,
+        first.nmi,
+        first.nmi_within,
+        100.0 * crate::nn::information::purity(&counts)
     );
     plot::heatmap(path, &title, &names, &labels, &counts)
 }

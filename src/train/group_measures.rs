@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use super::rollout::Evaluated;
 use crate::env::scene::Scene;
-use crate::nn::information::{nmi, nmi_within};
+use crate::nn::information::{nmi, nmi_within, purity};
 use crate::scenario::EnvConfig;
 
 /// From this step of a CN episode on, an agent's group is compared with its destination: the
@@ -30,6 +30,8 @@ pub struct GroupLabels {
     /// NMI(group, label) over all the agent-steps, and within episodes (see [`nmi_within`]).
     pub nmi: f64,
     pub nmi_within: f64,
+    /// The share of the agent-steps whose group's most common label is theirs (see [`purity`]).
+    pub purity: f64,
     /// The share of traced steps whose agents all share one group, and of an agent's
     /// consecutive steps that keep its group.
     pub one_group_share: f64,
@@ -47,6 +49,7 @@ pub struct GroupLabelRow {
     pub share_of_group: f64,
     pub nmi: f64,
     pub nmi_within: f64,
+    pub purity: f64,
     pub one_group_share: f64,
     pub group_keep_rate: f64,
 }
@@ -65,6 +68,7 @@ impl GroupLabels {
                     share_of_group: agent_steps as f64 / total,
                     nmi: self.nmi,
                     nmi_within: self.nmi_within,
+                    purity: self.purity,
                     one_group_share: self.one_group_share,
                     group_keep_rate: self.group_keep_rate,
                 });
@@ -81,10 +85,11 @@ impl GroupLabels {
             "role (nearest the ball, nearest the goal, other)".to_string()
         };
         let mut text = format!(
-            "groups against {against}: NMI {:.3}, within episodes {:.3}; all agents in one group in {:.0}% of steps, \
+            "groups against {against}: NMI {:.3}, within episodes {:.3}; purity {:.0}%; all agents in one group in {:.0}% of steps, \
              an agent keeps its group in {:.0}% of its steps",
             self.nmi,
             self.nmi_within,
+            100.0 * self.purity,
             100.0 * self.one_group_share,
             100.0 * self.group_keep_rate
         );
@@ -143,12 +148,14 @@ pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> 
         sets.push(set);
     }
     let all: Vec<(i64, i64)> = sets.concat();
+    let majority_share = purity(&counts);
     Some(GroupLabels {
         kind,
         label_names,
         counts,
         nmi: nmi(&all),
         nmi_within: nmi_within(&sets),
+        purity: majority_share,
         one_group_share: one_group as f64 / steps.max(1) as f64,
         group_keep_rate: kept as f64 / pairs.max(1) as f64,
     })
@@ -217,7 +224,7 @@ mod tests {
         // "landmark 1 by x".
         assert_eq!(labels.counts, vec![vec![8, 0], vec![0, 8], vec![0, 0], vec![0, 0]]);
         assert!((labels.nmi - 1.0).abs() < 1e-12 && (labels.nmi_within - 1.0).abs() < 1e-12);
-        assert_eq!((labels.one_group_share, labels.group_keep_rate), (0.0, 1.0));
+        assert_eq!((labels.one_group_share, labels.group_keep_rate, labels.purity), (0.0, 1.0, 1.0));
         assert!(labels.describe().contains("NMI 1.000"), "{}", labels.describe());
     }
 
