@@ -66,6 +66,15 @@ def measure(arm, run):
     }
 
 
+def print_markdown(table):
+    """Rows of one shape (dicts with the same keys) as a Markdown table on stdout."""
+    keys = list(table[0])
+    print("| " + " | ".join(keys) + " |")
+    print("|" + "---|" * len(keys))
+    for row in table:
+        print("| " + " | ".join(str(row[k]) for k in keys) + " |")
+
+
 def main(args):
     out = None
     if args[:1] == ["--csv"]:
@@ -73,11 +82,8 @@ def main(args):
     table = [measure(*a.split("=", 1)) for a in args]
     if not table:
         sys.exit(__doc__)
+    print_markdown(table)
     keys = list(table[0])
-    print("| " + " | ".join(keys) + " |")
-    print("|" + "---|" * len(keys))
-    for row in table:
-        print("| " + " | ".join(str(row[k]) for k in keys) + " |")
     if out:
         with open(out, "w", newline="") as f:
             writer = csv.DictWriter(f, keys)
