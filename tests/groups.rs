@@ -89,7 +89,10 @@ fn eval_groups_replaces_them_and_says_what_it_cost() {
     assert!(printed_kl(&said) > 0.0, "{said}");
     assert!(said.contains("groups against destination landmark"), "{said}");
     let labels = std::fs::read_to_string(trace.join("group_labels.csv")).unwrap();
-    assert!(labels.starts_with("kind,group,label,agent_steps,share_of_group,nmi,nmi_within,purity"), "{labels}");
+    assert!(
+        labels.starts_with("kind,group,label,agent_steps,share_of_group,nmi,nmi_within,nmi_within_chance,purity"),
+        "{labels}"
+    );
     let episodes = std::fs::read_to_string(trace.join("episodes.csv")).unwrap();
     assert!(episodes.lines().next().unwrap().ends_with("group_kl"), "{episodes}");
 

@@ -61,6 +61,10 @@ def measure(arm, run):
         "solved": round(number(evals[-1]["success_rate"]), 2) if evals else "",
         "nmi": round(number(labels[0]["nmi"]), 3) if labels else "",
         "nmi_within": round(number(labels[0]["nmi_within"]), 3) if labels else "",
+        # Older group_labels.csv files lack the chance level.
+        "nmi_within_chance": round(number(labels[0]["nmi_within_chance"]), 3)
+        if labels and labels[0].get("nmi_within_chance")
+        else "",
         "shuffle_cost": round(cost, 2) if shuffled else "",
         "shuffle_kl": round(sum(kls) / len(kls), 3) if kls else "",
     }

@@ -778,6 +778,7 @@ pub fn draw_group_labels(csv_path: &Path, path: &Path, name: &str) -> Result<()>
         agent_steps: usize,
         nmi: f64,
         nmi_within: f64,
+        nmi_within_chance: f64,
     }
     let rows: Vec<Row> = read_csv(csv_path)?;
     let first = rows.first().with_context(|| format!("{} is empty", csv_path.display()))?;
@@ -794,10 +795,11 @@ pub fn draw_group_labels(csv_path: &Path, path: &Path, name: &str) -> Result<()>
     }
     let names: Vec<String> = (0..groups).map(|g| format!("group {g}")).collect();
     let title = format!(
-        "{name}: groups against {} (NMI {:.2}, within episodes {:.2}; purity {:.0}%)",
+        "{name}: groups against {} (NMI {:.2}, within episodes {:.2} against a teammate's {:.2}; purity {:.0}%)",
         first.kind,
         first.nmi,
         first.nmi_within,
+        first.nmi_within_chance,
         100.0 * crate::nn::information::purity(&counts)
     );
     plot::heatmap(path, &title, &names, &labels, &counts)

@@ -30,6 +30,11 @@ pub struct GroupLabels {
     /// NMI(group, label) over all the agent-steps, and within episodes (see [`nmi_within`]).
     pub nmi: f64,
     pub nmi_within: f64,
+    /// The within-episode NMI with each agent's labels given to a teammate (the mean over the
+    /// cyclic shifts of the agents): what the groups reach within episodes by telling the agents
+    /// apart alone. Agents that each keep their own group through an episode score high within
+    /// episodes whatever the groups mean; `nmi_within` says something only above this.
+    pub nmi_within_chance: f64,
     /// The share of the agent-steps whose group's most common label is theirs (see [`purity`]).
     pub purity: f64,
     /// The share of traced steps whose agents all share one group, and of an agent's
@@ -49,6 +54,7 @@ pub struct GroupLabelRow {
     pub share_of_group: f64,
     pub nmi: f64,
     pub nmi_within: f64,
+    pub nmi_within_chance: f64,
     pub purity: f64,
     pub one_group_share: f64,
     pub group_keep_rate: f64,
@@ -68,6 +74,7 @@ impl GroupLabels {
                     share_of_group: agent_steps as f64 / total,
                     nmi: self.nmi,
                     nmi_within: self.nmi_within,
+                    nmi_within_chance: self.nmi_within_chance,
                     purity: self.purity,
                     one_group_share: self.one_group_share,
                     group_keep_rate: self.group_keep_rate,
@@ -85,10 +92,11 @@ impl GroupLabels {
             "role (nearest the ball, nearest the goal, other)".to_string()
         };
         let mut text = format!(
-            "groups against {against}: NMI {:.3}, within episodes {:.3}; purity {:.0}%; all agents in one group in {:.0}% of steps, \
-             an agent keeps its group in {:.0}% of its steps",
+            "groups against {against}: NMI {:.3}, within episodes {:.3} (a teammate's labels: {:.3}); purity {:.0}%; \
+             all agents in one group in {:.0}% of steps, an agent keeps its group in {:.0}% of its steps",
             self.nmi,
             self.nmi_within,
+            self.nmi_within_chance,
             100.0 * self.purity,
             100.0 * self.one_group_share,
             100.0 * self.group_keep_rate
@@ -119,9 +127,12 @@ pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> 
     };
     let mut counts = vec![vec![0usize; label_names.len()]; entries];
     let mut sets = Vec::new();
+    // Per episode, the compared steps' groups and labels, to pair them across agents.
+    let mut compared: Vec<Vec<(&[i64], Vec<usize>)>> = Vec::new();
     let (mut steps, mut one_group, mut pairs, mut kept) = (0usize, 0usize, 0usize, 0usize);
     for trace in traces {
         let mut set = Vec::new();
+        let mut episode = Vec::new();
         let destinations = match env {
             EnvConfig::Cn(_) => trace.scenes.last().map(destinations_by_x),
             EnvConfig::Grf(_) => None,
@@ -144,8 +155,10 @@ pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> 
                 counts[g as usize][label] += 1;
                 set.push((g, label as i64));
             }
+            episode.push((groups.as_slice(), labels));
         }
         sets.push(set);
+        compared.push(episode);
     }
     let all: Vec<(i64, i64)> = sets.concat();
     let majority_share = purity(&counts);
@@ -155,10 +168,35 @@ pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> 
         counts,
         nmi: nmi(&all),
         nmi_within: nmi_within(&sets),
+        nmi_within_chance: nmi_within_of_teammates(&compared),
         purity: majority_share,
         one_group_share: one_group as f64 / steps.max(1) as f64,
         group_keep_rate: kept as f64 / pairs.max(1) as f64,
     })
+}
+
+/// The within-episode NMI of each agent's group against the labels of the agent `k` places on
+/// (cyclically), averaged over `k = 1..n`: see [`GroupLabels::nmi_within_chance`]. 0 for one agent.
+fn nmi_within_of_teammates(episodes: &[Vec<(&[i64], Vec<usize>)>]) -> f64 {
+    let agents = episodes.iter().flatten().map(|(groups, _)| groups.len()).max().unwrap_or(0);
+    if agents < 2 {
+        return 0.0;
+    }
+    let shifted = |k: usize| -> Vec<Vec<(i64, i64)>> {
+        episodes
+            .iter()
+            .map(|steps| {
+                steps
+                    .iter()
+                    .flat_map(|(groups, labels)| {
+                        let n = groups.len();
+                        groups.iter().enumerate().map(move |(a, &g)| (g, labels[(a + k) % n] as i64))
+                    })
+                    .collect()
+            })
+            .collect()
+    };
+    (1..agents).map(|k| nmi_within(&shifted(k))).sum::<f64>() / (agents - 1) as f64
 }
 
 /// Each agent's nearest landmark in `scene`, as the landmark's rank by x (0: leftmost).
@@ -219,13 +257,26 @@ mod tests {
         let stats =
             EpisodeStats { env_index: 0, episode_return: 0.0, length: 12, end_step: 12, success: true, score: None };
         let episode = Evaluated { stats, env_episode: 0, trace: Some(trace), group_kl: None };
-        let labels = group_labels(&env, &[episode.clone(), episode], 4).unwrap();
+        let labels = group_labels(&env, &[episode.clone(), episode.clone()], 4).unwrap();
         // Steps 10 and 11 of two episodes, four agents: 16 agent-steps; the left landmark is
         // "landmark 1 by x".
         assert_eq!(labels.counts, vec![vec![8, 0], vec![0, 8], vec![0, 0], vec![0, 0]]);
         assert!((labels.nmi - 1.0).abs() < 1e-12 && (labels.nmi_within - 1.0).abs() < 1e-12);
         assert_eq!((labels.one_group_share, labels.group_keep_rate, labels.purity), (0.0, 1.0, 1.0));
         assert!(labels.describe().contains("NMI 1.000"), "{}", labels.describe());
+        // Given a teammate's destination, shifts by one and by three mix each group's two
+        // destinations (NMI 0); the shift by two swaps them, which within an episode is a
+        // relabelling (1): the chance level is a third.
+        assert!((labels.nmi_within_chance - 1.0 / 3.0).abs() < 1e-12, "{}", labels.nmi_within_chance);
+
+        // Each agent its own group: the groups tell the agents apart and say nothing of where
+        // they go, yet within an episode they determine the destinations; so do a teammate's.
+        let own = Trace { groups: vec![vec![0, 1, 2, 3]; 12], ..episode.trace.clone().unwrap() };
+        let own = Evaluated { trace: Some(own), ..episode };
+        let labels = group_labels(&env, &[own], 4).unwrap();
+        let ceiling = (2f64.ln() / 4f64.ln()).sqrt();
+        assert!((labels.nmi_within - ceiling).abs() < 1e-12, "{}", labels.nmi_within);
+        assert!((labels.nmi_within_chance - labels.nmi_within).abs() < 1e-12, "{labels:?}");
     }
 
     #[test]
