@@ -90,7 +90,9 @@ fn eval_groups_replaces_them_and_says_what_it_cost() {
     assert!(said.contains("groups against destination landmark"), "{said}");
     let labels = std::fs::read_to_string(trace.join("group_labels.csv")).unwrap();
     assert!(
-        labels.starts_with("kind,group,label,agent_steps,share_of_group,nmi,nmi_within,nmi_within_chance,purity"),
+        labels.starts_with(
+            "kind,group,label,agent_steps,share_of_group,nmi,nmi_by_y,nmi_within,nmi_within_chance,purity"
+        ),
         "{labels}"
     );
     let episodes = std::fs::read_to_string(trace.join("episodes.csv")).unwrap();

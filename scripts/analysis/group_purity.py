@@ -5,8 +5,8 @@ For each ARM=RUN_DIR: the purity (the share of agent-steps whose group's most co
 theirs, as `purity` in group_labels.csv, recomputed from the counts so that files written
 before that column existed are read too), the NMI the file records, and the NMI's ceiling for
 these groups and labels (the NMI if every group held one label: sqrt(H(label) / H(group)) when
-there are more groups than labels); and where the file has them, the within-episode NMI and
-its chance level (`nmi_within_chance`: each agent's labels given to a teammate).
+there are more groups than labels); and where the file has them, the NMI with the landmarks
+named by y order, the within-episode NMI and its chance level (`nmi_within_chance`: each agent's labels given to a teammate).
 
 Usage: group_purity.py ARM=RUN_DIR ...
 """
@@ -44,6 +44,7 @@ def measure(arm, run):
         "seed": run.rstrip("/").rsplit("seed", 1)[-1],
         "purity": round(majority / total, 3) if total else 1.0,
         "nmi": round(float(rows[0]["nmi"]), 3) if rows else "",
+        "nmi_by_y": round(float(rows[0]["nmi_by_y"]), 3) if rows and rows[0].get("nmi_by_y") else "",
         "nmi_ceiling": round(ceiling, 3),
         "nmi_within": round(float(rows[0]["nmi_within"]), 3) if rows else "",
         "nmi_within_chance": round(float(rows[0]["nmi_within_chance"]), 3)

@@ -60,6 +60,7 @@ def measure(arm, run):
         "end_step": round(end, 2),
         "solved": round(number(evals[-1]["success_rate"]), 2) if evals else "",
         "nmi": round(number(labels[0]["nmi"]), 3) if labels else "",
+        "nmi_by_y": round(number(labels[0]["nmi_by_y"]), 3) if labels and labels[0].get("nmi_by_y") else "",
         "nmi_within": round(number(labels[0]["nmi_within"]), 3) if labels else "",
         # Older group_labels.csv files lack the chance level.
         "nmi_within_chance": round(number(labels[0]["nmi_within_chance"]), 3)

@@ -778,7 +778,11 @@ pub fn draw_group_labels(csv_path: &Path, path: &Path, name: &str) -> Result<()>
         agent_steps: usize,
         nmi: f64,
         nmi_within: f64,
-        nmi_within_chance: f64,
+        // Files written before these columns lack them.
+        #[serde(default)]
+        nmi_within_chance: Option<f64>,
+        #[serde(default)]
+        nmi_by_y: Option<f64>,
     }
     let rows: Vec<Row> = read_csv(csv_path)?;
     let first = rows.first().with_context(|| format!("{} is empty", csv_path.display()))?;
@@ -794,12 +798,13 @@ pub fn draw_group_labels(csv_path: &Path, path: &Path, name: &str) -> Result<()>
         counts[r.group][labels.iter().position(|l| *l == r.label).unwrap_or(0)] += r.agent_steps;
     }
     let names: Vec<String> = (0..groups).map(|g| format!("group {g}")).collect();
+    let by_y = first.nmi_by_y.map_or(String::new(), |v| format!(", {v:.2} by y"));
+    let chance = first.nmi_within_chance.map_or(String::new(), |v| format!(" against a teammate's {v:.2}"));
     let title = format!(
-        "{name}: groups against {} (NMI {:.2}, within episodes {:.2} against a teammate's {:.2}; purity {:.0}%)",
+        "{name}: groups against {} (NMI {:.2}{by_y}, within episodes {:.2}{chance}; purity {:.0}%)",
         first.kind,
         first.nmi,
         first.nmi_within,
-        first.nmi_within_chance,
         100.0 * crate::nn::information::purity(&counts)
     );
     plot::heatmap(path, &title, &names, &labels, &counts)

@@ -35,6 +35,10 @@ pub struct GroupLabels {
     /// apart alone. Agents that each keep their own group through an episode score high within
     /// episodes whatever the groups mean; `nmi_within` says something only above this.
     pub nmi_within_chance: f64,
+    /// On CN, the NMI across episodes with the landmarks named by their y order instead: a
+    /// group may stand for "the upper landmark" as well as for "the left one", and the two
+    /// namings disagree whenever the landmarks' x and y orders differ. None on GRF.
+    pub nmi_by_y: Option<f64>,
     /// The share of the agent-steps whose group's most common label is theirs (see [`purity`]).
     pub purity: f64,
     /// The share of traced steps whose agents all share one group, and of an agent's
@@ -53,6 +57,7 @@ pub struct GroupLabelRow {
     /// The group's share of its agent-steps with this label.
     pub share_of_group: f64,
     pub nmi: f64,
+    pub nmi_by_y: Option<f64>,
     pub nmi_within: f64,
     pub nmi_within_chance: f64,
     pub purity: f64,
@@ -73,6 +78,7 @@ impl GroupLabels {
                     agent_steps,
                     share_of_group: agent_steps as f64 / total,
                     nmi: self.nmi,
+                    nmi_by_y: self.nmi_by_y,
                     nmi_within: self.nmi_within,
                     nmi_within_chance: self.nmi_within_chance,
                     purity: self.purity,
@@ -91,8 +97,9 @@ impl GroupLabels {
         } else {
             "role (nearest the ball, nearest the goal, other)".to_string()
         };
+        let by_y = self.nmi_by_y.map_or(String::new(), |v| format!(" ({v:.3} with the landmarks by y order)"));
         let mut text = format!(
-            "groups against {against}: NMI {:.3}, within episodes {:.3} (a teammate's labels: {:.3}); purity {:.0}%; \
+            "groups against {against}: NMI {:.3}{by_y}, within episodes {:.3} (a teammate's labels: {:.3}); purity {:.0}%; \
              all agents in one group in {:.0}% of steps, an agent keeps its group in {:.0}% of its steps",
             self.nmi,
             self.nmi_within,
@@ -127,15 +134,16 @@ pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> 
     };
     let mut counts = vec![vec![0usize; label_names.len()]; entries];
     let mut sets = Vec::new();
+    let mut by_y = Vec::new();
     // Per episode, the compared steps' groups and labels, to pair them across agents.
     let mut compared: Vec<Vec<(&[i64], Vec<usize>)>> = Vec::new();
     let (mut steps, mut one_group, mut pairs, mut kept) = (0usize, 0usize, 0usize, 0usize);
     for trace in traces {
         let mut set = Vec::new();
         let mut episode = Vec::new();
-        let destinations = match env {
-            EnvConfig::Cn(_) => trace.scenes.last().map(destinations_by_x),
-            EnvConfig::Grf(_) => None,
+        let (destinations, destinations_y) = match (env, trace.scenes.last()) {
+            (EnvConfig::Cn(_), Some(end)) => (Some(destinations_by(end, 0)), Some(destinations_by(end, 1))),
+            _ => (None, None),
         };
         for (t, groups) in trace.groups.iter().enumerate() {
             steps += 1;
@@ -155,6 +163,9 @@ pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> 
                 counts[g as usize][label] += 1;
                 set.push((g, label as i64));
             }
+            if let Some(y) = destinations_y.as_ref().filter(|_| t >= DESTINATION_FROM_STEP) {
+                by_y.extend(groups.iter().zip(y).map(|(&g, &label)| (g, label as i64)));
+            }
             episode.push((groups.as_slice(), labels));
         }
         sets.push(set);
@@ -169,6 +180,7 @@ pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> 
         nmi: nmi(&all),
         nmi_within: nmi_within(&sets),
         nmi_within_chance: nmi_within_of_teammates(&compared),
+        nmi_by_y: matches!(env, EnvConfig::Cn(_)).then(|| nmi(&by_y)),
         purity: majority_share,
         one_group_share: one_group as f64 / steps.max(1) as f64,
         group_keep_rate: kept as f64 / pairs.max(1) as f64,
@@ -199,17 +211,18 @@ fn nmi_within_of_teammates(episodes: &[Vec<(&[i64], Vec<usize>)>]) -> f64 {
     (1..agents).map(|k| nmi_within(&shifted(k))).sum::<f64>() / (agents - 1) as f64
 }
 
-/// Each agent's nearest landmark in `scene`, as the landmark's rank by x (0: leftmost).
-fn destinations_by_x(scene: &Scene) -> Vec<usize> {
-    let mut by_x: Vec<usize> = (0..scene.marks.len()).collect();
-    by_x.sort_by(|&a, &b| scene.marks[a][0].total_cmp(&scene.marks[b][0]));
+/// Each agent's nearest landmark in `scene`, as the landmark's rank along `axis` (0: by x,
+/// leftmost first; 1: by y, lowest first).
+fn destinations_by(scene: &Scene, axis: usize) -> Vec<usize> {
+    let mut ranked: Vec<usize> = (0..scene.marks.len()).collect();
+    ranked.sort_by(|&a, &b| scene.marks[a][axis].total_cmp(&scene.marks[b][axis]));
     let marks = scene.marks.concat();
     scene
         .agents
         .iter()
         .map(|agent| {
             let (nearest, _) = crate::env::cn::rules::nearest_landmark(agent, &marks);
-            by_x.iter().position(|&m| m == nearest).unwrap_or(0)
+            ranked.iter().position(|&m| m == nearest).unwrap_or(0)
         })
         .collect()
 }
@@ -277,6 +290,40 @@ mod tests {
         let ceiling = (2f64.ln() / 4f64.ln()).sqrt();
         assert!((labels.nmi_within - ceiling).abs() < 1e-12, "{}", labels.nmi_within);
         assert!((labels.nmi_within_chance - labels.nmi_within).abs() < 1e-12, "{labels:?}");
+    }
+
+    #[test]
+    fn a_group_for_the_upper_landmark_names_it_by_y_not_by_x() {
+        use crate::env::{scene::Scene, EpisodeStats};
+        use crate::train::rollout::Trace;
+        let env = crate::scenario::Scenario::load("dcn-4").unwrap().env;
+        // Two episodes: the right landmark is the lower one in the first, the upper one in the
+        // second. Agents 0, 1 end at the upper landmark, 2, 3 at the lower one; group 1 is
+        // the upper landmark's in both.
+        let episode = |right_y: f32| {
+            let (upper, lower) =
+                if right_y > 0.0 { ([0.5, right_y], [-0.5, -right_y]) } else { ([-0.5, -right_y], [0.5, right_y]) };
+            let end = Scene {
+                agents: vec![upper, upper, lower, lower],
+                marks: vec![[0.5, right_y], [-0.5, -right_y]],
+                ..Scene::default()
+            };
+            let trace = Trace { groups: vec![vec![1, 1, 0, 0]; 12], actions: vec![], scenes: vec![end; 12] };
+            let stats = EpisodeStats {
+                env_index: 0,
+                episode_return: 0.0,
+                length: 12,
+                end_step: 12,
+                success: true,
+                score: None,
+            };
+            Evaluated { stats, env_episode: 0, trace: Some(trace), group_kl: None }
+        };
+        let labels = group_labels(&env, &[episode(-0.3), episode(0.3)], 4).unwrap();
+        assert!(labels.nmi.abs() < 1e-12, "by x the group is left in one episode, right in the other: {}", labels.nmi);
+        assert!((labels.nmi_by_y.unwrap() - 1.0).abs() < 1e-12, "{labels:?}");
+        assert!((labels.nmi_within - 1.0).abs() < 1e-12);
+        assert!(labels.describe().contains("(1.000 with the landmarks by y order)"), "{}", labels.describe());
     }
 
     #[test]
