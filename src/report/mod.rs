@@ -801,7 +801,7 @@ pub fn draw_group_labels(csv_path: &Path, path: &Path, name: &str) -> Result<()>
     let by_y = first.nmi_by_y.map_or(String::new(), |v| format!(", {v:.2} by y"));
     let chance = first.nmi_within_chance.map_or(String::new(), |v| format!(" against a teammate's {v:.2}"));
     let title = format!(
-        "{name}: groups against {} (NMI {:.2}{by_y}, within episodes {:.2}{chance}; purity {:.0}%)",
+        "{name}: groups against {}\nNMI {:.2}{by_y}, within episodes {:.2}{chance}; purity {:.0}%",
         first.kind,
         first.nmi,
         first.nmi_within,

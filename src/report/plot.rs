@@ -422,6 +422,7 @@ pub fn episode(path: &Path, picture: &EpisodePicture) -> Result<()> {
 
 /// A table of counts as a picture: one row per `rows` name, one column per `columns` name, each
 /// cell shaded and labelled by its share of its row (`counts[r][c]`), the row's total at its end.
+/// The title may hold two lines.
 pub fn heatmap(path: &Path, title: &str, rows: &[String], columns: &[String], counts: &[Vec<usize>]) -> Result<()> {
     if rows.is_empty() || columns.is_empty() {
         bail!("no cells to draw for {title}");
@@ -431,7 +432,10 @@ pub fn heatmap(path: &Path, title: &str, rows: &[String], columns: &[String], co
         let (top, left, right, bottom) = (70i32, 150i32, 110i32, 60i32);
         let (w, h) = (WIDTH as i32 - left - right, HEIGHT as i32 - top - bottom);
         let (cw, ch) = (w / nc as i32, h / nr as i32);
-        root.draw(&Text::new(title.to_string(), (16, 20), ("sans-serif", 22).into_font())).map_err(plot_error)?;
+        for (i, line) in title.lines().take(2).enumerate() {
+            let font = ("sans-serif", 20).into_font();
+            root.draw(&Text::new(line.to_string(), (16, 6 + 22 * i as i32), font)).map_err(plot_error)?;
+        }
         for (c, name) in columns.iter().enumerate() {
             let x = left + c as i32 * cw + 8;
             root.draw(&Text::new(name.clone(), (x, top - 24), ("sans-serif", 16).into_font())).map_err(plot_error)?;
