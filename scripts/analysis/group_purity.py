@@ -17,7 +17,7 @@ import math
 import os
 import sys
 
-from group_table import print_markdown
+from group_table import print_markdown, rounded, seed_of
 
 
 def entropy(counts):
@@ -38,18 +38,17 @@ def measure(arm, run):
         per_label.update(c)
     h_group = entropy([sum(c.values()) for c in by_group.values()])
     h_label = entropy(list(per_label.values()))
+    first = rows[0] if rows else None
     ceiling = math.sqrt(min(h_group, h_label) / max(h_group, h_label)) if h_group and h_label else 0.0
     return {
         "arm": arm,
-        "seed": run.rstrip("/").rsplit("seed", 1)[-1],
+        "seed": seed_of(run),
         "purity": round(majority / total, 3) if total else 1.0,
-        "nmi": round(float(rows[0]["nmi"]), 3) if rows else "",
-        "nmi_by_y": round(float(rows[0]["nmi_by_y"]), 3) if rows and rows[0].get("nmi_by_y") else "",
+        "nmi": rounded(first, "nmi"),
+        "nmi_by_y": rounded(first, "nmi_by_y"),
         "nmi_ceiling": round(ceiling, 3),
-        "nmi_within": round(float(rows[0]["nmi_within"]), 3) if rows else "",
-        "nmi_within_chance": round(float(rows[0]["nmi_within_chance"]), 3)
-        if rows and rows[0].get("nmi_within_chance")
-        else "",
+        "nmi_within": rounded(first, "nmi_within"),
+        "nmi_within_chance": rounded(first, "nmi_within_chance"),
     }
 
 

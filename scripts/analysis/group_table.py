@@ -36,6 +36,7 @@ def measure(arm, run):
     train = rows(os.path.join(run, "train.csv"))
     evals = rows(os.path.join(run, "eval.csv"))
     labels = rows(os.path.join(run, "group_labels.csv"))
+    first = labels[0] if labels else None
     shuffled = rows(os.path.join(run, "shuffled", "summary.csv"))
     episodes = rows(os.path.join(run, "shuffled", "episodes.csv"))
     perplexity = [number(r["codebook_perplexity"]) for r in train]
@@ -51,7 +52,7 @@ def measure(arm, run):
     kls = [number(e["group_kl"]) for e in episodes if e.get("group_kl")]
     return {
         "arm": arm,
-        "seed": run.rstrip("/").rsplit("seed", 1)[-1],
+        "seed": seed_of(run),
         "step": train[-1]["step"] if train else "",
         "collapse_step": collapse,
         "perplexity_last20": round(mean("codebook_perplexity"), 2),
@@ -59,16 +60,23 @@ def measure(arm, run):
         "group_keep_rate_last20": round(mean("group_keep_rate"), 3),
         "end_step": round(end, 2),
         "solved": round(number(evals[-1]["success_rate"]), 2) if evals else "",
-        "nmi": round(number(labels[0]["nmi"]), 3) if labels else "",
-        "nmi_by_y": round(number(labels[0]["nmi_by_y"]), 3) if labels and labels[0].get("nmi_by_y") else "",
-        "nmi_within": round(number(labels[0]["nmi_within"]), 3) if labels else "",
-        # Older group_labels.csv files lack the chance level.
-        "nmi_within_chance": round(number(labels[0]["nmi_within_chance"]), 3)
-        if labels and labels[0].get("nmi_within_chance")
-        else "",
+        "nmi": rounded(first, "nmi"),
+        "nmi_by_y": rounded(first, "nmi_by_y"),
+        "nmi_within": rounded(first, "nmi_within"),
+        "nmi_within_chance": rounded(first, "nmi_within_chance"),
         "shuffle_cost": round(cost, 2) if shuffled else "",
         "shuffle_kl": round(sum(kls) / len(kls), 3) if kls else "",
     }
+
+
+def seed_of(run):
+    """The seed of a run folder named `.../seedN`."""
+    return run.rstrip("/").rsplit("seed", 1)[-1]
+
+
+def rounded(row, key):
+    """row[key] to 3 decimals, or "" where the file has no such column (older group_labels.csv)."""
+    return round(number(row[key]), 3) if row and row.get(key) else ""
 
 
 def print_markdown(table):

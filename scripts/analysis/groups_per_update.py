@@ -14,7 +14,7 @@ import csv
 import os
 import sys
 
-from group_table import rows
+from group_table import rows, seed_of
 
 COLUMNS = ["codebook_perplexity", "one_group_share", "group_keep_rate", "z_spread", "entry_gap_min", "vq_restarts"]
 
@@ -39,7 +39,7 @@ def main(args):
         out.writerow(["arm", "seed", "step"] + COLUMNS)
     for arg in args:
         arm, run = arg.split("=", 1)
-        seed = run.rstrip("/").rsplit("seed", 1)[-1]
+        seed = seed_of(run)
         for r in rows(os.path.join(run, "train.csv")):
             out.writerow([arm, seed, r["step"]] + [short(r[c]) for c in COLUMNS])
 

@@ -133,13 +133,11 @@ pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> 
         EnvConfig::Grf(_) => ("role", ["nearest ball", "nearest goal", "other"].map(String::from).to_vec()),
     };
     let mut counts = vec![vec![0usize; label_names.len()]; entries];
-    let mut sets = Vec::new();
     let mut by_y = Vec::new();
-    // Per episode, the compared steps' groups and labels, to pair them across agents.
+    // Per episode, the compared steps' groups and labels (paired by agent in `paired`).
     let mut compared: Vec<Vec<(&[i64], Vec<usize>)>> = Vec::new();
     let (mut steps, mut one_group, mut pairs, mut kept) = (0usize, 0usize, 0usize, 0usize);
     for trace in traces {
-        let mut set = Vec::new();
         let mut episode = Vec::new();
         let (destinations, destinations_y) = match (env, trace.scenes.last()) {
             (EnvConfig::Cn(_), Some(end)) => (Some(destinations_by(end, 0)), Some(destinations_by(end, 1))),
@@ -161,16 +159,15 @@ pub fn group_labels(env: &EnvConfig, episodes: &[Evaluated], entries: usize) -> 
             };
             for (&g, &label) in groups.iter().zip(&labels) {
                 counts[g as usize][label] += 1;
-                set.push((g, label as i64));
             }
             if let Some(y) = destinations_y.as_ref().filter(|_| t >= DESTINATION_FROM_STEP) {
                 by_y.extend(groups.iter().zip(y).map(|(&g, &label)| (g, label as i64)));
             }
             episode.push((groups.as_slice(), labels));
         }
-        sets.push(set);
         compared.push(episode);
     }
+    let sets = paired(&compared, 0);
     let all: Vec<(i64, i64)> = sets.concat();
     let majority_share = purity(&counts);
     Some(GroupLabels {
@@ -194,21 +191,24 @@ fn nmi_within_of_teammates(episodes: &[Vec<(&[i64], Vec<usize>)>]) -> f64 {
     if agents < 2 {
         return 0.0;
     }
-    let shifted = |k: usize| -> Vec<Vec<(i64, i64)>> {
-        episodes
-            .iter()
-            .map(|steps| {
-                steps
-                    .iter()
-                    .flat_map(|(groups, labels)| {
-                        let n = groups.len();
-                        groups.iter().enumerate().map(move |(a, &g)| (g, labels[(a + k) % n] as i64))
-                    })
-                    .collect()
-            })
-            .collect()
-    };
-    (1..agents).map(|k| nmi_within(&shifted(k))).sum::<f64>() / (agents - 1) as f64
+    (1..agents).map(|k| nmi_within(&paired(episodes, k))).sum::<f64>() / (agents - 1) as f64
+}
+
+/// Per episode, each agent's group at each compared step with the label of the agent `shift`
+/// places on (cyclically; 0: its own).
+fn paired(episodes: &[Vec<(&[i64], Vec<usize>)>], shift: usize) -> Vec<Vec<(i64, i64)>> {
+    episodes
+        .iter()
+        .map(|steps| {
+            steps
+                .iter()
+                .flat_map(|(groups, labels)| {
+                    let n = groups.len();
+                    groups.iter().enumerate().map(move |(a, &g)| (g, labels[(a + shift) % n] as i64))
+                })
+                .collect()
+        })
+        .collect()
 }
 
 /// Each agent's nearest landmark in `scene`, as the landmark's rank along `axis` (0: by x,
